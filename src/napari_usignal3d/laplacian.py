@@ -1,0 +1,90 @@
+"""Discrete Laplace-Beltrami operators: cotangent stiffness, lumped mass, robust (tufted) variant.
+
+Conventions (design.md section 2): the stiffness ``W`` is positive semi-definite,
+``W_ij = -1/2 (cot a_ij + cot b_ij)`` for an edge ij and ``W_ii = -sum_j W_ij``, with no clamping
+of obtuse angles; the mass ``A`` is the lumped barycentric mass normalised to trace 1 so that
+eigenvalues are scale invariant.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["cotan_stiffness", "lumped_mass", "robust_matrices", "laplacian_matrices"]
+
+
+def cotan_stiffness(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """Cotangent stiffness matrix ``W`` (N x N, symmetric positive semi-definite).
+
+    Parameters
+    ----------
+    vertices : (N, 3) float array, micrometres
+    faces : (F, 3) int array
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        Dimensionless (cotangents are scale free).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(v)
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    # Corner i is opposite the edge (i+1, i+2); cot = (u . w) / |u x w| at that corner.
+    double_area = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+    cots = []
+    for a, b, c in ((p0, p1, p2), (p1, p2, p0), (p2, p0, p1)):
+        u, w = b - a, c - a
+        cots.append(np.einsum("ij,ij->i", u, w) / double_area)
+    cot = np.stack(cots, axis=1)  # (F, 3)
+    i = f[:, [1, 2, 0]].ravel()
+    j = f[:, [2, 0, 1]].ravel()
+    w = -0.5 * cot.ravel()
+    off = sp.coo_matrix((w, (i, j)), shape=(n, n))
+    off = (off + off.T).tocsr()
+    diag = -np.asarray(off.sum(axis=1)).ravel()
+    return (off + sp.diags(diag)).tocsr()
+
+
+def lumped_mass(vertices: np.ndarray, faces: np.ndarray, *, normalize: bool = True) -> sp.dia_matrix:
+    """Lumped barycentric mass: each vertex gets a third of each incident triangle's area.
+
+    With ``normalize=True`` (default) the matrix is divided by its trace (total area), so the
+    result is dimensionless with trace 1.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    areas = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    m = np.bincount(f.ravel(), weights=np.repeat(areas / 3.0, 3), minlength=len(v))
+    if normalize:
+        m = m / m.sum()
+    return sp.diags(m).todia()
+
+
+def robust_matrices(vertices: np.ndarray, faces: np.ndarray, *, mollify_factor: float = 1e-6):
+    """Intrinsic "tufted" Laplacian of Sharp & Crane (2020) via ``robust_laplacian``.
+
+    Works on non-manifold and poorly triangulated meshes.  Returns ``(W, A)`` with ``A``
+    normalised to trace 1 like :func:`lumped_mass`, so spectra of both options are comparable.
+    """
+    import robust_laplacian
+
+    W, M = robust_laplacian.mesh_laplacian(
+        np.ascontiguousarray(vertices, dtype=np.float64),
+        np.ascontiguousarray(faces, dtype=np.int64),
+        mollify_factor=mollify_factor,
+    )
+    W = sp.csr_matrix(W)
+    W = 0.5 * (W + W.T)
+    m = np.asarray(M.diagonal()).ravel()
+    return W.tocsr(), sp.diags(m / m.sum()).todia()
+
+
+def laplacian_matrices(vertices: np.ndarray, faces: np.ndarray, kind: str = "cotan"):
+    """``(W, A)`` for ``kind`` in ``{"cotan", "robust"}`` (A has trace 1)."""
+    if kind == "cotan":
+        return cotan_stiffness(vertices, faces), lumped_mass(vertices, faces)
+    if kind == "robust":
+        return robust_matrices(vertices, faces)
+    raise ValueError(f"laplacian must be 'cotan' or 'robust', got {kind!r}")

@@ -1,0 +1,346 @@
+"""Eigenprojection, Dirichlet energy spectrum, reconstruction (design.md section 3)."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .basis import Basis, level_of_index, n_pairs
+
+__all__ = [
+    "Spectrum",
+    "spectrum",
+    "spectrum_from_coefficients",
+    "reconstruct",
+    "reconstruction_error",
+    "project",
+    "check_signal",
+]
+
+
+def check_signal(basis: Basis, u, *, what: str = "signal") -> np.ndarray:
+    """Validate a per-vertex signal of shape (N,) or (K, N); return it as float64 2D."""
+    a = np.asarray(u)
+    if a.dtype == object or not np.issubdtype(a.dtype, np.number):
+        raise ValueError(f"{what} must be numeric, got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    one = a.ndim == 1
+    a2 = a[None, :] if one else a
+    n = basis.n_vertices
+    if a2.ndim != 2 or a2.shape[1] != n:
+        raise ValueError(
+            f"{what} has shape {np.shape(u)}; expected ({n},) or (K, {n}): one value per"
+            " vertex of the mesh the basis was computed on"
+        )
+    bad = ~np.isfinite(a2)
+    if bad.any():
+        raise ValueError(
+            f"{what} has {int(bad.sum())} NaN or infinite values; fill them (e.g. from"
+            " neighbouring vertices) before computing a spectrum"
+        )
+    return a2
+
+
+def project(basis: Basis, u) -> np.ndarray:
+    """Eigenprojection ``a = Phi^T A u`` for u of shape (N,) or (K, N)."""
+    a2 = check_signal(basis, u)
+    au = a2 * basis.mass_diagonal[None, :]
+    coeffs = au @ basis.eigenvectors
+    return coeffs[0] if np.ndim(u) == 1 else coeffs
+
+
+@dataclass
+class Spectrum:
+    """Dirichlet energy spectrum of one signal on one basis.
+
+    Attributes
+    ----------
+    coefficients : ((L+1)^2,) eigenprojection ``a = Phi^T A u``
+    eigenvalues : ((L+1)^2,)
+    index_energy : ((L+1)^2,) ``a_i^2 lambda_i``
+    level_energy : (L+1,) mean of ``index_energy`` over each level (the paper's energy)
+    level_energy_sum, level_energy_max : (L+1,) sum / max over each level
+    density : (L+1,) ``level_energy / level_energy.sum()`` (``density_sum``, ``density_max``
+        likewise for the other statistics)
+    resolved_level : int or None
+        Highest level the mesh resolves (from the basis' resolution report).
+    """
+
+    coefficients: np.ndarray
+    eigenvalues: np.ndarray
+    index_energy: np.ndarray
+    level_energy: np.ndarray
+    level_energy_sum: np.ndarray
+    level_energy_max: np.ndarray
+    density: np.ndarray
+    density_sum: np.ndarray
+    density_max: np.ndarray
+    max_level: int
+    resolved_level: int | None = None
+    name: str | None = None
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def levels(self) -> np.ndarray:
+        return np.arange(self.max_level + 1)
+
+    @property
+    def total_energy(self) -> float:
+        """Dirichlet energy ``sum_i a_i^2 lambda_i`` (paper eq. 8)."""
+        return float(self.index_energy.sum())
+
+    @property
+    def peak_level(self) -> int:
+        """Level of the largest energy density."""
+        return int(np.argmax(self.density))
+
+    @property
+    def median_level(self) -> int:
+        """First level at which the cumulative density reaches 1/2."""
+        c = np.cumsum(self.density)
+        if c[-1] <= 0:
+            return 0
+        return int(np.searchsorted(c, 0.5 * c[-1] * (1 - 1e-12)))
+
+    @property
+    def fwhm(self) -> float:
+        """Full width at half maximum of the density around its peak, in levels (interpolated)."""
+        return _fwhm(self.density)
+
+    @property
+    def auc(self) -> float:
+        """Area under the (mean) energy curve over levels 0..L (trapezoid rule)."""
+        return float(np.trapezoid(self.level_energy, dx=1.0))
+
+    def summary(self) -> dict:
+        """Peak level, FWHM, median level, AUC and total energy as a dict."""
+        return {
+            "peak_level": self.peak_level,
+            "fwhm": self.fwhm,
+            "median_level": self.median_level,
+            "auc": self.auc,
+            "total_energy": self.total_energy,
+            "max_level": self.max_level,
+            "resolved_level": self.resolved_level,
+        }
+
+    def to_frame(self):
+        """Tidy table, one row per level (pandas DataFrame)."""
+        import pandas as pd
+
+        df = pd.DataFrame(
+            {
+                "level": self.levels,
+                "energy": self.level_energy,
+                "density": self.density,
+                "energy_sum": self.level_energy_sum,
+                "density_sum": self.density_sum,
+                "energy_max": self.level_energy_max,
+                "density_max": self.density_max,
+                "resolved": self.levels <= (
+                    self.resolved_level if self.resolved_level is not None else self.max_level
+                ),
+            }
+        )
+        if self.name is not None:
+            df.insert(0, "signal", self.name)
+        return df
+
+    def to_csv(self, path: str | os.PathLike, *, overwrite: bool = False) -> None:
+        """Write :meth:`to_frame` as CSV, atomically."""
+        from .files import atomic_path
+
+        with atomic_path(path, overwrite=overwrite) as tmp:
+            self.to_frame().to_csv(tmp, index=False)
+
+
+def _fwhm(d: np.ndarray) -> float:
+    if d.max() <= 0:
+        return 0.0
+    p = int(np.argmax(d))
+    half = d[p] / 2.0
+    left = float(p)
+    i = p
+    while i > 0 and d[i - 1] >= half:
+        i -= 1
+    if i > 0:  # crossing between i-1 and i
+        left = i - (d[i] - half) / (d[i] - d[i - 1])
+    else:
+        left = 0.0
+    j = p
+    while j < len(d) - 1 and d[j + 1] >= half:
+        j += 1
+    if j < len(d) - 1:
+        right = j + (d[j] - half) / (d[j] - d[j + 1])
+    else:
+        right = float(len(d) - 1)
+    return float(right - left)
+
+
+def _level_stats(index_energy: np.ndarray, max_level: int):
+    k = n_pairs(max_level)
+    e = index_energy[..., :k]
+    lv = level_of_index(np.arange(k))
+    counts = np.bincount(lv, minlength=max_level + 1)
+    flat = e.reshape(-1, k)
+    s = np.zeros((flat.shape[0], max_level + 1))
+    mx = np.zeros_like(s)
+    for r in range(flat.shape[0]):
+        s[r] = np.bincount(lv, weights=flat[r], minlength=max_level + 1)
+        np.maximum.at(mx[r], lv, flat[r])
+    mean = s / counts
+    shape = e.shape[:-1] + (max_level + 1,)
+    return mean.reshape(shape), s.reshape(shape), mx.reshape(shape)
+
+
+def _density(x: np.ndarray) -> np.ndarray:
+    tot = x.sum()
+    return x / tot if tot > 0 else np.zeros_like(x)
+
+
+def spectrum_from_coefficients(
+    coefficients: np.ndarray,
+    eigenvalues: np.ndarray,
+    max_level: int | None = None,
+    *,
+    resolved_level: int | None = None,
+    name: str | None = None,
+) -> Spectrum:
+    """Spectrum from eigenprojection coefficients and eigenvalues (no mesh needed)."""
+    c = np.asarray(coefficients, float)
+    lam = np.asarray(eigenvalues, float)
+    if max_level is None:
+        max_level = int(np.floor(np.sqrt(len(lam)))) - 1
+    k = n_pairs(max_level)
+    if len(c) < k or len(lam) < k:
+        raise ValueError(f"level {max_level} needs {k} coefficients, got {len(c)}")
+    c, lam = c[:k], lam[:k]
+    e = c * c * lam
+    mean, s, mx = _level_stats(e, max_level)
+    return Spectrum(
+        coefficients=c,
+        eigenvalues=lam,
+        index_energy=e,
+        level_energy=mean,
+        level_energy_sum=s,
+        level_energy_max=mx,
+        density=_density(mean),
+        density_sum=_density(s),
+        density_max=_density(mx),
+        max_level=int(max_level),
+        resolved_level=resolved_level,
+        name=name,
+    )
+
+
+def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
+    """Dirichlet energy spectrum of a per-vertex signal.
+
+    Parameters
+    ----------
+    basis : Basis
+        From :func:`napari_usignal3d.compute_basis`.
+    u : (N,) or (K, N) array
+        Per-vertex signal(s), e.g. normalised intensities (dimensionless).
+    max_level : int, optional
+        Use only levels ``0..max_level`` (default: all levels of the basis).
+    name : str or sequence of str, optional
+        Label(s) kept in the spectrum's table.
+
+    Returns
+    -------
+    Spectrum, or a list of K spectra for 2D ``u``.
+
+    Notes
+    -----
+    A constant signal has zero energy at every level; its density is defined as all zeros
+    and a ``UserWarning`` says so.
+    """
+    L = basis.max_level if max_level is None else int(max_level)
+    if L > basis.max_level:
+        raise ValueError(f"the basis holds levels up to {basis.max_level}, asked for {L}")
+    a2 = check_signal(basis, u)
+    coeffs = (a2 * basis.mass_diagonal[None, :]) @ basis.eigenvectors[:, : n_pairs(L)]
+    coeffs = coeffs.astype(np.float64)
+    names = name if isinstance(name, (list, tuple)) else [name] * len(a2)
+    out = []
+    for r in range(len(a2)):
+        row = a2[r]
+        span = np.ptp(row)
+        scale = max(np.abs(row).max(), 1e-300)
+        c = coeffs[r]
+        if span <= 1e-12 * scale:
+            warnings.warn(
+                "the signal is constant: its Dirichlet energy is zero at every level and the"
+                " density is defined as zeros",
+                UserWarning,
+                stacklevel=2,
+            )
+            c = np.zeros_like(c)
+            c[0] = coeffs[r][0]
+        spec = spectrum_from_coefficients(
+            c,
+            basis.eigenvalues,
+            L,
+            resolved_level=min(basis.resolution.resolved_level, L),
+            name=names[r],
+        )
+        if span <= 1e-12 * scale:
+            # lambda_0 is zero up to round-off; a constant has exactly zero Dirichlet energy
+            for attr in ("index_energy", "level_energy", "level_energy_sum", "level_energy_max"):
+                getattr(spec, attr)[:] = 0.0
+            for attr in ("density", "density_sum", "density_max"):
+                getattr(spec, attr)[:] = 0.0
+        out.append(spec)
+    return out[0] if np.ndim(u) == 1 else out
+
+
+def _level_range_indices(basis: Basis, levels) -> slice:
+    lo, hi = (0, basis.max_level) if levels is None else (int(levels[0]), int(levels[1]))
+    if not (0 <= lo <= hi <= basis.max_level):
+        raise ValueError(
+            f"levels must satisfy 0 <= lo <= hi <= {basis.max_level} (inclusive), got {levels}"
+        )
+    return slice(lo * lo, (hi + 1) ** 2)
+
+
+def reconstruct(basis: Basis, u, levels: tuple[int, int] | None = None) -> np.ndarray:
+    """Band-pass reconstruction keeping only the levels ``lo..hi`` (inclusive).
+
+    ``levels=None`` keeps every level of the basis; ``(0, 20)`` is a low-pass, ``(20, L)`` a
+    high-pass.  Works for u of shape (N,) or (K, N).
+    """
+    sl = _level_range_indices(basis, levels)
+    c = project(basis, u)
+    phi = basis.eigenvectors[:, sl]
+    if np.ndim(u) == 1:
+        return phi @ c[sl]
+    return c[:, sl] @ phi.T
+
+
+def reconstruction_error(basis: Basis, u, *, block: int = 256) -> np.ndarray:
+    """Absolute error ratio (paper eq. 4) of the reconstruction from indices ``0..k-1``.
+
+    Returns ``err[k - 1] = sum_v |r_k - u| / sum_v u`` for ``k = 1 .. (L+1)^2`` (unweighted
+    sums over vertices).  Computed in blocks so memory stays O(N * block).
+    """
+    u1 = check_signal(basis, u)[0]
+    if np.ndim(u) != 1:
+        raise ValueError("reconstruction_error takes one signal of shape (N,)")
+    denom = u1.sum()
+    if abs(denom) <= 0:
+        raise ValueError("the signal sums to zero; the error ratio (eq. 4) is undefined")
+    c = project(basis, u1)
+    k = len(c)
+    out = np.empty(k)
+    r = np.zeros_like(u1)
+    phi = basis.eigenvectors
+    for s in range(0, k, block):
+        e = min(s + block, k)
+        part = np.cumsum(phi[:, s:e] * c[None, s:e], axis=1) + r[:, None]
+        out[s:e] = np.abs(part - u1[:, None]).sum(axis=0) / denom
+        r = part[:, -1]
+    return out
