@@ -1,0 +1,226 @@
+"""Sample data generated on the fly (no downloads): a synthetic blebby cell.
+
+``blebby_cell()`` renders a two-channel 3D image of a round cell with blebs, imaged with
+anisotropic voxels: channel 0 is a membrane label (bright rim, dim cytoplasm), channel 1 a
+reporter that is enriched at the membrane on one side of the cell (polarised).  Both are
+blurred by an anisotropic Gaussian PSF and carry seeded Poisson-like noise, then stored as
+uint16 like a camera image.  ``blebby_cell_mesh()`` runs the package's own pipeline on it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .mesh import Mesh
+
+__all__ = ["blebby_cell", "blebby_cell_mesh", "BlebbyCellTruth"]
+
+
+@dataclass(frozen=True)
+class BlebbyCellTruth:
+    """The geometry behind :func:`blebby_cell`, for validation.
+
+    Attributes
+    ----------
+    centre_um : (3,) (z, y, x)
+    radius_um : float
+        Radius of the cell body.
+    bleb_centres_um : (B, 3)
+    bleb_radii_um : (B,)
+    polarity : (3,) unit vector (z, y, x) towards which the reporter is enriched
+    """
+
+    centre_um: np.ndarray
+    radius_um: float
+    bleb_centres_um: np.ndarray
+    bleb_radii_um: np.ndarray
+    polarity: np.ndarray
+    smoothing_um: float
+
+    def signed_distance(self, points_um) -> np.ndarray:
+        """Approximate signed distance (um, negative inside) to the surface.
+
+        ``points_um`` is an (..., 3) array or a tuple of three broadcastable coordinate
+        arrays ``(z, y, x)`` (memory-light evaluation on a grid).
+        """
+        z, y, x = _coords(points_um)
+        c = self.centre_um
+        d = np.sqrt((z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2) - self.radius_um
+        for c, r in zip(self.bleb_centres_um, self.bleb_radii_um):
+            db = np.sqrt((z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2) - r
+            d = _smooth_min(d, db, self.smoothing_um)
+        return d
+
+    def reporter(self, points_um) -> np.ndarray:
+        """Surface density of the reporter: ``0.15 + (1 + cos a)^2 / 4``, ``a`` the angle
+        between the polarity axis and the direction from the centre."""
+        z, y, x = _coords(points_um)
+        c, p = self.centre_um, self.polarity
+        dz, dy, dx = z - c[0], y - c[1], x - c[2]
+        n = np.sqrt(dz * dz + dy * dy + dx * dx)
+        cos = (dz * p[0] + dy * p[1] + dx * p[2]) / np.where(n > 0, n, 1.0)
+        return 0.15 + 0.25 * (1.0 + cos) ** 2
+
+
+def _coords(points_um):
+    if isinstance(points_um, tuple) and len(points_um) == 3:
+        return points_um
+    p = np.asarray(points_um, dtype=float)
+    return p[..., 0], p[..., 1], p[..., 2]
+
+
+def _smooth_min(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+    # polynomial soft minimum (Quilez): smooth necks where blebs meet the body
+    h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
+    return b + (a - b) * h - k * h * (1.0 - h)
+
+
+def _fibonacci(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    r = np.sqrt(1 - z * z)
+    phi = np.pi * (3 - np.sqrt(5)) * i
+    return np.stack([z, r * np.sin(phi), r * np.cos(phi)], axis=1)
+
+
+def blebby_cell(
+    *,
+    shape: Sequence[int] = (60, 128, 128),
+    voxel_size_um: Sequence[float] = (0.16, 0.1, 0.1),
+    radius_um: float | None = None,
+    n_blebs: int = 8,
+    bleb_radius_um: tuple[float, float] = (0.6, 1.1),
+    psf_sigma_um: Sequence[float] = (0.25, 0.1, 0.1),
+    photons: float = 400.0,
+    background_counts: float = 100.0,
+    seed: int = 0,
+    return_truth: bool = False,
+):
+    """A synthetic two-channel 3D image of a blebby cell.
+
+    Parameters
+    ----------
+    shape : (Z, Y, X)
+        Image size in voxels (default 60 x 128 x 128, ~1 M voxels).
+    voxel_size_um : (dz, dy, dx)
+        Micrometres (default 0.16 x 0.1 x 0.1).
+    radius_um : float, optional
+        Radius of the cell body (default: 30 % of the smallest field-of-view extent).
+    n_blebs : int
+        Number of blebs (spherical caps on the body, seeded positions).
+    bleb_radius_um : (min, max)
+        Range of bleb radii.
+    psf_sigma_um : (sz, sy, sx)
+        Gaussian PSF sigma in micrometres.
+    photons : float
+        Peak signal in photons (sets the shot noise); 0 for a noise-free image.
+    background_counts : float
+        Camera offset added to both channels.
+    seed : int
+        Seed of every random step (bleb placement and noise).
+    return_truth : bool
+        Also return a :class:`BlebbyCellTruth`.
+
+    Returns
+    -------
+    image : (2, Z, Y, X) uint16
+        Channel 0 membrane, channel 1 polarised reporter.
+    voxel_size_um : (dz, dy, dx)
+    truth : BlebbyCellTruth, only with ``return_truth=True``
+    """
+    shape = tuple(int(n) for n in shape)
+    if len(shape) != 3 or min(shape) < 8:
+        raise ValueError(f"shape must be three sizes >= 8 (Z, Y, X), got {shape}")
+    vox = np.asarray(voxel_size_um, dtype=float)
+    if vox.shape != (3,) or np.any(vox <= 0):
+        raise ValueError(f"voxel_size_um must be three positive numbers, got {voxel_size_um}")
+    rng = np.random.default_rng(seed)
+    extent = (np.asarray(shape) - 1) * vox
+    centre = extent / 2 + rng.uniform(-0.02, 0.02, 3) * extent
+    R = 0.30 * float(extent.min()) if radius_um is None else float(radius_um)
+    lo, hi = bleb_radius_um
+    # Blebs spread over the sphere: jittered Fibonacci directions, radius in [lo, hi] scaled
+    # with the body (defaults are for a ~4 um cell).
+    scale = R / 4.0 if radius_um is None else 1.0
+    dirs = _fibonacci(max(int(n_blebs), 1)) + rng.normal(0, 0.15, (max(int(n_blebs), 1), 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    rot, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    dirs = (dirs @ rot.T)[: int(n_blebs)]
+    radii = rng.uniform(lo, hi, len(dirs)) * scale
+    centres = centre + dirs * (R + 0.2 * radii)[:, None]
+    pol = rng.normal(size=3)
+    pol /= np.linalg.norm(pol)
+    truth = BlebbyCellTruth(centre, R, centres, radii, pol, smoothing_um=0.15 * scale)
+
+    # Render only the box that holds the cell (plus the PSF reach); the rest is background.
+    reach = R + 2.2 * float(radii.max(initial=0.0)) + 4 * float(np.max(psf_sigma_um)) + 1.0
+    i0 = np.maximum(np.floor((centre - reach) / vox).astype(int), 0)
+    i1 = np.minimum(np.ceil((centre + reach) / vox).astype(int) + 1, shape)
+    box = tuple(slice(a, b) for a, b in zip(i0, i1))
+    grid = tuple(
+        (np.arange(a, b, dtype=np.float32) * np.float32(d)).reshape(
+            [-1 if i == ax else 1 for i in range(3)]
+        )
+        for ax, (a, b, d) in enumerate(zip(i0, i1, vox))
+    )
+    t32 = BlebbyCellTruth(
+        centre.astype(np.float32), np.float32(R), centres.astype(np.float32),
+        radii.astype(np.float32), pol.astype(np.float32), np.float32(truth.smoothing_um),
+    )
+    sd = t32.signed_distance(grid)
+    # anti-aliased indicator and a membrane sheet ~0.3 um thick
+    inside = np.float32(1.0) / (1 + np.exp(np.clip(sd / np.float32(0.25 * vox.min()), -50, 50)))
+    rim = np.exp(np.float32(-0.5) * (sd / np.float32(0.12)) ** 2)
+    del sd
+    sig = np.asarray(psf_sigma_um, dtype=float) / vox
+    out = np.empty((2, *shape), dtype=np.uint16)
+    for c in range(2):
+        ch = np.zeros(shape, dtype=np.float32)
+        if c == 0:
+            ch[box] = 0.25 * inside + rim
+        else:
+            ch[box] = 0.08 * inside + rim * t32.reporter(grid)
+        blurred = ndi.gaussian_filter(ch, sig, mode="constant")
+        del ch
+        counts = blurred / max(float(blurred.max()), 1e-12)
+        if photons > 0:
+            counts = rng.poisson(counts * photons).astype(np.float32)
+        else:
+            counts = counts * 1000.0
+        out[c] = np.clip(np.round(counts + background_counts), 0, 65535).astype(np.uint16)
+    vox_t = tuple(float(v) for v in vox)
+    if return_truth:
+        return out, vox_t, truth
+    return out, vox_t
+
+
+def blebby_cell_mesh(
+    *, target_vertices: int | None = 6000, seed: int = 0, **image_options
+) -> Mesh:
+    """The surface of :func:`blebby_cell` with its measured intensities.
+
+    Runs :func:`napari_usignal3d.surface_from_image` (Otsu) on the membrane channel and
+    :func:`napari_usignal3d.measure_intensity` on both channels.
+
+    Returns
+    -------
+    Mesh
+        Values ``"membrane"`` and ``"reporter"`` (normalised to mean 1).
+    """
+    from .intensity import measure_intensity
+    from .pipeline import surface_from_image
+
+    image, vox = blebby_cell(seed=seed, **image_options)
+    mesh, mask = surface_from_image(
+        image[0], voxel_size_um=vox, mode="otsu", target_vertices=target_vertices
+    )
+    for c, name in enumerate(("membrane", "reporter")):
+        mesh.set_values(
+            name, measure_intensity(image[c], mesh, mask, voxel_size_um=vox, sampling_radius_um=0.5)
+        )
+    mesh.name = "blebby_cell"
+    return mesh

@@ -1,0 +1,532 @@
+"""From a segmented stack to a closed cell-surface :class:`~napari_usignal3d.mesh.Mesh`.
+
+Marching cubes in micrometres, clean-up to a closed outward 2-manifold (largest component,
+no degenerate faces), volume-preserving curvature-flow smoothing, and optional decimation or
+refinement to a target vertex count.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .image_io import check_voxel_size
+from .laplacian import cotan_stiffness
+from .mesh import Mesh, MeshError
+from .topology import face_areas, face_components, signed_volume
+
+__all__ = [
+    "marching_cubes_mesh",
+    "clean_mesh",
+    "largest_mesh_component",
+    "smooth_mesh",
+    "decimate_mesh",
+    "refine_mesh",
+    "mesh_from_segmentation",
+    "SMOOTHING_ITERATIONS",
+]
+
+SMOOTHING_ITERATIONS = 6
+# Implicit step as a fraction of the squared voxel edge: removes voxel-scale noise
+# (attenuation exp(-pi^2 * 0.25 * 6) ~ 4e-7 over 6 steps) but keeps 2 um blebs (> 0.9).
+SMOOTHING_STEP = 0.25
+
+
+def _as_arrays(mesh) -> tuple[np.ndarray, np.ndarray, dict]:
+    if isinstance(mesh, Mesh):
+        return mesh.vertices, mesh.faces, dict(mesh.values)
+    v, f = mesh[0], mesh[1]
+    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64), {}
+
+
+def clean_mesh(
+    vertices: np.ndarray, faces: np.ndarray, *, merge_tol: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge coincident vertices, drop degenerate and duplicated faces and unused vertices.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float
+    faces : (F, 3) int
+    merge_tol : float
+        Vertices closer than this (um) are merged; 0 merges only exact duplicates.
+
+    Returns
+    -------
+    vertices, faces, index : the new mesh and, for every new vertex, one old vertex it came from
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if merge_tol > 0:
+        from scipy.sparse.csgraph import connected_components
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(v).query_pairs(merge_tol, output_type="ndarray")
+        g = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v),) * 2)
+        _, rep = connected_components(g, directed=False)
+    else:
+        _, first, rep = np.unique(v, axis=0, return_index=True, return_inverse=True)
+        rep = rep.ravel()
+    f = rep[f]
+    ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    f = f[ok]
+    if len(f):
+        _, keep = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+        f = f[np.sort(keep)]
+    # Compact: one representative position per merged class, only used vertices.
+    used = np.unique(f)
+    remap = -np.ones(rep.max() + 1 if len(rep) else 0, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    # first old vertex of each class
+    order = np.argsort(rep, kind="stable")
+    starts = np.searchsorted(rep[order], used)
+    origin = order[starts]
+    return v[origin], remap[f], origin
+
+
+def largest_mesh_component(
+    vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Keep the connected component with the most faces.
+
+    Returns vertices, faces, the old index of every kept vertex, and the number of components.
+    """
+    n, lab = face_components(faces, len(vertices))
+    if n <= 1:
+        return vertices, faces, np.arange(len(vertices)), n
+    big = np.argmax(np.bincount(lab))
+    f = faces[lab == big]
+    used = np.unique(f)
+    remap = -np.ones(len(vertices), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[f], used, n
+
+
+def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    if signed_volume(vertices, faces) < 0:
+        return faces[:, ::-1].copy()
+    return faces
+
+
+def marching_cubes_mesh(
+    surface_image: np.ndarray,
+    level: float,
+    voxel_size_um: Sequence[float],
+    *,
+    offset_index: Sequence[int] = (0, 0, 0),
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Closed iso-surface of ``surface_image`` at ``level`` in micrometres (z, y, x).
+
+    The image is padded with a value below ``level`` so that a cell touching the border still
+    gives a closed surface; the largest component is kept, faces point outward and no face is
+    degenerate.
+
+    Parameters
+    ----------
+    surface_image : (Z, Y, X) array
+        Values above ``level`` are inside.
+    level : float
+    voxel_size_um : (dz, dy, dx)
+    offset_index : (3,) int
+        Index of ``surface_image[0, 0, 0]`` in the full image (for cropped inputs), so that
+        vertex ``p`` lies at ``(offset_index + index) * voxel_size_um``, napari's convention.
+
+    Returns
+    -------
+    vertices : (N, 3) float, um
+    faces : (F, 3) int
+    info : dict with ``n_components`` (before keeping the largest) and ``level``
+    """
+    from skimage.measure import marching_cubes
+
+    vox = np.asarray(check_voxel_size(voxel_size_um))
+    a = np.asarray(surface_image, dtype=np.float32)
+    if not (float(a.min()) < level < float(a.max())):
+        raise MeshError(
+            f"the iso-level {level:.4g} is outside the image range"
+            f" [{float(a.min()):.4g}, {float(a.max()):.4g}]: the surface is empty"
+        )
+    lvl = float(level)
+    # A voxel exactly at the level puts several marching-cubes vertices on one grid point
+    # (zero-area faces); move the level by a negligible amount instead.
+    if np.any(a == np.float32(lvl)):
+        vals = np.abs(a[a != np.float32(lvl)] - lvl)
+        lvl += 1e-3 * float(vals.min()) if vals.size else 1e-6
+    pad = np.float32(min(float(a.min()), lvl) - 1.0)
+    ap = np.pad(a, 1, constant_values=pad)
+    v, f, _, _ = marching_cubes(ap, lvl, spacing=tuple(vox), allow_degenerate=False)
+    v = v.astype(np.float64) + (np.asarray(offset_index, dtype=np.float64) - 1.0) * vox
+    f = f.astype(np.int64)
+    # Vertices closer than 1e-4 voxel are one point in any practical sense.
+    v, f, _ = clean_mesh(v, f, merge_tol=1e-4 * float(vox.min()))
+    v, f, _, n_comp = largest_mesh_component(v, f)
+    f = _orient_outward(v, f)
+    return v, f, {"n_components": int(n_comp), "level": lvl}
+
+
+def _lumped_area(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a = face_areas(vertices, faces) / 3.0
+    return np.bincount(faces.ravel(), weights=np.repeat(a, 3), minlength=len(vertices))
+
+
+def _vertex_normals(x: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fn = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])  # area-weighted
+    idx = f.ravel()
+    n = np.stack(
+        [np.bincount(idx, weights=np.repeat(fn[:, j], 3), minlength=len(x)) for j in range(3)],
+        axis=1,
+    )
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(norm > 0, norm, 1.0)
+
+
+def _umbrella(f: np.ndarray, n: int) -> sp.csr_matrix:
+    """Row-normalised vertex adjacency: ``U @ x`` is the mean of each vertex's neighbours."""
+    from .topology import unique_edges
+
+    e, _, _ = unique_edges(f)
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return sp.diags(1.0 / np.maximum(deg, 1)) @ adj
+
+
+def _tangential_relax(x: np.ndarray, f: np.ndarray, umbrella: sp.csr_matrix, lam: float = 0.5):
+    # Move vertices toward their neighbours' centroid within the tangent plane only: evens out
+    # the slivers marching cubes leaves without changing the shape to first order.
+    d = umbrella @ x - x
+    n = _vertex_normals(x, f)
+    d -= np.einsum("ij,ij->i", d, n)[:, None] * n
+    return x + lam * d
+
+
+def _jacobi_pcg(
+    A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, *, rtol: float = 1e-8, maxiter: int = 1000
+) -> tuple[np.ndarray, bool]:
+    """Conjugate gradients with a Jacobi preconditioner for the columns of ``B`` at once.
+
+    Written out with element-wise reductions (no BLAS level-1 calls), which stay fast when
+    the BLAS thread pool is oversubscribed, and one sparse product per iteration for all
+    columns.
+    """
+    inv_d = (1.0 / A.diagonal())[:, None]
+    X = X0.copy()
+    R = B - A @ X
+    Z = inv_d * R
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    bnorm = np.sqrt(np.einsum("ij,ij->j", B, B))
+    bnorm[bnorm == 0] = 1.0
+    for _ in range(maxiter):
+        if np.all(np.sqrt(np.einsum("ij,ij->j", R, R)) <= rtol * bnorm):
+            return X, True
+        AP = A @ P
+        alpha = rz / np.einsum("ij,ij->j", P, AP)
+        X += alpha * P
+        R -= alpha * AP
+        Z = inv_d * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        P = Z + (rz_new / rz) * P
+        rz = rz_new
+    return X, bool(np.all(np.sqrt(np.einsum("ij,ij->j", R, R)) <= rtol * bnorm))
+
+
+def smooth_mesh(
+    mesh,
+    *,
+    iterations: int = SMOOTHING_ITERATIONS,
+    step_um2: float | None = None,
+    preserve_volume: bool = True,
+    voxel_size_um: Sequence[float] | None = None,
+    relax: bool = True,
+) -> Mesh | tuple[np.ndarray, np.ndarray]:
+    """Volume-preserving implicit curvature flow ``(M + h W) X' = M X``.
+
+    ``W`` is the cotangent stiffness, ``M`` the lumped vertex area (both recomputed every step,
+    i.e. mean-curvature flow, Desbrun et al. 1999); after each step the surface is scaled about
+    its centroid back to its initial enclosed volume.  Each step is preceded by a tangential
+    relaxation (neighbour averaging restricted to the tangent plane), which removes the
+    needle triangles of marching cubes that would make the cotangent weights blow up.
+
+    Parameters
+    ----------
+    mesh : Mesh or (vertices, faces)
+    iterations : int
+        Implicit steps (default 6, as the original's smoothing iterations).
+    step_um2 : float, optional
+        Time step ``h`` in um^2; the diffusion length of ``n`` steps is ``sqrt(n h)``.
+        Default ``0.25 * d^2`` with ``d`` the mean voxel edge or, without ``voxel_size_um``,
+        ``0.25 *`` the mean squared edge length.
+    preserve_volume : bool
+        Rescale to the initial volume after each step.
+    voxel_size_um : (dz, dy, dx), optional
+        Sets the default step.
+    relax : bool
+        Tangential relaxation before each step (and twice before the first).
+
+    Returns
+    -------
+    The same type as ``mesh`` (a Mesh keeps its values).
+    """
+    v, f, values = _as_arrays(mesh)
+    iterations = int(iterations)
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    if iterations == 0:
+        return mesh
+    if step_um2 is None:
+        if voxel_size_um is not None:
+            d = float(np.mean(check_voxel_size(voxel_size_um)))
+            step_um2 = SMOOTHING_STEP * d * d
+        else:
+            e = v[f[:, [1, 2, 0]]] - v[f]
+            step_um2 = SMOOTHING_STEP * float(np.einsum("ijk,ijk->ij", e, e).mean())
+    if not step_um2 > 0:
+        raise ValueError(f"step_um2 must be positive, got {step_um2}")
+    x = v.copy()
+    vol0 = signed_volume(x, f)
+    umb = _umbrella(f, len(x)) if relax else None
+    if relax:
+        for _ in range(2):
+            x = _tangential_relax(x, f, umb)
+    for _ in range(iterations):
+        if relax:
+            x = _tangential_relax(x, f, umb)
+        W = cotan_stiffness(x, f)
+        m = _lumped_area(x, f)
+        A = (sp.diags(m) + step_um2 * W).tocsr()
+        rhs = m[:, None] * x
+        out, converged = _jacobi_pcg(A, rhs, x)
+        if not converged:  # ill-conditioned (remaining slivers): direct solve instead
+            out = spla.splu(A.tocsc()).solve(rhs)
+        x = out
+        if preserve_volume:
+            vol = signed_volume(x, f)
+            if vol > 0 and vol0 > 0:
+                c = x.mean(axis=0)
+                x = c + (x - c) * (vol0 / vol) ** (1.0 / 3.0)
+    if not np.all(np.isfinite(x)):
+        raise MeshError("curvature-flow smoothing diverged; use fewer iterations or a smaller step")
+    if isinstance(mesh, Mesh):
+        return Mesh(x, f, values, validate="none", name=mesh.name)
+    return x, f
+
+
+def decimate_mesh(
+    mesh,
+    target_vertices: int,
+    *,
+    method: str = "qslim",
+) -> Mesh:
+    """Edge-collapse decimation to about ``target_vertices`` vertices (libigl).
+
+    Parameters
+    ----------
+    mesh : Mesh or (vertices, faces)
+        A closed 2-manifold.
+    target_vertices : int
+        Wanted vertex count (the face budget is ``2 * target - 4 + 4 genus``).
+    method : {"qslim", "shortest_edge"}
+        ``"qslim"``: quadric error metric (keeps the shape and volume best);
+        ``"shortest_edge"``: collapse the shortest edge to its midpoint (faster).
+
+    Returns
+    -------
+    Mesh
+        Closed and manifold (verified); per-vertex values are carried over from each kept
+        vertex's origin.
+    """
+    import igl
+
+    v, f, values = _as_arrays(mesh)
+    target = int(target_vertices)
+    if target < 4:
+        raise ValueError(f"target_vertices must be >= 4, got {target_vertices}")
+    if target >= len(v):
+        return mesh if isinstance(mesh, Mesh) else Mesh(v, f)
+    # genus from the Euler characteristic of a closed manifold (E = 3F/2)
+    genus = max(int(round((2 - len(v) + len(f) / 2) / 2)), 0)
+    max_faces = max(2 * target - 4 + 4 * genus, 4)
+    fn = {"qslim": igl.qslim, "shortest_edge": igl.decimate}.get(method)
+    if fn is None:
+        raise ValueError(f"method must be 'qslim' or 'shortest_edge', got {method!r}")
+    U, G, _, birth = fn(np.asfortranarray(v), np.asfortranarray(f, dtype=np.int32), max_faces)
+    U = np.ascontiguousarray(U, dtype=np.float64)
+    G = np.ascontiguousarray(G, dtype=np.int64)
+    birth = np.asarray(birth, dtype=np.int64)
+    U, G, origin = clean_mesh(U, G)
+    birth = birth[origin]
+    G = _orient_outward(U, G)
+    new_values = {k: np.asarray(a)[birth] for k, a in values.items()}
+    name = mesh.name if isinstance(mesh, Mesh) else None
+    out = Mesh(U, G, new_values, validate="none", name=name)
+    if not out.report.ok:
+        raise MeshError(
+            f"decimation ({method}) produced an invalid mesh: " + "; ".join(out.report.problems)
+            + "; try the other method or a larger target_vertices"
+        )
+    return out
+
+
+def refine_mesh(
+    mesh,
+    *,
+    target_vertices: int | None = None,
+    target_edge_um: float | None = None,
+    method: str = "loop",
+    max_vertices: int = 2_000_000,
+) -> Mesh:
+    """Subdivide a mesh until it has ``target_vertices`` (or edges of ``target_edge_um``).
+
+    Each subdivision splits every triangle in four (about 4x the vertices); when the result
+    overshoots ``target_vertices`` by more than 10 % it is decimated back to the target, so the
+    vertex count lands close to the request.  Per-vertex values are interpolated with the same
+    subdivision weights.
+
+    Parameters
+    ----------
+    mesh : Mesh or (vertices, faces)
+    target_vertices : int, optional
+        Wanted vertex count (e.g. ``basis.resolution.vertices_needed(level)``).
+    target_edge_um : float, optional
+        Subdivide until the mean edge length is at most this.
+    method : {"loop", "midpoint"}
+        ``"loop"``: Loop subdivision (smooth limit surface); ``"midpoint"``: split edges at
+        their midpoints (keeps the piecewise-flat geometry exactly).
+    max_vertices : int
+        Safety limit.
+
+    Returns
+    -------
+    Mesh
+    """
+    import igl
+
+    v, f, values = _as_arrays(mesh)
+    if (target_vertices is None) == (target_edge_um is None):
+        raise ValueError("give exactly one of target_vertices= or target_edge_um=")
+    mat_fn = {"loop": igl.loop_matrix, "midpoint": igl.upsample_matrix}.get(method)
+    if mat_fn is None:
+        raise ValueError(f"method must be 'loop' or 'midpoint', got {method!r}")
+    if target_vertices is not None and int(target_vertices) > max_vertices:
+        raise ValueError(f"target_vertices={target_vertices} exceeds max_vertices={max_vertices}")
+    if target_edge_um is not None and not target_edge_um > 0:
+        raise ValueError(f"target_edge_um must be positive, got {target_edge_um}")
+
+    def mean_edge(x, g):
+        e = x[g[:, [1, 2, 0]]] - x[g]
+        return float(np.sqrt(np.einsum("ijk,ijk->ij", e, e)).mean())
+
+    vals = {k: np.asarray(a, dtype=np.float64) for k, a in values.items()}
+    while True:
+        done = (
+            len(v) >= int(target_vertices)
+            if target_vertices is not None
+            else mean_edge(v, f) <= target_edge_um
+        )
+        if done:
+            break
+        if 4 * len(v) > max_vertices:
+            raise ValueError(
+                f"refining further would exceed max_vertices={max_vertices}; raise it or ask"
+                " for fewer vertices"
+            )
+        S, f = mat_fn(f, len(v))
+        S = sp.csr_matrix(S)
+        v = S @ v
+        vals = {k: S @ a for k, a in vals.items()}
+        f = np.asarray(f, dtype=np.int64)
+    name = mesh.name if isinstance(mesh, Mesh) else None
+    out = Mesh(v, f, vals, validate="none", name=name)
+    if target_vertices is not None and len(v) > 1.1 * int(target_vertices):
+        out = decimate_mesh(out, int(target_vertices))
+    f2 = _orient_outward(out.vertices, out.faces)
+    out = Mesh(out.vertices, f2, out.values, validate="none", name=name)
+    if not out.report.ok:
+        raise MeshError("refinement produced an invalid mesh: " + "; ".join(out.report.problems))
+    return out
+
+
+def _validated(mesh: Mesh, info: dict) -> Mesh:
+    """Strictly validated mesh; one repair attempt (libigl-free) before giving up."""
+    if mesh.report.ok:  # the report is computed once and cached on the mesh
+        return mesh
+    from .repair import repair_mesh
+
+    problems = "; ".join(mesh.report.problems)
+    fixed, log = repair_mesh(mesh, close_holes=False)
+    if not log.ok:
+        raise MeshError(
+            f"the surface is not a closed manifold and could not be repaired ({problems})."
+            " Smooth the image (smoothing_sigma_px=1) or the mask (mask_sigma_px=1) and retry"
+        )
+    info["repairs"] = list(log.actions)
+    return Mesh(fixed.vertices, fixed.faces, fixed.values, validate="strict")
+
+
+def mesh_from_segmentation(
+    segmentation,
+    voxel_size_um: Sequence[float],
+    *,
+    smoothing_iterations: int = SMOOTHING_ITERATIONS,
+    smoothing_step_um2: float | None = None,
+    target_vertices: int | None = None,
+    decimation: str = "qslim",
+) -> tuple[Mesh, dict]:
+    """Marching cubes, clean-up, smoothing and optional decimation of a :class:`Segmentation`.
+
+    Returns
+    -------
+    mesh : Mesh
+        Passes strict validation (closed, connected, outward, edge- and vertex-manifold).
+    info : dict
+        ``n_vertices_marching_cubes``, ``n_components``, ``genus``, ``volume_change``
+        (relative change of the enclosed volume by smoothing), ``level``.
+    """
+    vox = check_voxel_size(voxel_size_um)
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    v, f, info = marching_cubes_mesh(
+        segmentation.surface_image, segmentation.level, vox, offset_index=segmentation.offset
+    )
+    seconds["marching_cubes"] = time.perf_counter() - t
+    info["n_vertices_marching_cubes"] = len(v)
+    vol_mc = signed_volume(v, f)
+    if info["n_components"] > 1:
+        info["note_components"] = (
+            f"marching cubes found {info['n_components']} pieces; kept the largest"
+        )
+    mesh = Mesh(v, f, validate="none")
+    t = time.perf_counter()
+    if smoothing_iterations:
+        mesh = smooth_mesh(
+            mesh, iterations=smoothing_iterations, step_um2=smoothing_step_um2, voxel_size_um=vox
+        )
+    seconds["smoothing"] = time.perf_counter() - t
+    info["volume_change"] = float(signed_volume(mesh.vertices, mesh.faces) / vol_mc - 1.0)
+    t = time.perf_counter()
+    if target_vertices is not None:
+        if target_vertices < mesh.n_vertices:
+            mesh = decimate_mesh(mesh, int(target_vertices), method=decimation)
+        else:
+            warnings.warn(
+                f"target_vertices={target_vertices} is above the {mesh.n_vertices} vertices"
+                " marching cubes gave; use refine_mesh(mesh, target_vertices=...) to add"
+                " vertices",
+                UserWarning,
+                stacklevel=2,
+            )
+    seconds["decimation"] = time.perf_counter() - t
+    t = time.perf_counter()
+    final = _validated(mesh, info)
+    seconds["validation"] = time.perf_counter() - t
+    info["seconds"] = seconds
+    info["genus"] = final.genus
+    info["n_vertices"] = final.n_vertices
+    return final, info

@@ -1,0 +1,593 @@
+"""One call for the whole chain: 3D image -> cell surface -> intensities -> basis -> spectrum.
+
+:func:`surface_from_image` runs deconvolution (optional), pre-processing, segmentation and
+meshing; :func:`analyze_image` adds the intensity measurement, the Laplace-Beltrami basis and
+the spectra, and returns an :class:`ImageAnalysis` that saves itself as files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._version import __version__
+from .files import atomic_path
+from .image_io import ImageData, as_stack, check_voxel_size, read_image
+from .mesh import Mesh
+
+__all__ = ["surface_from_image", "analyze_image", "ImageAnalysis", "batch_image_signals"]
+
+
+def _select(
+    image, voxel_size_um, channel: int | None, time_point: int | None
+) -> tuple[np.ndarray, tuple[float, float, float], ImageData | None]:
+    """A 3D stack and its voxel size from an array, an :class:`ImageData` or a TIFF path."""
+    src = None
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image, voxel_size_um=voxel_size_um)
+    if isinstance(image, ImageData):
+        src = image
+        vox = voxel_size_um if voxel_size_um is not None else image.voxel_size_um
+        if vox is None:
+            raise ValueError(
+                f"{image.path or 'the image'} holds no voxel size: pass voxel_size_um=(dz, dy, dx)"
+                " in micrometres"
+            )
+        if "Z" not in image.axes:
+            raise ValueError(
+                f"{image.path or 'the image'}: the image has axes {image.axes!r} (no Z): a cell"
+                " surface needs a 3D stack"
+            )
+        if image.n_channels > 1 and channel is None:
+            raise ValueError(
+                f"the image has {image.n_channels} channels: choose one with channel=<index>"
+            )
+        a = image.stack(time_point=time_point or 0, channel=channel)
+        return a, check_voxel_size(vox), src
+    a = np.asarray(image)
+    vox = check_voxel_size(voxel_size_um)
+    if a.ndim == 2:
+        raise ValueError(
+            f"the image is 2D (shape {a.shape}); a cell surface needs a 3D (Z, Y, X) stack"
+        )
+    if a.ndim == 4:
+        if channel is not None:
+            a = a[channel]
+        elif time_point is not None:
+            a = a[time_point]
+        else:
+            raise ValueError(
+                f"the image is 4D (shape {a.shape}); pass channel= for a (C, Z, Y, X) array or"
+                " time_point= for (T, Z, Y, X), or give one 3D stack"
+            )
+    elif a.ndim != 3:
+        raise ValueError(
+            f"the image has shape {a.shape}; give one 3D (Z, Y, X) stack (select the time point"
+            " and channel first) or read it with us.read_image"
+        )
+    return a, vox, src
+
+
+def _back_to_grid(mask: np.ndarray, shape, vox_from, vox_to) -> np.ndarray:
+    """Nearest-neighbour resampling of a mask from the working grid to the input grid."""
+    from .preprocess import _sample_separable
+
+    coords = [
+        np.clip(np.arange(n) * vt / vf, 0, m - 1)
+        for n, vt, vf, m in zip(shape, vox_to, vox_from, mask.shape)
+    ]
+    return _sample_separable(mask, coords, order=0).astype(bool)
+
+
+def surface_from_image(
+    image,
+    *,
+    voxel_size_um: Sequence[float] | float | None = None,
+    mode: str = "otsu",
+    channel: int | None = None,
+    time_point: int | None = None,
+    threshold: float | None = None,
+    threshold_scale: float = 1.0,
+    mask=None,
+    label: int | None = None,
+    mask_sigma_px: float = 0.0,
+    deconvolution: str | None = None,
+    psf=None,
+    psf_voxel_size_um: Sequence[float] | None = None,
+    wiener_w: float = 0.018,
+    rl_iterations: int = 10,
+    apodization: float | None = None,
+    isotropic: bool = False,
+    smoothing_sigma_px: float = 0.0,
+    gamma: float = 1.0,
+    mesh_smoothing_iterations: int = 6,
+    mesh_smoothing_step_um2: float | None = None,
+    target_vertices: int | None = None,
+    decimation: str = "qslim",
+    return_info: bool = False,
+):
+    """Closed cell surface (in micrometres) and cell mask of a 3D image.
+
+    Chain (design.md sections 1 and 4): [deconvolve] -> [isotropic resampling] -> Gaussian
+    smoothing -> gamma -> segmentation (holes filled, largest component) -> marching cubes
+    in um -> largest component, outward faces -> curvature-flow smoothing -> [decimation].
+
+    Parameters
+    ----------
+    image : (Z, Y, X) array, (C|T, Z, Y, X) array with ``channel``/``time_point``,
+        :class:`~napari_usignal3d.image_io.ImageData`, or a TIFF path.
+    voxel_size_um : (dz, dy, dx) or float
+        Micrometres; required for arrays, optional for files that carry a calibration.
+    mode : {"otsu", "two_level", "threshold", "mask"}
+        See :func:`napari_usignal3d.segmentation.segment`.
+    channel, time_point : int, optional
+        Which stack of a multi-channel / time-lapse image to segment.
+    threshold : float
+        ``mode="threshold"``: intensity threshold in the units of the input image.
+    threshold_scale : float
+        ``mode="otsu"``: factor on the Otsu threshold.
+    mask : (Z, Y, X) bool or label array
+        ``mode="mask"``: the cell (e.g. napari Labels data); ``label`` picks one object.
+        Without it, ``image`` itself is taken as the mask.
+    mask_sigma_px : float
+        ``mode="mask"``: Gaussian sigma on the mask before marching cubes.
+    deconvolution : {None, "wiener", "richardson_lucy"}
+    psf : array or TIFF path
+        Point-spread function (required with ``deconvolution``).
+    psf_voxel_size_um : (dz, dy, dx), optional
+        Voxel size of the PSF when it differs from the image's.
+    wiener_w : float
+        Wiener regularisation (default 0.018).
+    rl_iterations : int
+        Richardson-Lucy iterations (default 10).
+    apodization : float, optional
+        Raised-cosine frequency cut-off (fraction of Nyquist) after deconvolution.
+    isotropic : bool
+        Resample to cubic voxels before segmenting (default False: kernels are made round in
+        physical space on the original grid instead, which is equivalent and cheaper).
+    smoothing_sigma_px : float
+        Gaussian sigma in pixels (of the finest axis) before segmenting (default 0).
+    gamma : float
+        Gamma applied after rescaling to [0, 1] (default 1).
+    mesh_smoothing_iterations : int
+        Implicit curvature-flow steps (default 6); the volume is preserved.
+    mesh_smoothing_step_um2 : float, optional
+        Curvature-flow time step (default ``0.25 * mean voxel edge^2``).
+    target_vertices : int, optional
+        Decimate to about this many vertices (None: keep the marching-cubes resolution).
+    decimation : {"qslim", "shortest_edge"}
+    return_info : bool
+        Also return a dict of what happened (thresholds, genus, component counts, border
+        contact, volume change, per-stage seconds).
+
+    Returns
+    -------
+    mesh : Mesh
+        Closed, connected, outward, edge- and vertex-manifold; vertices (z, y, x) in um with
+        voxel ``(i, j, k)`` at ``(i dz, j dy, k dx)``.
+    mask : (Z, Y, X) bool
+        The cell on the input grid.
+    info : dict, only with ``return_info=True``
+
+    Raises
+    ------
+    ValueError
+        For a 2D or empty image, a wrong voxel size, an empty segmentation, bad parameters.
+
+    Warns
+    -----
+    UserWarning
+        When the cell touches the image border.
+    """
+    from .meshing import mesh_from_segmentation
+    from .preprocess import check_stack, preprocess, resample_isotropic
+    from .segmentation import segment
+
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    raw, vox, _ = _select(image, voxel_size_um, channel, time_point)
+    if mode == "mask" and mask is None:
+        mask = np.asarray(raw)  # the image itself is the label / binary image
+    raw = check_stack(raw)
+    shape0 = raw.shape
+    info: dict = {"voxel_size_um": vox, "mode": mode, "shape": tuple(int(n) for n in shape0)}
+
+    if deconvolution not in (None, "none"):
+        from .deconvolution import deconvolve
+
+        if psf is None:
+            raise ValueError(f"deconvolution={deconvolution!r} needs psf= (an array or a TIFF)")
+        raw = deconvolve(
+            raw, psf, method=deconvolution, w=wiener_w, iterations=rl_iterations,
+            apodization=apodization, psf_voxel_size_um=psf_voxel_size_um, voxel_size_um=vox,
+        )
+        times["deconvolve"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    if mode == "mask" and mask is not None and np.asarray(mask).shape != shape0:
+        raise ValueError(
+            f"mask has shape {np.asarray(mask).shape} but the image stack has shape {shape0}"
+        )
+    img, work_vox, rng = preprocess(
+        raw, vox, isotropic=isotropic, sigma_px=smoothing_sigma_px, gamma=gamma
+    )
+    seg_mask = mask
+    if isotropic and mask is not None:
+        seg_mask, _ = resample_isotropic(np.asarray(mask), vox, order=0)
+    times["preprocess"] = time.perf_counter() - t
+    t = time.perf_counter()
+    seg = segment(
+        img, work_vox, mode=mode, threshold=threshold, threshold_scale=threshold_scale,
+        mask=seg_mask, label=label, mask_sigma_px=mask_sigma_px, intensity_range=rng,
+        gamma=gamma,
+    )
+    times["segment"] = time.perf_counter() - t
+    t = time.perf_counter()
+    mesh, minfo = mesh_from_segmentation(
+        seg, work_vox, smoothing_iterations=mesh_smoothing_iterations,
+        smoothing_step_um2=mesh_smoothing_step_um2, target_vertices=target_vertices,
+        decimation=decimation,
+    )
+    times["mesh"] = time.perf_counter() - t
+    cell = seg.mask
+    if cell.shape != shape0:
+        cell = _back_to_grid(cell, shape0, work_vox, vox)
+    info.update(
+        threshold=seg.threshold, level=seg.level, touches_border=seg.touches_border,
+        n_mask_components=seg.n_components, segmentation=seg.info, mesh=minfo,
+        genus=mesh.genus, n_vertices=mesh.n_vertices, area_um2=mesh.area,
+        volume_um3=mesh.volume, working_voxel_size_um=work_vox,
+    )
+    times["total"] = time.perf_counter() - t0
+    info["seconds"] = times
+    if return_info:
+        return mesh, cell, info
+    return mesh, cell
+
+
+@dataclass
+class ImageAnalysis:
+    """Everything :func:`analyze_image` computed for one cell.
+
+    Attributes
+    ----------
+    mesh : Mesh
+        With one per-vertex field per measured channel (``mesh.values``).
+    mask : (Z, Y, X) bool
+    intensities : dict of str to (N,) arrays
+        Normalised per-vertex intensities (mean 1), keyed by channel name.
+    basis : Basis
+    spectra : dict of str to Spectrum
+    parameters : dict
+        Every parameter of the run (JSON-serialisable).
+    info : dict
+        Surface and intensity diagnostics and per-stage seconds.
+    """
+
+    mesh: Mesh
+    mask: np.ndarray
+    intensities: dict[str, np.ndarray]
+    basis: object
+    spectra: dict
+    parameters: dict
+    info: dict = field(default_factory=dict)
+
+    @property
+    def spectrum(self):
+        """The spectrum of the first measured channel."""
+        return next(iter(self.spectra.values()))
+
+    def summary(self) -> dict:
+        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh."""
+        out = {name: s.summary() for name, s in self.spectra.items()}
+        out["mesh"] = {
+            "n_vertices": self.mesh.n_vertices, "area_um2": self.mesh.area,
+            "volume_um3": self.mesh.volume, "genus": self.mesh.genus,
+        }
+        return out
+
+    def spectra_frame(self):
+        """One tidy table (pandas) of every channel's spectrum (column ``channel``)."""
+        import pandas as pd
+
+        frames = []
+        for name, s in self.spectra.items():
+            df = s.to_frame().drop(columns=["signal"], errors="ignore")
+            df.insert(0, "channel", name)
+            frames.append(df)
+        return pd.concat(frames, ignore_index=True)
+
+    def save(self, folder: str | os.PathLike, *, overwrite: bool = False) -> dict[str, Path]:
+        """Write ``mesh.ply`` (with values), ``spectrum.csv`` and ``parameters.json``.
+
+        Every file is written atomically; existing files are refused unless ``overwrite``.
+        Returns the paths by kind.
+        """
+        from .mesh_io import save_mesh
+
+        folder = Path(folder)
+        paths = {
+            "mesh": folder / "mesh.ply",
+            "spectrum": folder / "spectrum.csv",
+            "parameters": folder / "parameters.json",
+        }
+        if not overwrite:
+            from .files import OutputExistsError
+
+            existing = [str(p) for p in paths.values() if p.exists()]
+            if existing:
+                raise OutputExistsError(
+                    f"{', '.join(existing)} already exist; pass overwrite=True to replace them"
+                )
+        folder.mkdir(parents=True, exist_ok=True)
+        save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
+        with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
+            self.spectra_frame().to_csv(tmp, index=False)
+        record = {
+            "package": "napari-usignal3d",
+            "version": __version__,
+            "parameters": self.parameters,
+            "summary": self.summary(),
+            "info": self.info,
+        }
+        with atomic_path(paths["parameters"], overwrite=overwrite) as tmp:
+            tmp.write_text(json.dumps(record, indent=1, default=_json_default))
+        return paths
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def _channel_list(n_channels: int, channels) -> list[int]:
+    if channels is None:
+        return list(range(n_channels))
+    chans = [int(channels)] if np.ndim(channels) == 0 else [int(c) for c in channels]
+    for c in chans:
+        if not -n_channels <= c < n_channels:
+            raise ValueError(f"channel {c} out of range: the image has {n_channels} channel(s)")
+    return chans
+
+
+def _as_channels(image, voxel_size_um, time_point) -> tuple[np.ndarray, tuple, list[str] | None]:
+    """(C, Z, Y, X) stack of one time point, voxel size and channel names."""
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image, voxel_size_um=voxel_size_um)
+    if isinstance(image, ImageData):
+        vox = voxel_size_um if voxel_size_um is not None else image.voxel_size_um
+        if vox is None:
+            raise ValueError(
+                f"{image.path or 'the image'} holds no voxel size: pass voxel_size_um=(dz, dy, dx)"
+            )
+        if "Z" not in image.axes:
+            raise ValueError(
+                f"{image.path or 'the image'}: the image has axes {image.axes!r} (no Z): it"
+                " needs a 3D stack"
+            )
+        a = as_stack(image.data, image.axes, time_point=time_point or 0)
+        if "C" not in image.axes:
+            a = a[None]
+        return a, check_voxel_size(vox), image.channel_names
+    a = np.asarray(image)
+    vox = check_voxel_size(voxel_size_um)
+    if a.ndim == 2:
+        raise ValueError(f"the image is 2D (shape {a.shape}); it needs a 3D (Z, Y, X) stack")
+    if a.ndim == 3:
+        return a[None], vox, None
+    if a.ndim == 4:
+        return a, vox, None
+    raise ValueError(
+        f"the image has shape {a.shape}; give (Z, Y, X) or (C, Z, Y, X) for one time point"
+        " (use time_point= with an ImageData from us.read_image)"
+    )
+
+
+def analyze_image(
+    image,
+    voxel_size_um: Sequence[float] | float | None = None,
+    *,
+    segmentation_channel: int = 0,
+    channels: int | Sequence[int] | None = None,
+    channel_names: Sequence[str] | None = None,
+    time_point: int | None = None,
+    max_level: int = 30,
+    laplacian: str = "cotan",
+    eigensolver: str = "auto",
+    sampling_radius_um: float = 1.0,
+    background: str | float | None = "median_inside",
+    normalize: str | None = "mean",
+    refine_for_max_level: bool = False,
+    cache=None,
+    progress: Callable[[str, float], None] | None = None,
+    **surface_options,
+) -> ImageAnalysis:
+    """Image -> surface -> per-vertex intensities -> basis -> spectrum, in one call.
+
+    Parameters
+    ----------
+    image : (Z, Y, X) or (C, Z, Y, X) array, ImageData, or TIFF path
+    voxel_size_um : (dz, dy, dx)
+        Micrometres (optional for calibrated files).
+    segmentation_channel : int
+        Channel segmented into the surface (e.g. the membrane).
+    channels : int or sequence of int, optional
+        Channels whose intensity is measured and analysed (default: every channel).
+    channel_names : sequence of str, optional
+        Names of the measured channels (default ``"c0"``, ``"c1"``, ... or the file's names).
+    time_point : int, optional
+        For time-lapse inputs (ImageData / path): which time point.
+    max_level : int
+        Highest frequency level of the spectrum (default 30).
+    laplacian : {"cotan", "robust"}
+    eigensolver : str
+        ``method`` of :func:`napari_usignal3d.compute_basis`.
+    sampling_radius_um, background, normalize
+        See :func:`napari_usignal3d.measure_intensity`.
+    refine_for_max_level : bool
+        When the mesh is too coarse for ``max_level`` (resolution guard), refine it to the
+        vertex count the guard asks for before computing the basis.
+    cache : bool or path, optional
+        Basis cache (see :func:`napari_usignal3d.compute_basis`).
+    progress : callable(stage, fraction), optional
+        Called with ``"surface"``, ``"intensity"``, ``"basis"``, ``"spectrum"`` and a fraction.
+    **surface_options
+        Keyword arguments of :func:`surface_from_image` (``mode``, ``threshold``,
+        ``target_vertices``, ``smoothing_sigma_px``, ...).
+
+    Returns
+    -------
+    ImageAnalysis
+    """
+    from .basis import compute_basis
+    from .intensity import measure_intensity
+    from .resolution import estimate_resolution
+    from .spectrum import spectrum
+
+    def report(stage: str, frac: float) -> None:
+        if progress is not None:
+            progress(stage, frac)
+
+    t0 = time.perf_counter()
+    stack, vox, file_names = _as_channels(image, voxel_size_um, time_point)
+    n_ch = stack.shape[0]
+    seg_c = _channel_list(n_ch, segmentation_channel)[0]
+    chans = _channel_list(n_ch, channels)
+    if channel_names is not None:
+        names = [str(n) for n in channel_names]
+        if len(names) != len(chans):
+            raise ValueError(f"{len(names)} channel_names for {len(chans)} measured channels")
+    elif file_names and len(file_names) == n_ch:
+        names = [file_names[c] for c in chans]
+    else:
+        names = [f"c{c}" for c in chans]
+    for bad in ("image", "voxel_size_um", "channel", "time_point", "return_info"):
+        if bad in surface_options:
+            raise ValueError(f"{bad}= is set by analyze_image itself; do not pass it")
+
+    report("surface", 0.0)
+    mesh, mask, sinfo = surface_from_image(
+        stack[seg_c], voxel_size_um=vox, return_info=True, **surface_options
+    )
+    report("surface", 1.0)
+    if refine_for_max_level:
+        res = estimate_resolution(mesh.vertices, mesh.faces, max_level)
+        if not res.is_resolved(max_level):
+            from .meshing import refine_mesh
+
+            mesh = refine_mesh(mesh, target_vertices=res.vertices_needed(max_level))
+            sinfo["refined_to"] = mesh.n_vertices
+    t = time.perf_counter()
+    intensities: dict[str, np.ndarray] = {}
+    iinfo: dict[str, dict] = {}
+    for i, (c, name) in enumerate(zip(chans, names)):
+        vals, inf = measure_intensity(
+            stack[c], mesh, mask, sampling_radius_um=sampling_radius_um, voxel_size_um=vox,
+            background=background, normalize=normalize, return_info=True,
+        )
+        intensities[name] = vals
+        iinfo[name] = inf.to_dict()
+        mesh.set_values(name, vals)
+        report("intensity", (i + 1) / len(chans))
+    t_int = time.perf_counter() - t
+    t = time.perf_counter()
+    basis = compute_basis(
+        mesh, max_level, laplacian, method=eigensolver, cache=cache,
+        progress=(lambda d, n: report("basis", d / max(n, 1))) if progress else None,
+    )
+    t_basis = time.perf_counter() - t
+    t = time.perf_counter()
+    spectra = {}
+    for name, vals in intensities.items():
+        spectra[name] = spectrum(basis, vals, name=name)
+    report("spectrum", 1.0)
+    seconds = dict(sinfo.pop("seconds", {}))
+    seconds.update(intensity=t_int, basis=t_basis, spectrum=time.perf_counter() - t,
+                   all=time.perf_counter() - t0)
+    params = {
+        "voxel_size_um": list(vox),
+        "segmentation_channel": seg_c,
+        "channels": chans,
+        "channel_names": names,
+        "time_point": time_point,
+        "max_level": int(max_level),
+        "laplacian": laplacian,
+        "eigensolver": eigensolver,
+        "sampling_radius_um": float(sampling_radius_um),
+        "background": background,
+        "normalize": normalize,
+        "refine_for_max_level": bool(refine_for_max_level),
+        "surface_options": {
+            k: (v if np.ndim(v) == 0 or isinstance(v, (list, tuple)) else f"<array {np.shape(v)}>")
+            for k, v in surface_options.items()
+        },
+    }
+    info = {"surface": sinfo, "intensity": iinfo, "seconds": seconds,
+            "resolved_level": basis.resolution.resolved_level}
+    return ImageAnalysis(mesh, mask, intensities, basis, spectra, params, info)
+
+
+def batch_image_signals(
+    path,
+    *,
+    frame: int | None = None,
+    channels: Sequence[int] | None = None,
+    surface_channel: int | None = None,
+    voxel_size_um: Sequence[float] | None = None,
+    sampling_radius_um: float = 1.0,
+    surface_options: dict | None = None,
+    measure: Callable | None = None,
+) -> tuple[Mesh, dict[int, np.ndarray], dict]:
+    """Surface and per-channel intensities of one image file (used by the batch runner).
+
+    Returns
+    -------
+    mesh : Mesh
+    signals : dict of channel index to normalised per-vertex intensities
+    info : dict (JSON-serialisable): surface diagnostics, voxel size, unreached counts
+    """
+    from .intensity import measure_intensity
+
+    measure = measure or measure_intensity
+    img = read_image(path, voxel_size_um=voxel_size_um)
+    stack, vox, _ = _as_channels(img, voxel_size_um, frame)
+    chans = _channel_list(stack.shape[0], channels)
+    if surface_channel is None:
+        seg_c = chans[0]
+    else:
+        seg_c = _channel_list(stack.shape[0], surface_channel)[0]
+    mesh, mask, sinfo = surface_from_image(
+        stack[seg_c], voxel_size_um=vox, return_info=True, **dict(surface_options or {})
+    )
+    signals = {}
+    unreached = {}
+    for c in chans:
+        vals, inf = measure(
+            stack[c], mesh, mask, sampling_radius_um=sampling_radius_um, voxel_size_um=vox,
+            return_info=True,
+        )
+        signals[int(c)] = vals
+        unreached[int(c)] = inf.n_unreached
+        mesh.set_values(f"c{c}", vals)
+    info = {
+        "voxel_size_um": list(vox),
+        "voxel_size_source": img.voxel_size_source,
+        "surface_channel": int(seg_c),
+        "n_unreached": unreached,
+        "surface": json.loads(json.dumps(sinfo, default=_json_default)),
+    }
+    return mesh, signals, info

@@ -1,0 +1,347 @@
+"""Cell segmentation of a 3D stack: the binary mask and the image the surface is drawn on.
+
+Modes (design.md section 4):
+
+- ``"otsu"``: image rescaled to [0, 1], Otsu threshold (256 bins) times ``threshold_scale``;
+  the surface is the iso-surface of the image at that threshold around the largest component.
+- ``"two_level"``: the u-shape3D two-level combination of a smooth "inside" image and a
+  normalised "cell" image, surface at level 0.999.  By that definition the surface lies where
+  the image reaches Otsu + 1 standard deviation, i.e. inside the Otsu surface by a part of
+  the edge width (a 5 um sphere with 0.25 x 0.125 x 0.125 um voxels: volume -2.7 %, area
+  -1.8 %); dim cell interiors are still inside.
+- ``"threshold"``: like ``"otsu"`` with a user threshold in the units of the input image.
+- ``"mask"``: a user-supplied binary or label image (e.g. a napari Labels layer).
+
+Every mode fills holes and keeps the largest connected component.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .image_io import check_voxel_size
+from .preprocess import gaussian_smooth, rescale_intensity
+
+__all__ = ["Segmentation", "segment", "otsu_threshold", "largest_component", "fill_holes",
+           "SEGMENTATION_MODES"]
+
+SEGMENTATION_MODES = ("otsu", "two_level", "threshold", "mask")
+TWO_LEVEL_SURFACE = 0.999
+
+_FULL = np.ones((3, 3, 3), dtype=bool)
+
+
+@dataclass
+class Segmentation:
+    """The result of :func:`segment`.
+
+    Attributes
+    ----------
+    mask : (Z, Y, X) bool
+        The cell: largest connected component, holes filled, on the input grid.
+    surface_image : float32 array
+        The image whose iso-surface at ``level`` is the cell surface, cropped to ``bbox``.
+    level : float
+        Iso-level for marching cubes.
+    bbox : tuple of slices
+        Where ``surface_image`` sits in the full grid.
+    threshold : float
+        The threshold applied (in [0, 1] image units, or the mask level).
+    mode : str
+    touches_border : list of str
+        Image faces the cell touches (e.g. ``["z=0"]``); empty when it is fully inside.
+    n_components : int
+        Connected components before keeping the largest.
+    info : dict
+    """
+
+    mask: np.ndarray
+    surface_image: np.ndarray
+    level: float
+    bbox: tuple[slice, slice, slice]
+    threshold: float
+    mode: str
+    touches_border: list[str] = field(default_factory=list)
+    n_components: int = 1
+    info: dict = field(default_factory=dict)
+
+    @property
+    def offset(self) -> np.ndarray:
+        """Index of ``surface_image[0, 0, 0]`` in the full grid."""
+        return np.array([s.start for s in self.bbox])
+
+
+def otsu_threshold(image: np.ndarray, *, nbins: int = 256) -> float:
+    """Otsu threshold with ``nbins`` bins (the value at a bin centre, as scikit-image gives).
+
+    When several thresholds separate the histogram equally well (e.g. a binary or
+    few-valued image, where the criterion is flat between the values), the middle of that
+    range is returned instead of its lower end, so that an iso-surface drawn at the threshold
+    sits halfway between the classes.
+
+    Raises
+    ------
+    ValueError
+        For a constant image.
+    """
+    a = np.asarray(image, dtype=np.float64).ravel()
+    lo, hi = float(a.min()), float(a.max())
+    if hi <= lo:
+        raise ValueError(
+            "the image is constant (empty): there is no cell to segment; check the channel"
+            " and the time point"
+        )
+    hist, edges = np.histogram(a, bins=int(nbins), range=(lo, hi))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    hist = hist.astype(np.float64)
+    w1 = np.cumsum(hist)
+    w2 = np.cumsum(hist[::-1])[::-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m1 = np.cumsum(hist * centres) / w1
+        m2 = (np.cumsum((hist * centres)[::-1]) / w2[::-1])[::-1]
+    var = np.nan_to_num(w1[:-1] * w2[1:] * (m1[:-1] - m2[1:]) ** 2)
+    best = var.max()
+    tied = np.flatnonzero(var >= best * (1 - 1e-12))
+    first, last = int(tied[0]), int(tied[-1])
+    if last > first and np.all(var[first : last + 1] >= best * (1 - 1e-12)):
+        return float(0.5 * (centres[first] + centres[last + 1]))
+    return float(centres[first])
+
+
+def largest_component(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """Largest 26-connected component of a binary mask, and the number of components."""
+    lab, n = ndi.label(mask, structure=_FULL)
+    if n == 0:
+        return np.zeros(mask.shape, dtype=bool), 0
+    if n == 1:
+        return lab == 1, 1
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == int(np.argmax(sizes)), n
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Fill internal cavities (background regions not connected to the image border)."""
+    return ndi.binary_fill_holes(mask)
+
+
+def _bbox(mask: np.ndarray, margin: int) -> tuple[slice, slice, slice]:
+    idx = [np.flatnonzero(mask.any(axis=tuple(j for j in range(3) if j != i))) for i in range(3)]
+    return tuple(
+        slice(max(int(ix[0]) - margin, 0), min(int(ix[-1]) + margin + 1, n))
+        for ix, n in zip(idx, mask.shape)
+    )
+
+
+def _border_faces(mask: np.ndarray) -> list[str]:
+    out = []
+    for axis, name in enumerate("zyx"):
+        n = mask.shape[axis]
+        if np.take(mask, 0, axis=axis).any():
+            out.append(f"{name}=0")
+        if np.take(mask, n - 1, axis=axis).any():
+            out.append(f"{name}={n - 1}")
+    return out
+
+
+def _ball_dilate(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarray:
+    """Dilation by a physically round ball of ``radius_px`` finest-axis pixels (exact, via EDT)."""
+    d = ndi.distance_transform_edt(~mask, sampling=vox / vox.min())
+    return d <= radius_px
+
+
+def _ball_erode(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarray:
+    pad = np.pad(mask, 1, constant_values=False)  # outside the image counts as background
+    d = ndi.distance_transform_edt(pad, sampling=vox / vox.min())[1:-1, 1:-1, 1:-1]
+    return d > radius_px
+
+
+def _cell_and_surface(
+    binary: np.ndarray, surface: np.ndarray, level: float, margin: int
+) -> tuple[np.ndarray, np.ndarray, tuple, int]:
+    """Largest component, holes filled, and the surface image restricted to it (cropped)."""
+    comp, n = largest_component(binary)
+    if n == 0:
+        raise ValueError(
+            "no voxel is inside the cell at this threshold: the segmentation is empty; lower"
+            " the threshold (threshold_scale < 1) or check the channel"
+        )
+    box = _bbox(comp, margin)
+    c = comp[box]
+    filled = fill_holes(c)
+    s = np.array(surface[box], dtype=np.float32, copy=True)
+    hi = np.float32(max(float(s.max()), level) + 1.0)
+    lo = np.float32(min(float(s.min()), level) - 1.0)
+    # Other objects and cavities must not produce surfaces: below the level away from the
+    # cell (keep a one-voxel ring of true values for sub-voxel accuracy), above it in holes.
+    ring = ndi.binary_dilation(filled, structure=_FULL)
+    s[~ring] = lo
+    s[filled & ~c] = hi
+    mask = np.zeros(binary.shape, dtype=bool)
+    mask[box] = filled
+    return mask, s, box, n
+
+
+def segment(
+    image,
+    voxel_size_um: Sequence[float],
+    *,
+    mode: str = "otsu",
+    threshold: float | None = None,
+    threshold_scale: float = 1.0,
+    mask=None,
+    label: int | None = None,
+    mask_sigma_px: float = 0.0,
+    intensity_range: tuple[float, float] | None = None,
+    gamma: float = 1.0,
+) -> Segmentation:
+    """Segment the cell in a pre-processed 3D stack.
+
+    Parameters
+    ----------
+    image : (Z, Y, X) array
+        Intensities; rescaled to [0, 1] here (a no-op after :func:`preprocess`).  Ignored by
+        ``mode="mask"`` except for its shape.
+    voxel_size_um : (dz, dy, dx)
+        Micrometres; structuring elements and Gaussian kernels are round in physical space.
+    mode : {"otsu", "two_level", "threshold", "mask"}
+    threshold : float
+        ``mode="threshold"``: the intensity threshold in the units of the original image
+        (mapped through ``intensity_range`` and ``gamma``, as :func:`preprocess` did).
+    threshold_scale : float
+        Factor on the Otsu threshold (``"otsu"``; default 1).
+    mask : (Z, Y, X) bool or int array
+        ``mode="mask"``: binary mask or label image.
+    label : int, optional
+        With a label image: the object to use (default: the largest object, all labels > 0
+        counting as foreground).
+    mask_sigma_px : float
+        ``mode="mask"``: Gaussian sigma (finest-axis pixels) applied to the mask before meshing;
+        0 keeps the voxel staircase (smoothed later on the mesh).
+    intensity_range : (lo, hi), optional
+        Range of the original image that [0, 1] corresponds to when ``image`` was pre-processed
+        (for ``threshold``); default: ``image``'s own minimum and maximum.
+    gamma : float
+        Gamma applied in pre-processing (for ``threshold``, used with ``intensity_range``).
+
+    Returns
+    -------
+    Segmentation
+
+    Raises
+    ------
+    ValueError
+        Unknown mode, empty or constant image, empty mask, mask of the wrong shape.
+    """
+    if mode not in SEGMENTATION_MODES:
+        raise ValueError(f"mode must be one of {SEGMENTATION_MODES}, got {mode!r}")
+    vox = np.asarray(check_voxel_size(voxel_size_um))
+    a = np.asarray(image)
+    if a.ndim != 3:
+        raise ValueError(f"image must be a 3D (Z, Y, X) stack, got shape {a.shape}")
+    info: dict = {}
+
+    if mode == "mask":
+        if mask is None:
+            raise ValueError('mode="mask" needs mask= (a binary or label image)')
+        m = np.asarray(mask)
+        if m.shape != a.shape:
+            raise ValueError(
+                f"mask has shape {m.shape} but the image has shape {a.shape}; they must match"
+            )
+        if label is not None:
+            binary = m == label
+            if not binary.any():
+                raise ValueError(f"label {label} does not occur in the mask")
+        else:
+            binary = m > 0 if m.dtype != bool else m
+            if not binary.any():
+                raise ValueError("the mask is empty: no voxel is > 0")
+        surf = binary.astype(np.float32)
+        if mask_sigma_px:
+            surf = gaussian_smooth(surf, mask_sigma_px, voxel_size_um=vox)
+        level, thr = 0.5, 0.5
+        info["label"] = label
+        cell, s, box, n = _cell_and_surface(binary, surf, level, margin=2 + int(3 * mask_sigma_px))
+    else:
+        img = rescale_intensity(a)
+        if float(img.max()) <= float(img.min()):
+            raise ValueError(
+                "the image is constant (empty): there is no cell to segment; check the channel"
+                " and the time point"
+            )
+        if mode == "otsu":
+            if not threshold_scale > 0:
+                raise ValueError(f"threshold_scale must be positive, got {threshold_scale}")
+            otsu = otsu_threshold(img)
+            thr = otsu * float(threshold_scale)
+            info["otsu"] = otsu
+            if thr >= float(img.max()):
+                raise ValueError(
+                    f"threshold {thr:.4g} (Otsu x {threshold_scale}) is above the image maximum;"
+                    " lower threshold_scale"
+                )
+            level = thr
+            cell, s, box, n = _cell_and_surface(img > thr, img, level, margin=2)
+        elif mode == "threshold":
+            if threshold is None:
+                raise ValueError('mode="threshold" needs threshold= (an intensity value)')
+            if intensity_range is None:
+                lo, hi, gamma = float(a.min()), float(a.max()), 1.0
+            else:
+                lo, hi = (float(x) for x in intensity_range)
+            if hi <= lo:
+                raise ValueError(f"intensity_range must be increasing, got {intensity_range}")
+            thr = float(np.clip((float(threshold) - lo) / (hi - lo), 0, None)) ** float(gamma)
+            if not 0 < thr < float(img.max()):
+                raise ValueError(
+                    f"threshold {threshold} lies outside the image intensities"
+                    f" ({lo:.6g} .. {hi:.6g}): no voxel would be inside (or every voxel)"
+                )
+            level = thr
+            cell, s, box, n = _cell_and_surface(img > thr, img, level, margin=2)
+        else:  # two_level
+            cell, s, box, n, thr, level = _two_level(img, vox, info)
+    touches = _border_faces(cell)
+    if touches:
+        warnings.warn(
+            f"the cell touches the image border ({', '.join(touches)}): the surface is closed"
+            " flat along the border and the shape there is not the cell's; image a larger"
+            " field of view or crop less",
+            UserWarning,
+            stacklevel=2,
+        )
+    info["cell_voxels"] = int(cell.sum())
+    info["cell_volume_um3"] = float(info["cell_voxels"] * np.prod(vox))
+    return Segmentation(cell, s, float(level), box, float(thr), mode, touches, n, info)
+
+
+def _two_level(img: np.ndarray, vox: np.ndarray, info: dict):
+    """u-shape3D's two-level surface (design.md section 4), kernels round in physical space."""
+    inside_src = gaussian_smooth(np.power(img, np.float32(0.6)), 2.0, voxel_size_um=vox)
+    t_in = otsu_threshold(inside_src)
+    inside_bin, n_in = largest_component(inside_src > t_in)
+    if n_in == 0:
+        raise ValueError("the two-level segmentation found no cell (empty inside image)")
+    # Work in a box around the inside mask that leaves room for the dilation and the blur.
+    box = _bbox(inside_bin, margin=12)
+    ib = inside_bin[box]
+    ib = _ball_dilate(ib, 5.0, vox)
+    ib = fill_holes(ib)
+    ib = _ball_erode(ib, 6.5, vox)
+    inside = np.zeros(img.shape, dtype=np.float32)
+    inside[box] = gaussian_smooth(ib.astype(np.float32), 1.0, voxel_size_um=vox)
+    otsu = otsu_threshold(img)
+    std = float(img.std())
+    cell = (img - np.float32(otsu)) / np.float32(std)
+    combined = np.maximum(inside, cell)
+    np.clip(combined, 0, None, out=combined)
+    level = TWO_LEVEL_SURFACE
+    info.update(otsu=otsu, inside_threshold=t_in, std=std)
+    mask, s, box2, n = _cell_and_surface(combined > level, combined, level, margin=2)
+    return mask, s, box2, n, otsu, level
