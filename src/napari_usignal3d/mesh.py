@@ -39,7 +39,10 @@ _FIXES = {
     "duplicated faces": "drop them with us.repair_mesh(mesh)",
     "oriented": "re-orient with us.repair_mesh(mesh)",
     "inward": "flip the faces (mesh.flipped()) or run us.repair_mesh(mesh)",
-    "NaN": "remove or fix those vertices before building a mesh",
+    "NaN": "fix those vertices, or drop them and close the holes left with"
+    " us.repair_mesh((vertices, faces))",
+    "outside 0..": "drop those faces with us.repair_mesh((vertices, faces)) or re-export the"
+    " mesh with 64-bit indices",
     "no faces": "the surface is empty: check the segmentation",
 }
 
@@ -92,12 +95,16 @@ class Mesh:
         if not np.issubdtype(v.dtype, np.number):
             raise MeshError(f"vertices must be numbers, got dtype {v.dtype}")
         if len(f) and not np.issubdtype(f.dtype, np.integer):
+            if not np.issubdtype(f.dtype, np.number) and f.dtype != bool:
+                raise MeshError(f"faces must hold integer vertex indices, got dtype {f.dtype}")
             if not (np.all(np.isfinite(f)) and np.all(f == np.round(f))):
                 raise MeshError("faces must hold integer vertex indices")
         if len(f) and (f.min() < 0 or f.max() >= len(v)):
             raise MeshError(
                 f"faces index vertices outside 0..{len(v) - 1} (min {int(f.min())},"
-                f" max {int(f.max())}): faces and vertices do not belong together"
+                f" max {int(f.max())}): faces and vertices do not belong together, or the"
+                " indices overflowed (e.g. stored as int32/uint16); us.repair_mesh((vertices,"
+                " faces)) drops such faces"
             )
         self.vertices = np.ascontiguousarray(v, dtype=np.float64)
         self.faces = np.ascontiguousarray(f, dtype=np.int64)
@@ -206,6 +213,11 @@ def as_mesh(mesh, *, validate: str = "strict") -> Mesh:
     """Accept a :class:`Mesh`, a ``(vertices, faces)`` tuple or a napari Surface data tuple."""
     if isinstance(mesh, Mesh):
         return mesh
+    if isinstance(mesh, (tuple, list)) and len(mesh) and isinstance(mesh[0], Mesh):
+        raise TypeError(
+            "got a tuple holding a Mesh (repair_mesh returns (mesh, report)); pass the mesh"
+            " itself: mesh, report = us.repair_mesh(...)"
+        )
     if isinstance(mesh, (tuple, list)) and len(mesh) in (2, 3):
         values = None
         if len(mesh) == 3 and mesh[2] is not None:

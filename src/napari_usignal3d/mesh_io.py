@@ -58,7 +58,9 @@ def load_mesh(path: str | os.PathLike, *, validate: str = "strict") -> Mesh:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            m = meshio.read(str(path))
+            # the format's own reader: meshio.read() prints to the terminal and calls
+            # sys.exit() on a bad file, which would break the one-line CLI errors
+            m = getattr(meshio, path.suffix.lower().lstrip(".")).read(str(path))
     except (Exception, SystemExit) as exc:  # meshio raises many types; sys.exit() on some
         raise MeshReadError(f"{path}: cannot read mesh file ({type(exc).__name__}: {exc})") from exc
     tris = [c.data for c in m.cells if c.type == "triangle"]

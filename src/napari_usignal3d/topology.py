@@ -79,7 +79,10 @@ def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray
 
 @dataclass
 class MeshReport:
-    """What :func:`check_mesh` found.  ``ok`` is True for a closed, connected, oriented 2-manifold."""
+    """What :func:`check_mesh` found.
+
+    ``ok`` is True for a closed, connected, oriented 2-manifold.
+    """
 
     n_vertices: int
     n_faces: int
@@ -103,6 +106,7 @@ class MeshReport:
     area: float
     volume: float | None
     problems: list[str] = field(default_factory=list)
+    n_invalid_faces: int = 0
 
     @property
     def ok(self) -> bool:
@@ -164,20 +168,41 @@ def _boundary_loops(edges: np.ndarray, n_vertices: int) -> int:
     return len(np.unique(lab[np.unique(edges)]))
 
 
+def _empty_report(n_vertices: int, n_faces: int, problems: list[str]) -> MeshReport:
+    return MeshReport(
+        n_vertices=n_vertices, n_faces=n_faces, n_edges=0, n_components=0, component_sizes=[],
+        n_boundary_edges=0, n_boundary_loops=0, n_nonmanifold_edges=0,
+        n_nonmanifold_vertices=0, n_unreferenced_vertices=0, n_degenerate_faces=0,
+        n_duplicate_faces=0, n_duplicate_vertices=0, n_sliver_faces=0, n_nonfinite_vertices=0,
+        consistently_oriented=False, outward=None, euler_characteristic=0, genus=None,
+        area=0.0, volume=None, problems=problems,
+    )
+
+
+def _n_rows(a) -> int:
+    try:
+        return int(len(a))
+    except TypeError:
+        return 0
+
+
 def check_mesh(
-    vertices: np.ndarray,
-    faces: np.ndarray,
+    vertices,
+    faces: np.ndarray | None = None,
     *,
     duplicate_tol: float = 0.0,
     sliver_angle_deg: float = 1.0,
 ) -> MeshReport:
     """Diagnose a triangle mesh.
 
-    Never raises on malformed geometry: every finding goes into the report's ``problems``.
+    Never raises on malformed input: wrong shapes, non-numeric or overflowed indices,
+    indices out of range and NaN coordinates all go into the report's ``problems``
+    (faces with invalid indices are left out of the other checks).
 
     Parameters
     ----------
-    vertices : (N, 3) array of float, micrometres
+    vertices : (N, 3) array of float (micrometres), or a Mesh / (vertices, faces) tuple
+        When a mesh is given, ``faces`` is omitted.
     faces : (F, 3) array of int
     duplicate_tol : float
         Vertices closer than this (same units as ``vertices``) count as duplicates; 0 means
@@ -185,23 +210,60 @@ def check_mesh(
     sliver_angle_deg : float
         Triangles with a smallest angle below this count as slivers (reported, not an error).
     """
-    v = np.asarray(vertices, dtype=float)
-    f = np.asarray(faces)
-    problems: list[str] = []
+    if faces is None:
+        if hasattr(vertices, "vertices") and hasattr(vertices, "faces"):
+            vertices, faces = vertices.vertices, vertices.faces
+        elif isinstance(vertices, (tuple, list)) and len(vertices) in (2, 3):
+            vertices, faces = vertices[0], vertices[1]
+        else:
+            return _empty_report(
+                0, 0, ["expected a Mesh, a (vertices, faces) tuple or both arrays"]
+            )
+    try:
+        v = np.array(vertices, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        return _empty_report(_n_rows(vertices), _n_rows(faces), ["vertices are not numbers"])
+    try:
+        f = np.asarray(faces)
+    except (TypeError, ValueError):
+        return _empty_report(len(v), 0, ["faces are not an array of vertex indices"])
+    if f.size == 0 and f.ndim <= 2:
+        f = np.zeros((0, 3), dtype=np.int64)
+    if v.size == 0 and v.ndim <= 2:
+        v = np.zeros((0, 3))
     if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (N, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3) (triangles only), got {f.shape}")
-    n = len(v)
-    if len(f) and (not np.issubdtype(f.dtype, np.integer)):
-        if not np.all(np.isfinite(f)) or not np.all(f == np.round(f)):
-            raise ValueError("faces must hold integer vertex indices")
-    f = f.astype(np.int64)
-    if len(f) and (f.min() < 0 or f.max() >= n):
-        raise ValueError(
-            f"faces index vertices outside 0..{n - 1} (min {f.min()}, max {f.max()});"
-            " the face array does not belong to these vertices or has overflowed"
+        return _empty_report(
+            _n_rows(v), _n_rows(f), [f"vertices must have shape (N, 3), got {v.shape}"]
         )
+    if f.ndim != 2 or f.shape[1] != 3:
+        return _empty_report(
+            len(v), _n_rows(f), [f"faces must have shape (F, 3) (triangles only), got {f.shape}"]
+        )
+    with np.errstate(all="ignore"):
+        return _check_arrays(v, f, duplicate_tol, sliver_angle_deg)
+
+
+def _check_arrays(
+    v: np.ndarray, f: np.ndarray, duplicate_tol: float, sliver_angle_deg: float
+) -> MeshReport:
+    problems: list[str] = []
+    n = len(v)
+    n_faces_in = len(f)
+    if np.issubdtype(f.dtype, np.integer):
+        valid = ((f >= 0) & (f < n)).all(axis=1)
+    elif np.issubdtype(f.dtype, np.floating) or f.dtype == bool:
+        ff = f.astype(np.float64)
+        valid = (np.isfinite(ff) & (ff == np.round(ff)) & (ff >= 0) & (ff < n)).all(axis=1)
+    else:
+        return _empty_report(n, n_faces_in, [f"faces must hold integer indices, not {f.dtype}"])
+    n_invalid = int((~valid).sum())
+    if n_invalid:
+        problems.append(
+            f"{n_invalid} faces index vertices outside 0..{n - 1} or are not integers: the"
+            " face array does not belong to these vertices or has overflowed (e.g. int64"
+            " indices written as int32)"
+        )
+    f = f[valid].astype(np.int64)
     nonfinite = int((~np.isfinite(v)).any(axis=1).sum())
     if nonfinite:
         problems.append(f"{nonfinite} vertices have NaN or infinite coordinates")
@@ -218,13 +280,15 @@ def check_mesh(
     if n_dup_faces:
         problems.append(f"{n_dup_faces} duplicated faces")
 
-    if duplicate_tol > 0 and n:
+    # duplicates among finite vertices only: NaN rows are reported above
+    vfin = v[np.isfinite(v).all(axis=1)]
+    if duplicate_tol > 0 and len(vfin):
         from scipy.spatial import cKDTree
 
-        pairs = cKDTree(vf).query_pairs(duplicate_tol, output_type="ndarray")
+        pairs = cKDTree(vfin).query_pairs(duplicate_tol, output_type="ndarray")
         n_dup_v = len(np.unique(pairs[:, 1])) if len(pairs) else 0
     else:
-        n_dup_v = n - len(np.unique(vf, axis=0)) if n else 0
+        n_dup_v = len(vfin) - len(np.unique(vfin, axis=0)) if len(vfin) else 0
     if n_dup_v:
         problems.append(f"{n_dup_v} duplicated vertices (same position, different index)")
 
@@ -236,9 +300,9 @@ def check_mesh(
 
     good = f[~degenerate_idx]
     if len(good):
-        edges, face_edge, counts = unique_edges(good)
+        edges, _, counts = unique_edges(good)
     else:
-        edges, face_edge, counts = np.zeros((0, 2), int), np.zeros((0, 3), int), np.zeros(0, int)
+        edges, counts = np.zeros((0, 2), int), np.zeros(0, int)
     boundary = edges[counts == 1]
     n_boundary = len(boundary)
     n_nm_edges = int((counts > 2).sum())
@@ -271,7 +335,9 @@ def check_mesh(
         problems.append("faces are not consistently oriented (some normals flipped)")
 
     chi = int(n - n_unref - len(edges) + len(good))
-    closed_manifold = n_boundary == 0 and n_nm_edges == 0 and len(nm_vertices) == 0
+    closed_manifold = (
+        len(good) > 0 and n_boundary == 0 and n_nm_edges == 0 and len(nm_vertices) == 0
+    )
     genus = (2 * max(n_comp, 1) - chi) // 2 if closed_manifold and consistent else None
     volume = signed_volume(vf, good) if closed_manifold and consistent else None
     outward = None if volume is None else bool(volume > 0)
@@ -293,7 +359,7 @@ def check_mesh(
 
     return MeshReport(
         n_vertices=n,
-        n_faces=len(f),
+        n_faces=n_faces_in,
         n_edges=len(edges),
         n_components=n_comp,
         component_sizes=sizes,
@@ -314,4 +380,5 @@ def check_mesh(
         area=float(areas[~degenerate_idx].sum()) if len(f) else 0.0,
         volume=volume,
         problems=problems,
+        n_invalid_faces=n_invalid,
     )

@@ -1,0 +1,762 @@
+"""Repairing messy cell surfaces so the cotangent Laplace-Beltrami basis can use them.
+
+Marching cubes on real segmentations gives duplicated vertices, zero-area slivers, pinched
+(bowtie) vertices, stray fragments, small holes where the cell touches the image border and,
+from some tools, inconsistently oriented faces.  :func:`repair_mesh` fixes what can be fixed
+without re-meshing, and says in a :class:`RepairReport` what it did and what is left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+from .mesh import Mesh, MeshError
+from .topology import (
+    MeshReport,
+    _nonmanifold_vertices,
+    check_mesh,
+    face_areas,
+    face_components,
+    signed_volume,
+)
+
+__all__ = ["RepairReport", "repair_mesh", "largest_component"]
+
+
+@dataclass
+class RepairReport:
+    """What :func:`repair_mesh` did.
+
+    Attributes
+    ----------
+    actions : list of str
+        One human-readable line per change, in the order applied.
+    vertex_map : (N_in,) int array
+        Index in the repaired mesh of every input vertex, ``-1`` for a removed vertex.
+        Merged vertices share an index; a split vertex maps to its first copy.
+    before, after : MeshReport
+        :func:`napari_usignal3d.check_mesh` of the input and of the result.
+    n_* : int
+        Counts of each kind of change (0 when nothing of that kind was needed).
+    """
+
+    n_vertices_in: int = 0
+    n_faces_in: int = 0
+    n_vertices_out: int = 0
+    n_faces_out: int = 0
+    n_invalid_faces_removed: int = 0
+    n_nonfinite_vertices_removed: int = 0
+    n_vertices_merged: int = 0
+    n_edges_collapsed: int = 0
+    n_degenerate_faces_removed: int = 0
+    n_duplicate_faces_removed: int = 0
+    n_nonmanifold_faces_removed: int = 0
+    n_vertices_split: int = 0
+    n_components_removed: int = 0
+    n_faces_flipped: int = 0
+    n_holes_closed: int = 0
+    n_holes_left_open: int = 0
+    n_vertices_added: int = 0
+    n_unreferenced_vertices_removed: int = 0
+    non_orientable: bool = False
+    actions: list[str] = field(default_factory=list)
+    vertex_map: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    before: MeshReport | None = None
+    after: MeshReport | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when the result is a closed, connected, oriented 2-manifold."""
+        return self.after is not None and self.after.ok
+
+    @property
+    def changed(self) -> bool:
+        return bool(self.actions)
+
+    def __str__(self) -> str:
+        head = (
+            f"repair: {self.n_vertices_in} -> {self.n_vertices_out} vertices,"
+            f" {self.n_faces_in} -> {self.n_faces_out} faces"
+        )
+        lines = [head] + [f"  {a}" for a in self.actions or ["nothing to repair"]]
+        if self.after is not None and not self.after.ok:
+            lines += [f"  left: {p}" for p in self.after.problems]
+        return "\n".join(lines)
+
+
+class _State:
+    """Vertices, faces and per-vertex values being repaired, plus the input-vertex map."""
+
+    def __init__(self, v: np.ndarray, f: np.ndarray, values: dict[str, np.ndarray]):
+        self.v = v
+        self.f = f
+        self.values = values
+        self.old_to_cur = np.arange(len(v), dtype=np.int64)
+
+    def regroup(self, group: np.ndarray, n_groups: int, positions: np.ndarray) -> None:
+        """Replace vertex i by group[i] (values averaged over each group)."""
+        counts = np.bincount(group, minlength=n_groups).astype(float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.values = {
+                k: np.bincount(group, weights=a, minlength=n_groups) / counts
+                for k, a in self.values.items()
+            }
+        self.v = positions
+        self.f = group[self.f]
+        self.old_to_cur = np.where(self.old_to_cur >= 0, group[np.maximum(self.old_to_cur, 0)], -1)
+
+    def append_vertices(self, positions: np.ndarray, values: dict[str, np.ndarray]) -> np.ndarray:
+        start = len(self.v)
+        self.v = np.vstack([self.v, positions])
+        for k in self.values:
+            self.values[k] = np.concatenate([self.values[k], values[k]])
+        return np.arange(start, len(self.v))
+
+    def compact(self) -> int:
+        """Drop vertices no face uses; return how many were dropped."""
+        used = np.zeros(len(self.v), dtype=bool)
+        used[self.f.ravel()] = True
+        new = np.full(len(self.v), -1, dtype=np.int64)
+        new[used] = np.arange(int(used.sum()))
+        self.v = self.v[used]
+        self.f = new[self.f]
+        self.values = {k: a[used] for k, a in self.values.items()}
+        self.old_to_cur = np.where(self.old_to_cur >= 0, new[np.maximum(self.old_to_cur, 0)], -1)
+        return int((~used).sum())
+
+
+def _raw_arrays(mesh) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], str | None]:
+    if isinstance(mesh, Mesh):
+        return mesh.vertices, mesh.faces, dict(mesh.values), mesh.name
+    if isinstance(mesh, (tuple, list)) and len(mesh) in (2, 3):
+        values = {}
+        if len(mesh) == 3 and mesh[2] is not None:
+            arr = np.asarray(mesh[2], dtype=float)
+            if arr.ndim == 1:
+                values = {"values": arr}
+        return mesh[0], mesh[1], values, None
+    raise TypeError(f"expected a Mesh or a (vertices, faces) tuple, got {type(mesh).__name__}")
+
+
+def _valid_faces(f: np.ndarray, n: int) -> np.ndarray:
+    """Mask of faces whose three indices are integers in 0..n-1 (no overflowed values)."""
+    if len(f) == 0:
+        return np.zeros(0, dtype=bool)
+    if np.issubdtype(f.dtype, np.integer):
+        ok = (f >= 0) & (f < n)
+    else:
+        ff = f.astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(ff) & (ff == np.round(ff)) & (ff >= 0) & (ff < n)
+    return ok.all(axis=1)
+
+
+def _half_edges(f: np.ndarray) -> np.ndarray:
+    """Directed edges (F*3, 2): half-edge ``k * F + i`` is edge k of face i."""
+    return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=0)
+
+
+def _edge_keys(half: np.ndarray, n: int) -> np.ndarray:
+    lo = np.minimum(half[:, 0], half[:, 1])
+    hi = np.maximum(half[:, 0], half[:, 1])
+    return lo * n + hi
+
+
+def _zero_area_threshold(v: np.ndarray) -> float:
+    # The same threshold as check_mesh, so a repaired mesh passes its checks.
+    scale = np.float64(np.ptp(v, axis=0).max()) if len(v) else np.float64(0.0)
+    with np.errstate(over="ignore"):
+        return float(1e-14 * max(scale, np.float64(1e-300)) ** 2)
+
+
+def _merge_vertices(st: _State, tol: float) -> int:
+    n = len(st.v)
+    if n == 0:
+        return 0
+    if tol > 0:
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(st.v).query_pairs(tol, output_type="ndarray")
+        if len(pairs) == 0:
+            return 0
+        g = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        n_groups, group = connected_components(g, directed=False)
+    else:
+        _, group = np.unique(st.v, axis=0, return_inverse=True)
+        group = group.ravel()
+        n_groups = int(group.max()) + 1
+    if n_groups == n:
+        return 0
+    counts = np.bincount(group, minlength=n_groups)[:, None].astype(float)
+    pos = np.stack(
+        [np.bincount(group, weights=st.v[:, k], minlength=n_groups) for k in range(3)], axis=1
+    )
+    st.regroup(group, n_groups, pos / counts)
+    return n - n_groups
+
+
+def _collapse_zero_area(st: _State, max_rounds: int = 20) -> int:
+    """Collapse needles and caps: merge the vertex opposite the longest edge into its neighbour."""
+    total = 0
+    thr = _zero_area_threshold(st.v)
+    for _ in range(max_rounds):
+        f = st.f
+        distinct = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+        if not len(f):
+            break
+        bad = np.flatnonzero(distinct & (face_areas(st.v, f) <= thr))
+        if len(bad) == 0:
+            break
+        n = len(st.v)
+        parent = np.arange(n)
+        touched = np.zeros(n, dtype=bool)
+        for fi in bad:
+            tri = f[fi]
+            if touched[tri].any():  # one collapse per neighbourhood and round
+                continue
+            p = st.v[tri]
+            # edge k joins corners k+1, k+2 and lies opposite corner k
+            lengths = np.linalg.norm(p[[1, 2, 0]] - p[[2, 0, 1]], axis=1)
+            k = int(np.argmax(lengths))
+            remove = tri[k]
+            others = tri[[(k + 1) % 3, (k + 2) % 3]]
+            keep = others[np.argmin(np.linalg.norm(st.v[others] - st.v[remove], axis=1))]
+            parent[remove] = keep
+            touched[tri] = True
+        _, group = np.unique(parent, return_inverse=True)
+        group = group.ravel()
+        n_groups = int(group.max()) + 1
+        # the kept vertex keeps its position: other triangles must not move
+        pos = np.empty((n_groups, 3))
+        pos[group[parent]] = st.v[parent]
+        st.regroup(group, n_groups, pos)
+        total += n - n_groups
+    return total
+
+
+def _drop_degenerate(st: _State) -> tuple[int, int]:
+    f = st.f
+    if not len(f):
+        return 0, 0
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    zero = face_areas(st.v, f) <= _zero_area_threshold(st.v)
+    bad = repeated | zero
+    f = f[~bad]
+    fs = np.sort(f, axis=1)
+    n = np.int64(max(len(st.v), 1))
+    if n < 2_000_000:  # one int64 key per face is much faster than unique rows
+        _, first = np.unique((fs[:, 0] * n + fs[:, 1]) * n + fs[:, 2], return_index=True)
+    else:
+        _, first = np.unique(fs, axis=0, return_index=True)
+    keep = np.zeros(len(f), dtype=bool)
+    keep[first] = True
+    st.f = f[keep]
+    return int(bad.sum()), int((~keep).sum())
+
+
+def _drop_nonmanifold_edge_faces(st: _State, max_rounds: int = 5) -> int:
+    """Keep at most two faces on every edge, dropping the faces with most non-manifold edges."""
+    removed = 0
+    for _ in range(max_rounds):
+        f = st.f
+        if not len(f):
+            break
+        n_f = len(f)
+        keys = _edge_keys(_half_edges(f), len(st.v))
+        uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        nm_half = counts[inv] > 2
+        if not nm_half.any():
+            break
+        score = nm_half.reshape(3, n_f).sum(axis=0)
+        areas = face_areas(st.v, f)
+        drop = np.zeros(n_f, dtype=bool)
+        idx = np.flatnonzero(nm_half)
+        order = np.lexsort((idx % n_f, -areas[idx % n_f], score[idx % n_f], inv[idx]))
+        idx = idx[order]
+        edge = inv[idx]
+        starts = np.r_[0, np.flatnonzero(np.diff(edge)) + 1]
+        rank = np.arange(len(idx)) - np.repeat(starts, np.diff(np.r_[starts, len(idx)]))
+        drop[idx[rank >= 2] % n_f] = True
+        st.f = f[~drop]
+        removed += int(drop.sum())
+    return removed
+
+
+def _corner_fans(f: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fan of every face corner and whether each fan is open.
+
+    Corner ``(i, k)`` (vertex ``f[i, k]``) links the two wedge ends ``(f[i,k], f[i,k+1])`` and
+    ``(f[i,k], f[i,k+2])``; the corners of one vertex that are chained by shared wedge ends form
+    a fan.  A fan is open when one of its wedge ends lies on a single face (a boundary edge).
+
+    Returns
+    -------
+    fan : (F, 3) int array, a global fan label per corner
+    fan_open : (n_fans,) bool array
+    """
+    centre = f.ravel()
+    a = f[:, [1, 2, 0]].ravel()
+    b = f[:, [2, 0, 1]].ravel()
+    m = len(centre)
+    keys, inv = np.unique(np.concatenate([centre * n + a, centre * n + b]), return_inverse=True)
+    inv = inv.ravel()
+    g = sp.coo_matrix((np.ones(m), (inv[:m], inv[m:])), shape=(len(keys), len(keys)))
+    n_fans, lab = connected_components(g, directed=False)
+    single = np.bincount(inv, minlength=len(keys)) == 1
+    fan_open = np.bincount(lab, weights=single, minlength=n_fans) > 0
+    return lab[inv[:m]].reshape(f.shape), fan_open
+
+
+def _split_nonmanifold_vertices(st: _State, *, keep_boundary_pinches: bool) -> int:
+    """Give every extra face fan around a pinched (bowtie) vertex its own copy of the vertex.
+
+    With ``keep_boundary_pinches``, vertices whose fans are all open (a hole rim that touches
+    itself) are left alone: hole closing joins their fans into one disk.
+    """
+    f = st.f
+    n = len(st.v)
+    if not len(f):
+        return 0
+    fan, fan_open = _corner_fans(f, n)
+    centre = f.ravel()
+    pairs, pair_of_corner = np.unique(
+        np.stack([centre, fan.ravel()], axis=1), axis=0, return_inverse=True
+    )
+    pair_of_corner = pair_of_corner.ravel()
+    first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
+    split = ~first
+    if keep_boundary_pinches:
+        all_open = np.ones(n, dtype=bool)
+        np.logical_and.at(all_open, pairs[:, 0], fan_open[pairs[:, 1]])
+        split &= ~all_open[pairs[:, 0]]
+    n_extra = int(split.sum())
+    if n_extra == 0:
+        return 0
+    new_index = pairs[:, 0].copy()
+    src = pairs[split, 0]
+    new_index[split] = st.append_vertices(st.v[src], {k: a_[src] for k, a_ in st.values.items()})
+    st.f = new_index[pair_of_corner].reshape(f.shape)
+    return n_extra
+
+
+def _rejoin_split_vertices(st: _State) -> int:
+    """Merge copies made by :func:`_split_nonmanifold_vertices` back where that is manifold.
+
+    A vertex pinched between two holes is split so each hole has a simple rim; once the holes
+    are closed the copies can become one vertex again.
+    """
+    if not len(st.f):
+        return 0
+    _, group = np.unique(st.v, axis=0, return_inverse=True)
+    group = group.ravel()
+    n_groups = int(group.max()) + 1
+    if n_groups == len(st.v):
+        return 0
+    f = group[st.f]
+    bad = set(_nonmanifold_vertices(f, n_groups).tolist())
+    keys = _edge_keys(_half_edges(f), n_groups)
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    bad |= set(f.T.ravel()[counts[inv] > 2].tolist()) if len(f) else set()
+    if bad:  # keep those copies apart: give every vertex of a bad group its own group
+        sep = np.isin(group, np.fromiter(bad, dtype=np.int64, count=len(bad)))
+        group = np.where(sep, n_groups + np.arange(len(group)), group)
+        _, group = np.unique(group, return_inverse=True)
+        group = group.ravel()
+        n_groups = int(group.max()) + 1
+    if n_groups == len(st.v):
+        return 0
+    counts_g = np.bincount(group, minlength=n_groups)[:, None].astype(float)
+    pos = np.stack(
+        [np.bincount(group, weights=st.v[:, k], minlength=n_groups) for k in range(3)], axis=1
+    )
+    n = len(st.v)
+    st.regroup(group, n_groups, pos / counts_g)
+    return n - n_groups
+
+
+def _keep_largest(st: _State) -> int:
+    if not len(st.f):
+        return 0
+    n_comp, labels = face_components(st.f, len(st.v))
+    if n_comp <= 1:
+        return 0
+    area = np.bincount(labels, weights=face_areas(st.v, st.f), minlength=n_comp)
+    count = np.bincount(labels, minlength=n_comp)
+    best = int(np.lexsort((count, area))[-1])
+    st.f = st.f[labels == best]
+    return n_comp - 1
+
+
+def _orient(st: _State) -> tuple[int, bool]:
+    """Orient faces consistently by a breadth-first walk over the dual graph.
+
+    Returns the number of flipped faces and whether some edge is still inconsistent
+    (a non-orientable surface or an edge shared by more than two faces).
+    """
+    f = st.f
+    n_f = len(f)
+    if n_f == 0:
+        return 0, False
+    half = _half_edges(f)
+    keys = _edge_keys(half, len(st.v))
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    uniq, start, counts = np.unique(ks, return_index=True, return_counts=True)
+    two = start[counts == 2]
+    h1, h2 = order[two], order[two + 1]
+    f1, f2 = h1 % n_f, h2 % n_f
+    same_dir = half[h1, 0] == half[h2, 0]  # both faces walk the edge the same way: one is flipped
+    n_comp, comp = connected_components(
+        sp.coo_matrix((np.ones(len(f1)), (f1, f2)), shape=(n_f, n_f)), directed=False
+    )
+    _, roots = np.unique(comp, return_index=True)
+    # one breadth-first walk from a virtual face (index n_f) joined to a root per component
+    rows = np.r_[f1, f2, np.full(len(roots), n_f), roots]
+    cols = np.r_[f2, f1, roots, np.full(len(roots), n_f)]
+    adjacency = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_f + 1, n_f + 1))
+    visit, pred = breadth_first_order(adjacency.tocsr(), n_f, directed=False)
+    child = visit[1:].astype(np.int64)  # int32 from scipy: the pair keys below need int64
+    parent = pred[child].astype(np.int64)
+    real = parent != n_f
+    # same_dir of each dual edge, looked up by its face pair
+    pair_key = np.minimum(f1, f2) * n_f + np.maximum(f1, f2)
+    by_key = np.argsort(pair_key)
+    q = np.minimum(child, parent) * n_f + np.maximum(child, parent)
+    needs = np.zeros(len(child), dtype=bool)
+    if len(pair_key):
+        needs[real] = same_dir[by_key[np.searchsorted(pair_key[by_key], q[real])]]
+    flip = np.zeros(n_f + 1, dtype=bool)
+    for c, p, s_ in zip(child.tolist(), parent.tolist(), needs.tolist()):
+        flip[c] = flip[p] ^ s_
+    flip = flip[:n_f]
+    # flip the smaller side of each component so an almost-right mesh changes least
+    n_flip = np.bincount(comp, weights=flip, minlength=n_comp)
+    size = np.bincount(comp, minlength=n_comp)
+    flip ^= (2 * n_flip > size)[comp]
+    st.f = np.where(flip[:, None], f[:, ::-1], f)
+    h = _half_edges(st.f)
+    codes = h[:, 0] * len(st.v) + h[:, 1]
+    still = len(np.unique(codes)) != len(codes)
+    return int(flip.sum()), bool(still)
+
+
+def _boundary_loops(f: np.ndarray, n: int) -> tuple[list[list[int]], int]:
+    """Boundary loops as vertex lists in face order; also the number of untraceable loops.
+
+    A rim that passes twice through a pinched vertex is cut there into simple loops, pairing
+    each incoming rim edge with the outgoing rim edge of another fan, so that filling the
+    loops joins the fans into one disk.
+    """
+    n_f = len(f)
+    half = _half_edges(f)
+    keys = _edge_keys(half, n)
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    hb = np.flatnonzero(counts[inv] == 1)
+    if len(hb) == 0:
+        return [], 0
+    fan, _ = _corner_fans(f, n)
+    face, k = hb % n_f, hb // n_f
+    # half-edge k of a face runs from corner k to corner k+1 (see _half_edges)
+    start_fan = fan[face, k]
+    end_fan = fan[face, (k + 1) % 3]
+    start, end = half[hb, 0], half[hb, 1]
+    outgoing: dict[int, list[int]] = {}
+    for i, s_ in enumerate(start.tolist()):
+        outgoing.setdefault(s_, []).append(i)
+    used = np.zeros(len(hb), dtype=bool)
+    loops, bad = [], 0
+    for h0 in range(len(hb)):
+        if used[h0]:
+            continue
+        loop, h, ok = [], h0, True
+        used[h0] = True
+        while True:
+            loop.append(int(start[h]))
+            cand = [c for c in outgoing.get(int(end[h]), []) if not used[c] or c == h0]
+            if not cand:
+                ok = False
+                break
+            other = [c for c in cand if start_fan[c] != end_fan[h]]
+            pick = (other or cand)
+            nxt = h0 if h0 in pick else pick[0]
+            if nxt == h0:
+                break
+            used[nxt] = True
+            h = nxt
+            if len(loop) > len(hb):
+                ok = False
+                break
+        if ok and len(loop) >= 3 and len(set(loop)) == len(loop):
+            loops.append(loop)
+        else:
+            bad += 1
+    return loops, bad
+
+
+def _close_holes(st: _State, max_edges: int) -> tuple[int, int, int]:
+    if not len(st.f):
+        return 0, 0, 0
+    loops, bad = _boundary_loops(st.f, len(st.v))
+    existing = None
+    new_faces, centres = [], []
+    closed, left = 0, bad
+    for loop in loops:
+        if len(loop) > max_edges:
+            left += 1
+            continue
+        if len(loop) == 3:
+            tri = (loop[2], loop[1], loop[0])  # the reversed loop keeps the orientation
+            if existing is None:
+                existing = {tuple(t) for t in np.sort(st.f, axis=1).tolist()}
+            if tuple(sorted(tri)) in existing:
+                left += 1
+                continue
+            new_faces.append(tri)
+        else:
+            c = len(st.v) + len(centres)
+            centres.append(loop)
+            k = len(loop)
+            new_faces += [(loop[(i + 1) % k], loop[i], c) for i in range(k)]
+        closed += 1
+    if centres:
+        pos = np.array([st.v[lp].mean(axis=0) for lp in centres])
+        vals = {k: np.array([a[lp].mean() for lp in centres]) for k, a in st.values.items()}
+        st.append_vertices(pos, vals)
+    if new_faces:
+        st.f = np.vstack([st.f, np.asarray(new_faces, dtype=np.int64)])
+    return closed, left, len(centres)
+
+
+def _orient_outward(st: _State) -> int:
+    """Flip every component whose signed volume is negative; return the faces flipped."""
+    if not len(st.f):
+        return 0
+    n_comp, labels = face_components(st.f, len(st.v))
+    flipped = 0
+    f = st.f.copy()
+    for c in range(n_comp):
+        sel = labels == c
+        if signed_volume(st.v, f[sel]) < 0:
+            f[sel] = f[sel][:, ::-1]
+            flipped += int(sel.sum())
+    st.f = f
+    return flipped
+
+
+def repair_mesh(
+    mesh,
+    *,
+    merge_tol_um: float = 0.0,
+    close_holes: bool = True,
+    max_hole_edges: int = 100,
+    keep_largest: bool = True,
+    fix_nonmanifold: bool = True,
+    orient: bool = True,
+) -> tuple[Mesh, RepairReport]:
+    """Repair a triangle surface so that it becomes a closed, oriented 2-manifold if it can.
+
+    Steps, each only when needed: drop faces with invalid (out-of-range, overflowed,
+    non-integer) indices and faces touching NaN/inf vertices; merge duplicated vertices;
+    collapse zero-area needles and caps; drop degenerate and duplicated faces; drop faces
+    beyond two on an edge; split pinched (bowtie) vertices; keep the largest component;
+    orient faces consistently (breadth-first over the dual graph); close holes of at most
+    ``max_hole_edges`` edges (a triangle, or a fan around a new vertex at the hole's
+    centroid); orient outward (positive signed volume); drop unused vertices.
+
+    Parameters
+    ----------
+    mesh : Mesh or (vertices, faces)
+        Vertices in micrometres (z, y, x).  Garbage is allowed (NaN, bad indices).
+    merge_tol_um : float
+        Vertices closer than this distance (um) are merged; 0 merges only exact duplicates.
+    close_holes : bool
+        Fill boundary loops of at most ``max_hole_edges`` edges.
+    max_hole_edges : int
+        Larger holes stay open (the report says so): a big hole is a segmentation problem
+        (e.g. a cell cut by the image border) that filling would hide.
+    keep_largest : bool
+        Keep only the component with the largest area.
+    fix_nonmanifold : bool
+        Remove faces beyond two on an edge and split bowtie vertices.
+    orient : bool
+        Make the orientation consistent and outward.
+
+    Returns
+    -------
+    mesh : Mesh
+        The repaired mesh (not validated, so it is returned even when problems remain;
+        check ``report.ok`` or build ``Mesh(m.vertices, m.faces)`` to enforce).  Per-vertex
+        values follow their vertices (averaged over merged vertices, mean of the hole's
+        rim for a new hole-centre vertex).
+    report : RepairReport
+        What was done, and ``report.after`` with what is left.
+
+    Raises
+    ------
+    MeshError
+        If the arrays do not have the shapes (N, 3) and (F, 3).
+
+    Examples
+    --------
+    >>> mesh, log = repair_mesh((vertices, faces))      # doctest: +SKIP
+    >>> print(log)                                       # doctest: +SKIP
+    """
+    with np.errstate(all="ignore"):  # huge or tiny coordinates: areas may be inf or 0
+        return _repair(
+            mesh, float(merge_tol_um), bool(close_holes), int(max_hole_edges),
+            bool(keep_largest), bool(fix_nonmanifold), bool(orient),
+        )
+
+
+def _repair(
+    mesh, merge_tol_um, close_holes, max_hole_edges, keep_largest, fix_nonmanifold, orient
+) -> tuple[Mesh, RepairReport]:
+    v_in, f_in, values, name = _raw_arrays(mesh)
+    try:
+        v = np.array(v_in, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"vertices must be an (N, 3) array of numbers (um): {exc}") from exc
+    f = np.asarray(f_in)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise MeshError(f"vertices must have shape (N, 3) in um (z, y, x), got {v.shape}")
+    if f.size == 0:
+        f = f.reshape(0, 3)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise MeshError(f"faces must have shape (F, 3) (triangles), got {f.shape}")
+    if not (np.issubdtype(f.dtype, np.integer) or np.issubdtype(f.dtype, np.floating)
+            or f.dtype == bool):
+        raise MeshError(f"faces must hold integer vertex indices, got dtype {f.dtype}")
+    vals = {}
+    for k, a in values.items():
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape != (len(v),):
+            raise MeshError(f"values {k!r} have shape {a.shape}, expected ({len(v)},)")
+        vals[k] = a.copy()
+
+    rep = RepairReport(n_vertices_in=len(v), n_faces_in=len(f))
+    rep.before = check_mesh(v, f)
+    act = rep.actions
+    if rep.before.ok:  # nothing to do: the common case should cost one check only
+        out = Mesh(v, f, vals, validate="none", name=name)
+        rep.after = out._report = rep.before
+        rep.n_vertices_out, rep.n_faces_out = out.n_vertices, out.n_faces
+        rep.vertex_map = np.arange(len(v), dtype=np.int64)
+        return out, rep
+
+    valid = _valid_faces(f, len(v))
+    rep.n_invalid_faces_removed = int((~valid).sum())
+    if rep.n_invalid_faces_removed:
+        act.append(f"removed {rep.n_invalid_faces_removed} faces with invalid vertex indices")
+    f = f[valid].astype(np.int64)
+    finite = np.isfinite(v).all(axis=1)
+    rep.n_nonfinite_vertices_removed = int((~finite).sum())
+    if rep.n_nonfinite_vertices_removed:
+        touching = (~finite[f]).any(axis=1) if len(f) else np.zeros(0, bool)
+        f = f[~touching]
+        act.append(
+            f"removed {rep.n_nonfinite_vertices_removed} NaN/inf vertices and the"
+            f" {int(touching.sum())} faces using them"
+        )
+    # keep only finite vertices from here on, so no NaN reaches a distance or an area
+    keep = np.flatnonzero(finite)
+    new = np.full(len(v), -1, dtype=np.int64)
+    new[keep] = np.arange(len(keep))
+    st = _State(v[keep], new[f], {k: a[keep] for k, a in vals.items()})
+    st.old_to_cur = new
+
+    merged = _merge_vertices(st, float(merge_tol_um))
+    if merged:
+        rep.n_vertices_merged = merged
+        act.append(f"merged {merged} duplicated vertices")
+    collapsed = _collapse_zero_area(st)
+    if collapsed:
+        rep.n_edges_collapsed = collapsed
+        act.append(f"collapsed {collapsed} edges of zero-area triangles")
+    n_deg, n_dup = _drop_degenerate(st)
+    rep.n_degenerate_faces_removed, rep.n_duplicate_faces_removed = n_deg, n_dup
+    if n_deg:
+        act.append(f"removed {n_deg} degenerate faces")
+    if n_dup:
+        act.append(f"removed {n_dup} duplicated faces")
+    if fix_nonmanifold:
+        n_nm = _drop_nonmanifold_edge_faces(st)
+        if n_nm:
+            rep.n_nonmanifold_faces_removed = n_nm
+            act.append(f"removed {n_nm} faces on edges shared by more than two faces")
+        n_split = _split_nonmanifold_vertices(st, keep_boundary_pinches=close_holes)
+        if n_split:
+            rep.n_vertices_split = n_split
+            act.append(f"split {n_split} pinched (non-manifold) vertices")
+    if keep_largest:
+        n_rm = _keep_largest(st)
+        if n_rm:
+            rep.n_components_removed = n_rm
+            act.append(f"removed {n_rm} smaller component(s), kept the largest by area")
+    if orient:
+        n_flip, rep.non_orientable = _orient(st)
+        if n_flip:
+            act.append(f"flipped {n_flip} faces to orient them consistently")
+        rep.n_faces_flipped += n_flip
+    if close_holes:
+        closed, left, added = _close_holes(st, int(max_hole_edges))
+        rep.n_holes_closed, rep.n_holes_left_open, rep.n_vertices_added = closed, left, added
+        if closed:
+            act.append(f"closed {closed} hole(s) of at most {int(max_hole_edges)} edges")
+        if left:
+            act.append(f"left {left} hole(s) open (larger than max_hole_edges={max_hole_edges}"
+                       " or with a pinched rim)")
+    if fix_nonmanifold and close_holes:
+        # rims pinched at a vertex that stayed open: split what is still pinched
+        n_split = _split_nonmanifold_vertices(st, keep_boundary_pinches=False)
+        if n_split:
+            rep.n_vertices_split += n_split
+            act.append(f"split {n_split} pinched vertices on hole rims left open")
+    if rep.n_vertices_split:
+        rejoined = _rejoin_split_vertices(st)
+        if rejoined:
+            rep.n_vertices_split -= rejoined
+            act.append(f"re-joined {rejoined} split vertices after closing the holes")
+    if orient and not rep.non_orientable:
+        n_out = _orient_outward(st)
+        if n_out:
+            rep.n_faces_flipped += n_out
+            act.append(f"flipped {n_out} faces to point outward")
+    n_unref = st.compact()
+    rep.n_unreferenced_vertices_removed = n_unref
+    if n_unref:
+        act.append(f"removed {n_unref} vertices no face uses")
+
+    out = Mesh(st.v, st.f, st.values, validate="none", name=name)
+    rep.after = check_mesh(out.vertices, out.faces)
+    out._report = rep.after
+    rep.n_vertices_out, rep.n_faces_out = out.n_vertices, out.n_faces
+    rep.vertex_map = st.old_to_cur
+    return out, rep
+
+
+def largest_component(mesh) -> Mesh:
+    """The connected component with the largest area (faces sharing vertices), values kept.
+
+    Parameters
+    ----------
+    mesh : Mesh or (vertices, faces)
+
+    Returns
+    -------
+    Mesh
+        Only the vertices of that component (renumbered), not validated.
+    """
+    v, f, values, name = _raw_arrays(mesh)
+    m = mesh if isinstance(mesh, Mesh) else Mesh(v, f, values, validate="none")
+    st = _State(m.vertices.copy(), m.faces.copy(), {k: a.copy() for k, a in m.values.items()})
+    finite = np.where(np.isfinite(st.v), st.v, 0.0)  # NaN vertices must not decide by area
+    positions, st.v = st.v, finite
+    with np.errstate(all="ignore"):
+        _keep_largest(st)
+    st.v = positions
+    st.compact()
+    return Mesh(st.v, st.f, st.values, validate="none", name=name)
