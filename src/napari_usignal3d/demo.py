@@ -1,0 +1,82 @@
+"""``usignal3d demo``: the main job end to end on the built-in sample cell."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["run_demo"]
+
+
+def run_demo(
+    output_dir: str | os.PathLike = "usignal3d-demo",
+    *,
+    max_level: int = 20,
+    target_vertices: int = 10_000,
+    overwrite: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> list[Path]:
+    """Image -> surface -> intensities -> basis -> spectrum on :func:`data.blebby_cell`.
+
+    Writes ``mesh.ply`` (surface with the reporter values), ``spectrum.csv``,
+    ``parameters.json`` and ``spectrum.png`` (energy density with the unresolved levels
+    shaded, and the reconstruction error ratio) into ``output_dir``.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    from .data import blebby_cell
+    from .files import OutputExistsError
+    from .pipeline import analyze_image
+    from .plots import plot_spectrum, save_figure
+    from .spectrum import reconstruction_error
+
+    out = Path(output_dir)
+    png = out / "spectrum.png"
+    if png.exists() and not overwrite:
+        raise OutputExistsError(f"{png} already exists; pass --overwrite to replace the demo")
+    say = log or (lambda s: None)
+    t0 = time.perf_counter()
+    image, voxel = blebby_cell()
+    say(
+        f"sample: synthetic blebby cell, 2 channels {image.shape[1:]} voxels of"
+        f" {voxel[0]} x {voxel[1]} x {voxel[2]} um (membrane, polarized reporter)"
+    )
+    seen: set[str] = set()
+
+    def stage(name: str, frac: float) -> None:
+        if name not in seen:
+            seen.add(name)
+            say(f"  {name} ...")
+
+    result = analyze_image(
+        image,
+        voxel,
+        segmentation_channel=0,
+        channels=[1],
+        channel_names=["reporter"],
+        max_level=max_level,
+        target_vertices=target_vertices,
+        progress=stage,
+    )
+    paths = list(result.save(out, overwrite=overwrite).values())
+    spec = result.spectrum
+    err = reconstruction_error(result.basis, result.intensities["reporter"])
+    fig = plot_spectrum([spec], labels=["reporter"], error_ratio=err)
+    paths.append(save_figure(fig, png, overwrite=overwrite))
+    s = spec.summary()
+    say(
+        f"mesh: {result.mesh.n_vertices} vertices, area {result.mesh.area:.1f} um^2,"
+        f" genus {result.mesh.genus}; spectrum up to level {max_level}"
+        f" (resolved up to {s['resolved_level']})"
+    )
+    say(
+        f"reporter: peak level {s['peak_level']}, median level {s['median_level']},"
+        f" FWHM {s['fwhm']:.1f} levels, total energy {s['total_energy']:.3g}"
+        f" ({time.perf_counter() - t0:.1f} s)"
+    )
+    return paths

@@ -1,0 +1,211 @@
+"""Population statistics and plots: groups, paired, PCA/k-means, time-lapse."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import napari_usignal3d as us
+from napari_usignal3d import analysis as an
+from napari_usignal3d import plots
+
+L = 8
+
+
+@pytest.fixture(scope="module")
+def basis():
+    return us.compute_basis(us.icosphere(3, radius_um=5.0), L, warn_resolution=False)
+
+
+def _signal(basis, rng, decay: float, boost_from: int | None = None, boost: float = 1.0):
+    """Random surface signal whose coefficient amplitude falls like level**-decay."""
+    lv = us.level_of_index(np.arange(basis.n_eigenpairs))
+    c = rng.standard_normal(basis.n_eigenpairs) * np.maximum(lv, 1).astype(float) ** -decay
+    c[0] = 5.0
+    if boost_from is not None:
+        c[lv >= boost_from] *= boost
+    return basis.eigenvectors @ c, c
+
+
+def _population(basis, n_a=8, n_b=8, decay_a=1.0, decay_b=2.0, seed=0):
+    rng = np.random.default_rng(seed)
+    recs = []
+    for cond, n, decay in (("A", n_a, decay_a), ("B", n_b, decay_b)):
+        for i in range(n):
+            u, _ = _signal(basis, rng, decay)
+            recs.append({"cell": f"{cond}{i}", "condition": cond,
+                         "spectrum": us.spectrum(basis, u)})
+    return an.tidy_table(recs)
+
+
+def test_polarized_condition_is_detected(basis):
+    # B is more polarized: its energy falls faster with level (less energy at high levels)
+    df = _population(basis)
+    comp = an.compare_groups(df, "A", "B", n_permutations=4999, seed=1)
+    m = comp.metrics.set_index("metric")
+    assert m.loc["median_level", "p_permutation"] < 0.01
+    assert m.loc["median_level", "mean_difference"] < 0
+    assert m.loc["median_level", "cliffs_delta"] < -0.8
+    assert comp.curve_test[1] < 0.01
+    # the paper's KS test on the averaged curves is reported as well
+    assert 0 <= comp.ks.pvalue <= 1
+    hi = comp.curves["B"].levels >= 4
+    assert np.all(comp.curves["B"].mean[hi] < comp.curves["A"].mean[hi])
+    g = comp.curves["A"]
+    assert g.n == 8 and np.all(g.minimum <= g.mean) and np.all(g.mean <= g.maximum)
+    np.testing.assert_allclose(g.sd, g.curves.std(axis=0, ddof=1))
+
+
+def test_same_distribution_is_not_significant(basis):
+    df = _population(basis, decay_a=1.5, decay_b=1.5, seed=3)
+    comp = an.compare_groups(df, n_permutations=1999, seed=2)
+    assert comp.metrics.set_index("metric").loc["median_level", "p_permutation"] > 0.05
+    assert comp.curve_test[1] > 0.05
+
+
+def test_permutation_test_exact_and_effect_sizes():
+    stat, p = an.permutation_test([0.0, 1.0], [2.0, 3.0])
+    assert stat == 2.0 and p == pytest.approx(2 / 6)  # exact: 2 of the 6 splits are as extreme
+    stat, p = an.permutation_test(np.arange(30.0), np.arange(30.0) + 15, n_permutations=999)
+    assert p < 0.01 and p >= 1 / 1000
+    e = an.effect_sizes([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
+    assert e["cliffs_delta"] == 1.0 and e["cohen_d"] == pytest.approx(3.0)
+    assert e["hedges_g"] == pytest.approx(3.0 * (1 - 3 / 15))
+
+
+def test_curve_summaries_match_spectrum(basis):
+    rng = np.random.default_rng(5)
+    u, _ = _signal(basis, rng, 1.0)
+    spec = us.spectrum(basis, u)
+    s = an.curve_summaries(spec.levels, spec.level_energy[None])
+    for k in ("median_level", "peak_level", "fwhm", "auc", "total_energy"):
+        assert s[k][0] == pytest.approx(spec.summary()[k], rel=1e-10), k
+    assert an.median_level(spec.density) == spec.median_level
+
+
+def test_paired_detects_planted_median_shift(basis):
+    rng = np.random.default_rng(7)
+    recs = []
+    for i in range(10):
+        # the same cell after treatment: levels >= 3 amplified -> median level up
+        u0, c0 = _signal(basis, rng, 1.5)
+        lv = us.level_of_index(np.arange(basis.n_eigenpairs))
+        c1 = c0.copy()
+        c1[lv >= 3] *= 3.0
+        recs.append({"cell": f"c{i}", "condition": "before", "spectrum": us.spectrum(basis, u0)})
+        recs.append({"cell": f"c{i}", "condition": "after",
+                     "spectrum": us.spectrum(basis, basis.eigenvectors @ c1)})
+    recs.append({"cell": "lonely", "condition": "before", "spectrum": us.spectrum(basis, u0)})
+    df = an.tidy_table(recs)
+    pc = an.paired_comparison(df, "before", "after", n_boot=500, seed=0)
+    assert pc.n_up >= 9 and pc.n_down == 0 and pc.n_up + pc.n_same == 10
+    assert pc.p_permutation < 0.01 and pc.p_wilcoxon < 0.01
+    assert pc.unpaired == ["lonely"]
+    # energy raised at high levels: the mean difference curve and its band are positive there
+    hi = pc.levels >= 3
+    assert np.all(pc.ci_low[hi] > 0) and np.all(pc.ci_low <= pc.mean_diff + 1e-12)
+    np.testing.assert_allclose(pc.mean_diff[~hi], 0, atol=1e-9)
+    assert np.all(pc.auc_after > pc.auc_before)
+    assert list(pc.table().columns)[:4] == ["cell", "median_before", "median_after", "shift"]
+    # no shift: not significant
+    same = df[df.condition == "before"].assign(condition="after")
+    pc0 = an.paired_comparison(pd.concat([df[df.condition == "before"], same]), "before", "after")
+    assert pc0.n_same == 11 and pc0.p_permutation == 1.0
+    with pytest.raises(ValueError, match="both"):
+        an.paired_comparison(df.assign(cell=df.cell + df.condition), "before", "after")
+
+
+def test_pca_matches_covariance_eigendecomposition():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((40, 5)) @ np.diag([5.0, 3.0, 1.0, 0.5, 0.1])
+    p = an.pca(X, 3)
+    w, v = np.linalg.eigh(np.cov(X.T))
+    np.testing.assert_allclose(p.explained_variance, w[::-1][:3], rtol=1e-10)
+    for j in range(3):
+        assert abs(abs(p.components[j] @ v[:, ::-1][:, j]) - 1) < 1e-8
+    np.testing.assert_allclose(p.transform(X), p.scores, atol=1e-10)
+
+
+def test_silhouette_small_example():
+    X = np.array([[0.0], [1.0], [10.0], [12.0]])
+    s = an.silhouette_samples(X, [0, 0, 1, 1])
+    # point 0: a = 1, b = mean(10, 12) = 11 -> (11 - 1) / 11
+    assert s[0] == pytest.approx(10 / 11)
+    assert s[3] == pytest.approx((np.mean([12, 11]) - 2) / np.mean([12, 11]))
+
+
+def test_kmeans_silhouette_finds_three_patterns(basis):
+    rng = np.random.default_rng(2)
+    recs = []
+    lv = us.level_of_index(np.arange(basis.n_eigenpairs))
+    for j, centre in enumerate((2, 4, 7)):  # three spatial scales, like polka-dot patterns
+        for i in range(6):
+            c = rng.standard_normal(basis.n_eigenpairs) * np.exp(-0.5 * (lv - centre) ** 2)
+            c[0] = 5.0
+            u = basis.eigenvectors @ c
+            recs.append({"cell": f"p{j}_{i}", "condition": f"pattern{j}",
+                         "spectrum": us.spectrum(basis, u)})
+    res = an.cluster_spectra(an.tidy_table(recs), seed=0)
+    assert res.k == 3
+    ct = pd.crosstab(res.index["condition"], res.index["cluster"])
+    assert (ct.to_numpy() > 0).sum() == 3  # each pattern is one cluster
+    assert set(res.silhouette) <= set(range(2, 11))
+    lab, cent, inertia = an.kmeans(res.pca.scores, 3, seed=4)
+    lab2, _, inertia2 = an.kmeans(res.pca.scores, 3, seed=4)
+    assert np.array_equal(lab, lab2) and inertia == inertia2  # seeded
+
+
+def test_time_lapse_spectrogram_and_course(basis):
+    rng = np.random.default_rng(3)
+    recs = []
+    for t in range(6):
+        u, _ = _signal(basis, rng, 3.0 - 0.5 * t)  # less and less polarized
+        recs.append({"cell": "c1", "condition": "ctl", "time": t,
+                     "spectrum": us.spectrum(basis, u)})
+    recs.append({"cell": "c2", "condition": "ctl", "time": 0,
+                 "spectrum": us.spectrum(basis, _signal(basis, rng, 1.0)[0])})
+    df = an.tidy_table(recs)
+    sg = an.spectrogram(df)
+    assert sg.cell == "c1" and sg.values.shape == (L + 1, 6)
+    np.testing.assert_allclose(sg.values.sum(axis=0), 1.0)
+    tc = an.time_course(df)
+    c1 = tc[tc.cell == "c1"]
+    assert list(c1["time"]) == list(range(6))
+    assert c1["median_level"].iloc[-1] > c1["median_level"].iloc[0]
+    fig = plots.plot_time(df)
+    assert len(fig.axes) >= 2
+
+
+def test_table_checks(basis):
+    df = _population(basis, 3, 3)
+    with pytest.raises(ValueError, match="lacks the columns"):
+        an.compare_groups(df.drop(columns="density"))
+    two = pd.concat([df, df.assign(channel="1")])
+    with pytest.raises(ValueError, match="several channels"):
+        an.compare_groups(two)
+    assert an.compare_groups(two, channel="1").curves["A"].n == 3
+    with pytest.raises(ValueError, match="name the two"):
+        an.compare_groups(pd.concat([df, df.assign(condition="C")]))
+
+
+def test_plots_render(basis, tmp_path):
+    df = _population(basis, 4, 4)
+    comp = an.compare_groups(df, n_permutations=199)
+    figs = {
+        "groups": plots.plot_groups(comp),
+        "paired": plots.plot_paired(df.assign(cell=df.cell.str[1:]), "A", "B"),
+        "pca": plots.plot_pca(df),
+    }
+    for name, fig in figs.items():
+        p = plots.save_figure(fig, tmp_path / f"{name}.png")
+        assert p.read_bytes()[:4] == b"\x89PNG"
+    svg = plots.save_figure(figs["groups"], tmp_path / "g.svg")
+    assert b"<svg" in svg.read_bytes()
+    with pytest.raises(FileExistsError):
+        plots.save_figure(figs["groups"], tmp_path / "g.svg")
+    with pytest.raises(ValueError, match="format"):
+        plots.save_figure(figs["groups"], tmp_path / "g.jpg")
+    # drawing into an existing figure (the napari widget's canvas) replaces its content
+    again = plots.plot_groups(df, fig=figs["pca"])
+    assert again is figs["pca"] and len(again.axes) == 1
