@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .spectrum import _fwhm, median_level
+
 __all__ = [
     "SUMMARY_METRICS",
     "tidy_table",
@@ -183,19 +185,7 @@ def spectra_matrix(spectra, *, value: str = "density", channel=None, time=None, 
     return index.reset_index(drop=True), levels, wide.to_numpy(dtype=float)
 
 
-def median_level(density: np.ndarray) -> np.ndarray:
-    """First level at which the cumulative density reaches half its total (rows of ``density``)."""
-    d = np.atleast_2d(np.asarray(density, float))
-    c = np.cumsum(d, axis=1)
-    tot = c[:, -1:]
-    out = (c < 0.5 * tot * (1 - 1e-12)).sum(axis=1)
-    out[tot[:, 0] <= 0] = 0
-    return out if np.ndim(density) > 1 else int(out[0])
-
-
 def _fwhm_rows(d: np.ndarray) -> np.ndarray:
-    from .spectrum import _fwhm
-
     return np.array([_fwhm(r) for r in d])
 
 

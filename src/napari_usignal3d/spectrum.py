@@ -18,6 +18,7 @@ __all__ = [
     "reconstruction_error",
     "project",
     "check_signal",
+    "median_level",
 ]
 
 
@@ -100,10 +101,7 @@ class Spectrum:
     @property
     def median_level(self) -> int:
         """First level at which the cumulative density reaches 1/2."""
-        c = np.cumsum(self.density)
-        if c[-1] <= 0:
-            return 0
-        return int(np.searchsorted(c, 0.5 * c[-1] * (1 - 1e-12)))
+        return median_level(self.density)
 
     @property
     def fwhm(self) -> float:
@@ -155,6 +153,19 @@ class Spectrum:
 
         with atomic_path(path, overwrite=overwrite) as tmp:
             self.to_frame().to_csv(tmp, index=False)
+
+
+def median_level(density: np.ndarray):
+    """First level at which the cumulative density reaches half its total (0 for all zeros).
+
+    ``density`` is (L+1,) or (n, L+1); returns an int or an (n,) int array.
+    """
+    d = np.atleast_2d(np.asarray(density, float))
+    c = np.cumsum(d, axis=1)
+    tot = c[:, -1:]
+    out = (c < 0.5 * tot * (1 - 1e-12)).sum(axis=1)
+    out[tot[:, 0] <= 0] = 0
+    return out if np.ndim(density) > 1 else int(out[0])
 
 
 def _fwhm(d: np.ndarray) -> float:
