@@ -1,0 +1,171 @@
+"""Make the README screenshots of the napari plugin (docs/screenshots/*.png).
+
+Runs the whole workflow on the synthetic blebby cell and the dotted sample shapes, driving
+the widgets as a user would, and saves a screenshot of the napari window after each step::
+
+    xvfb-run -s "-screen 0 1600x1000x24" python scripts/make_screenshots.py
+    python scripts/make_screenshots.py --out docs/screenshots --overwrite
+
+Needs a display (a real one or Xvfb) and an OpenGL driver (Mesa's llvmpipe is fine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+PLUGIN = "napari-usignal3d"
+
+
+def _wait(app, widget, timeout_s: float = 300.0) -> None:
+    t0 = time.perf_counter()
+    while widget.task.running:
+        app.processEvents()
+        time.sleep(0.01)
+        if time.perf_counter() - t0 > timeout_s:
+            raise TimeoutError(f"{widget.title} did not finish in {timeout_s} s")
+    if widget.task.last_error is not None:
+        raise RuntimeError(f"{widget.title}: {widget.task.last_error}")
+    for _ in range(20):
+        app.processEvents()
+        time.sleep(0.01)
+
+
+def _save(viewer, app, path: Path, overwrite: bool) -> None:
+    from imageio.v3 import imwrite
+
+    from napari_usignal3d.files import atomic_path
+
+    for _ in range(30):
+        app.processEvents()
+        time.sleep(0.01)
+    img = viewer.screenshot(canvas_only=False, flash=False)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        imwrite(tmp, img, extension=".png")
+    print(f"wrote {path} {img.shape[1]}x{img.shape[0]}")
+
+
+def _close_docks(viewer) -> None:
+    for name in list(viewer.window.dock_widgets):
+        viewer.window.remove_dock_widget(viewer.window.dock_widgets[name])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs"
+                   / "screenshots")
+    p.add_argument("--overwrite", action="store_true", help="replace existing screenshots")
+    p.add_argument("--size", type=int, nargs=2, default=(1500, 900), metavar=("W", "H"))
+    args = p.parse_args(argv)
+
+    import os
+    import tempfile
+
+    import napari
+    from qtpy.QtWidgets import QApplication
+
+    from napari_usignal3d._napari import _layers as L
+
+    # a private basis cache, so the screenshots show a real computation every time
+    cache = tempfile.TemporaryDirectory(prefix="usignal3d-shots-")
+    os.environ["USIGNAL3D_CACHE"] = cache.name
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    viewer = napari.Viewer(title="napari-usignal3d", show=True)
+    viewer.window._qt_window.resize(*args.size)
+    app = QApplication.instance()
+    save = lambda name: _save(viewer, app, out / f"{name}.png", args.overwrite)  # noqa: E731
+
+    # 1. image -> surface
+    viewer.open_sample(PLUGIN, "blebby_cell_image")
+    viewer.dims.ndisplay = 3
+    _, w = viewer.window.add_plugin_dock_widget(PLUGIN, "Cell surface from image")
+    w.image.value = viewer.layers["membrane"]
+    w.target_vertices.value = 6000
+    w.run()
+    _wait(app, w)
+    surf = w.surface_layer
+    viewer.layers["reporter"].visible = False
+    getattr(viewer, "scene", viewer).camera.angles = (10, -30, 60)
+    save("surface_from_image")
+
+    # 2. intensity of the reporter channel
+    _, mi = viewer.window.add_plugin_dock_widget(PLUGIN, "Measure intensity")
+    mi.reset_choices()
+    mi.surface.value = surf
+    mi.image.value = viewer.layers["reporter"]
+    mi.mask.value = viewer.layers["membrane mask"]
+    mi.radius.value = 0.5
+    mi.run()
+    _wait(app, mi)
+    viewer.layers["membrane"].visible = False
+    save("measure_intensity")
+    _close_docks(viewer)
+
+    # 3. harmonics: spectrum, eigenvalues, pyramid, eigenvectors
+    _, h = viewer.window.add_plugin_dock_widget(PLUGIN, "Cellular harmonics")
+    h.reset_choices()
+    h.surface.value = surf
+    h.signal.value = "reporter"
+    h.max_level.value = 20
+    h.run()
+    _wait(app, h)
+    save("harmonics_spectrum")
+    h.tabs.setCurrentWidget(h.canvases["pyramid"])
+    save("harmonics_pyramid")
+    h.eig_slider.setValue(6)
+    h.show_eigenvectors()
+    surf.visible = False
+    h.tabs.setCurrentWidget(h.canvases["eigenvalues"])
+    save("harmonics_eigenvectors")
+    viewer.layers.remove(h.eig_layer)
+    surf.visible = True
+    _close_docks(viewer)
+
+    # 4. reconstruction / band-pass
+    _, r = viewer.window.add_plugin_dock_widget(PLUGIN, "Reconstruct / filter")
+    r.reset_choices()
+    r.surface.value = surf
+    r.signal.value = "reporter"
+    r.kind.value = "low-pass"
+    r.high.value = 3
+    r.max_level.value = 20
+    r.run()
+    _wait(app, r)
+    surf.visible = False
+    save("reconstruct")
+    _close_docks(viewer)
+
+    # 5. synthetic patterns and spectra compared across shapes
+    viewer.layers.clear()
+    viewer.open_sample(PLUGIN, "sphere_polka_dots")
+    viewer.open_sample(PLUGIN, "ellipsoid_polka_dots")
+    sph, ell = viewer.layers[-2], viewer.layers[-1]
+    ell.translate = (0.0, 0.0, 14.0)
+    _, pw = viewer.window.add_plugin_dock_widget(PLUGIN, "Synthetic pattern")
+    pw.reset_choices()
+    pw.surface.value = sph
+    pw.n_dots.value = 256
+    pw.run()
+    _wait(app, pw)
+    viewer.reset_view()
+    save("synthetic_pattern")
+    _close_docks(viewer)
+    _, c = viewer.window.add_plugin_dock_widget(PLUGIN, "Compare spectra")
+    c.reset_choices()
+    for lay in (sph, ell):
+        L.show_signal(lay, "dots16")
+    c.layers.value = [sph, ell]
+    c.group_by.value = "layer"
+    c.max_level.value = 20
+    c.run()
+    _wait(app, c)
+    save("compare_spectra")
+    viewer.close()
+    cache.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,243 @@
+"""Glue between napari layers and the science core (meshes, signals, cached bases).
+
+Conventions of the Surface layers this plugin makes:
+
+- vertices are (z, y, x) micrometres (layer scale 1 in space), or (t, z, y, x) for a time-lapse,
+  where ``t`` is the time index and the frames' meshes are stacked; the frame table lives in
+  ``layer.metadata["usignal3d"]["frames"]`` as ``{t: (v0, v1, f0, f1)}``;
+- every per-vertex signal is a column of ``layer.features`` (one row per vertex); the one shown
+  as colour is ``layer.vertex_values`` and its name is ``metadata["usignal3d"]["signal"]``;
+- computed bases are cached in ``metadata["usignal3d"]["basis"]`` keyed by (mesh hash, Laplacian)
+  and spectra in ``metadata["usignal3d"]["spectra"]`` keyed by (signal, t).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from ..mesh import Mesh, MeshError, mesh_hash
+
+META = "usignal3d"
+
+
+def state(layer) -> dict:
+    """The plugin's metadata dict of a layer (created on first use)."""
+    md = layer.metadata
+    if META not in md or not isinstance(md[META], dict):
+        md[META] = {}
+    st = md[META]
+    st.setdefault("basis", {})
+    st.setdefault("spectra", {})
+    return st
+
+
+# -- meshes ------------------------------------------------------------------------------------
+@dataclass
+class Frame:
+    """One time point of a Surface layer: its mesh and where it sits in the layer's arrays."""
+
+    mesh: Mesh
+    t: int | None
+    vertex_slice: slice
+    face_slice: slice
+
+    @property
+    def hash(self) -> str:
+        return mesh_hash(self.mesh.vertices, self.mesh.faces)
+
+
+def is_timelapse(layer) -> bool:
+    return np.asarray(layer.data[0]).shape[1] == 4
+
+
+def frames_of(layer) -> dict[int, tuple[int, int, int, int]]:
+    """Frame table ``{t: (v0, v1, f0, f1)}`` of a 4D Surface layer (rebuilt if missing)."""
+    st = state(layer)
+    fr = st.get("frames")
+    if fr:
+        return {int(k): tuple(int(x) for x in v) for k, v in fr.items()}
+    v = np.asarray(layer.data[0])
+    f = np.asarray(layer.data[1])
+    t_col = np.round(v[:, 0]).astype(int)
+    out = {}
+    for t in np.unique(t_col):
+        idx = np.flatnonzero(t_col == t)
+        fsel = np.flatnonzero(np.all(t_col[f] == t, axis=1))
+        if not (np.all(np.diff(idx) == 1) and (len(fsel) == 0 or np.all(np.diff(fsel) == 1))):
+            raise MeshError(
+                "this 4D Surface layer does not store its time points as contiguous blocks;"
+                " rebuild it with the 'Cell surface from image' widget"
+            )
+        f0 = int(fsel[0]) if len(fsel) else 0
+        out[int(t)] = (int(idx[0]), int(idx[-1]) + 1, f0, f0 + len(fsel))
+    st["frames"] = out
+    return out
+
+
+def layer_time(viewer, layer) -> int | None:
+    """The time index the viewer currently shows for a 4D Surface layer (None for 3D)."""
+    if not is_timelapse(layer):
+        return None
+    world = np.asarray(viewer.dims.point, float)
+    # the layer's time axis is its first axis, right-aligned with the viewer's dims
+    ndim = viewer.dims.ndim
+    axis = ndim - layer.ndim
+    if axis < 0:
+        return int(min(frames_of(layer)))
+    t_world = world[axis]
+    t = (t_world - layer.translate[0]) / layer.scale[0]
+    keys = np.array(sorted(frames_of(layer)))
+    return int(keys[np.argmin(np.abs(keys - t))])
+
+
+def layer_frame(layer, t: int | None = None, *, validate: str = "strict") -> Frame:
+    """The mesh of a Surface layer (of time point ``t`` for a time-lapse) as a core Mesh."""
+    v = np.asarray(layer.data[0], dtype=float)
+    f = np.asarray(layer.data[1], dtype=np.int64)
+    if v.shape[1] == 3:
+        return Frame(Mesh(v, f, validate=validate, name=layer.name), None,
+                     slice(0, len(v)), slice(0, len(f)))
+    if v.shape[1] != 4:
+        raise MeshError(f"layer {layer.name!r}: vertices must be 3D or 4D (t, z, y, x)")
+    fr = frames_of(layer)
+    if t is None:
+        t = min(fr)
+    if t not in fr:
+        raise ValueError(f"layer {layer.name!r} has no mesh at time point {t}")
+    v0, v1, f0, f1 = fr[t]
+    mesh = Mesh(v[v0:v1, 1:], f[f0:f1] - v0, validate=validate, name=f"{layer.name}[t={t}]")
+    return Frame(mesh, int(t), slice(v0, v1), slice(f0, f1))
+
+
+def stack_frames(meshes: dict[int, Mesh]) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Stack per-time-point meshes into 4D (t, z, y, x) vertices, faces and a frame table."""
+    vs, fs, table = [], [], {}
+    nv = nf = 0
+    for t in sorted(meshes):
+        m = meshes[t]
+        vs.append(np.column_stack([np.full(m.n_vertices, float(t)), m.vertices]))
+        fs.append(m.faces + nv)
+        table[int(t)] = (nv, nv + m.n_vertices, nf, nf + m.n_faces)
+        nv += m.n_vertices
+        nf += m.n_faces
+    return np.concatenate(vs), np.concatenate(fs), table
+
+
+def frame_vertices_for_display(frame: Frame) -> np.ndarray:
+    """Vertices of a frame as they sit in its source layer (with the t column if 4D)."""
+    if frame.t is None:
+        return frame.mesh.vertices
+    return np.column_stack([np.full(frame.mesh.n_vertices, float(frame.t)), frame.mesh.vertices])
+
+
+# -- signals -----------------------------------------------------------------------------------
+def signal_names(layer) -> list[str]:
+    """Names of the per-vertex signals a Surface layer holds."""
+    cols = []
+    feats = layer.features
+    if feats is not None and len(feats.columns):
+        for c in feats.columns:
+            if np.issubdtype(np.asarray(feats[c]).dtype, np.number):
+                cols.append(str(c))
+    return cols
+
+
+def get_signal(layer, name: str | None = None) -> np.ndarray:
+    """A named signal of the layer (default: the one shown), as float64 of length N."""
+    n = len(layer.data[0])
+    if name is None:
+        name = state(layer).get("signal")
+    if name is not None and name in signal_names(layer):
+        return np.asarray(layer.features[name], dtype=float)
+    vals = np.asarray(layer.vertex_values, dtype=float)
+    if vals.ndim != 1 or len(vals) != n:
+        raise ValueError(
+            f"layer {layer.name!r} shows values of shape {vals.shape}; pick one signal"
+            " with one value per vertex"
+        )
+    return vals
+
+
+def set_signal(layer, name: str, values, *, show: bool = True, rows: slice | None = None) -> None:
+    """Store a per-vertex signal as a feature column (optionally only for ``rows``) and show it."""
+    n = len(layer.data[0])
+    values = np.asarray(values, dtype=float)
+    feats = layer.features
+    df = pd.DataFrame(feats).copy() if feats is not None and len(feats) == n else pd.DataFrame(
+        index=range(n)
+    )
+    if rows is None:
+        if values.shape != (n,):
+            raise ValueError(f"signal {name!r} has shape {values.shape}, expected ({n},)")
+        col = values
+    else:
+        col = np.asarray(df[name], float).copy() if name in df else np.full(n, np.nan)
+        col[rows] = values
+    df[name] = col
+    layer.features = df
+    # a signal is only a spectrum invalidation for itself
+    st = state(layer)
+    st["spectra"] = {k: v for k, v in st["spectra"].items() if k[0] != name}
+    if show:
+        show_signal(layer, name)
+
+
+def show_signal(layer, name: str) -> None:
+    """Colour the surface by the signal ``name``."""
+    vals = np.asarray(layer.features[name], dtype=float)
+    state(layer)["signal"] = name
+    shown = np.where(np.isfinite(vals), vals, 0.0)
+    layer.vertex_values = shown
+    finite = vals[np.isfinite(vals)]
+    if finite.size and np.ptp(finite) > 0:
+        layer.contrast_limits = (float(finite.min()), float(finite.max()))
+
+
+def surface_layer_data(mesh: Mesh, *, values: dict | None = None, name: str,
+                       colormap: str = "viridis", translate=None, t: int | None = None,
+                       metadata: dict | None = None):
+    """A napari LayerData tuple for a core Mesh (signals as features, the first one shown)."""
+    signals = dict(mesh.values)
+    signals.update(values or {})
+    v = mesh.vertices if t is None else np.column_stack(
+        [np.full(mesh.n_vertices, float(t)), mesh.vertices]
+    )
+    shown = next(iter(signals.values())) if signals else np.ones(mesh.n_vertices)
+    md = {META: {"basis": {}, "spectra": {}, "signal": next(iter(signals), None)}}
+    md[META].update(metadata or {})
+    kw = {
+        "name": name,
+        "colormap": colormap,
+        "metadata": md,
+        "features": pd.DataFrame({k: np.asarray(a, float) for k, a in signals.items()})
+        if signals else None,
+    }
+    if translate is not None:
+        kw["translate"] = translate
+    return (v, mesh.faces, np.asarray(shown, float)), kw, "surface"
+
+
+# -- bases -------------------------------------------------------------------------------------
+def cached_basis(layer, frame: Frame, laplacian: str, max_level: int):
+    """A cached basis of ``frame`` with at least ``max_level`` levels, truncated, or None."""
+    b = state(layer)["basis"].get((frame.hash, laplacian))
+    if b is None or b.max_level < max_level:
+        return None
+    return b if b.max_level == max_level else b.truncated(max_level)
+
+
+def best_basis(layer, frame: Frame):
+    """The cached basis of ``frame`` with the most levels (any Laplacian), or None."""
+    h = frame.hash
+    cands = [b for (key, _lap), b in state(layer)["basis"].items() if key == h]
+    return max(cands, key=lambda b: b.max_level) if cands else None
+
+
+def store_basis(layer, frame: Frame, basis) -> None:
+    key = (frame.hash, basis.laplacian)
+    old = state(layer)["basis"].get(key)
+    if old is None or old.max_level <= basis.max_level:
+        state(layer)["basis"][key] = basis
