@@ -103,9 +103,205 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+# -- batch ----------------------------------------------------------------------------------
+def _add_batch(sub) -> None:
+    p = sub.add_parser(
+        "batch",
+        help="analyse many cells (images or meshes with values) in parallel, resumably",
+        description="Every input goes through the pipeline; per-cell results go to"
+        " OUTPUT/cells/, tidy tables to OUTPUT/spectra.parquet (+ .csv) and OUTPUT/summary.*."
+        " Re-running into the same folder skips finished cells.",
+    )
+    p.add_argument("inputs", nargs="+", help='files, folders or quoted globs ("data/**/*.tif")')
+    p.add_argument("-o", "--output", required=True, help="results folder")
+    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument("--channel", type=int, action="append",
+                   help="image channel to measure (repeatable; default: all)")
+    p.add_argument("--surface-channel", type=int, help="image channel to segment")
+    p.add_argument("--signal", action="append",
+                   help="mesh inputs: per-vertex field to analyse (repeatable; default: all)")
+    p.add_argument("--voxel-size", type=float, nargs=3, metavar=("DZ", "DY", "DX"),
+                   help="voxel size in um when the files lack it")
+    p.add_argument("--sampling-radius", type=float, default=1.0, help="um (default 1)")
+    p.add_argument("--laplacian", choices=["cotan", "robust"], default="cotan")
+    p.add_argument("--conditions", help="CSV with columns file, condition[, cell][, time]"
+                   " (default: conditions from folder names)")
+    p.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786)")
+    p.add_argument("--workers", type=int, help="local worker processes (default: all cores;"
+                   " 1 = serial, no Dask)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="recompute finished cells (and cells computed with other parameters)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _cmd_batch(args) -> int:
+    from .batch import batch
+
+    if args.scheduler and args.workers:
+        raise CLIError("--scheduler and --workers exclude each other (the scheduler owns workers)")
+    params = {
+        "max_level": args.max_level, "laplacian": args.laplacian,
+        "sampling_radius_um": args.sampling_radius,
+    }
+    for key, val in (("channel", args.channel), ("signal", args.signal),
+                     ("surface_channel", args.surface_channel),
+                     ("voxel_size_um", args.voxel_size)):
+        if val is not None:
+            params[key] = val
+    try:
+        res = batch(
+            args.inputs, params, output_dir=args.output, client=args.scheduler,
+            workers=args.workers, conditions=args.conditions, overwrite=args.overwrite,
+            progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr),
+        )
+    except ImportError as exc:  # Dask missing: say how to install it or run serially
+        raise CLIError(str(exc)) from exc
+    print(
+        f"{res.output_dir}: {res.n_total} cell tasks, {res.n_computed} computed,"
+        f" {res.n_skipped} already done, {res.n_failed} failed ({res.seconds:.1f} s)"
+    )
+    for path in res.files.values():
+        print(f"wrote {path}")
+    if res.n_failed:
+        print(f"see {res.output_dir / 'errors.json'} for the failed cells", file=sys.stderr)
+    return 1 if res.n_failed else 0
+
+
+# -- plot -----------------------------------------------------------------------------------
+def _add_plot(sub) -> None:
+    p = sub.add_parser("plot", help="figures of batch results: groups, paired, pca, time")
+    p.add_argument("results", help="results folder of `usignal3d batch` (or a spectra table)")
+    p.add_argument("--kind", required=True, choices=["groups", "paired", "pca", "time"])
+    p.add_argument("-o", "--output", required=True, help="figure file (.png, .svg or .pdf)")
+    p.add_argument("--value", choices=["density", "energy"],
+                   help="curve to draw (default: density; energy for paired differences)")
+    p.add_argument("--channel", help="channel to use when the results hold several")
+    p.add_argument("--time", type=int, help="time point (groups/paired/pca; default: all)")
+    p.add_argument("--a", help="groups: first condition")
+    p.add_argument("--b", help="groups: second condition")
+    p.add_argument("--before", help="paired: condition before treatment")
+    p.add_argument("--after", help="paired: condition after treatment")
+    p.add_argument("--cell", help="time: cell to draw (default: the longest time-lapse)")
+    p.add_argument("--condition", help="time: condition of that cell")
+    p.add_argument("--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing figure")
+
+
+def _cmd_plot(args) -> int:
+    from .plots import FIGURE_FORMATS, plot_results, save_figure
+
+    out = Path(args.output)
+    if out.suffix.lower() not in FIGURE_FORMATS:
+        raise CLIError(f"{out}: use a figure file ending in {', '.join(FIGURE_FORMATS)}")
+    if out.exists() and not args.overwrite:
+        raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    kw = {"value": args.value, "channel": args.channel}
+    if args.kind == "groups":
+        kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed)
+    elif args.kind == "paired":
+        kw.update(before=args.before, after=args.after, time=args.time, seed=args.seed)
+    elif args.kind == "pca":
+        kw.update(time=args.time, seed=args.seed)
+    else:
+        kw.update(cell=args.cell, condition=args.condition)
+    fig = plot_results(args.results, args.kind, **kw)
+    save_figure(fig, out, overwrite=args.overwrite)
+    print(f"wrote {out}")
+    return 0
+
+
+# -- check / repair -------------------------------------------------------------------------
+def _add_check(sub) -> None:
+    p = sub.add_parser(
+        "check", help="diagnose a mesh file (exit 1 when it is not a closed oriented manifold)"
+    )
+    p.add_argument("mesh", help="mesh file (.ply/.obj/.off/.stl/.vtk/.vtu)")
+
+
+def _cmd_check(args) -> int:
+    from .mesh_io import load_mesh
+
+    mesh = load_mesh(args.mesh, validate="none")
+    rep = mesh.report
+    print(f"{args.mesh}: {rep}")
+    return 0 if rep.ok else 1
+
+
+def _add_repair(sub) -> None:
+    p = sub.add_parser("repair", help="repair a mesh file (merge, clean, orient, close holes)")
+    p.add_argument("mesh", help="mesh file (.ply/.obj/.off/.stl/.vtk/.vtu)")
+    p.add_argument("-o", "--output", required=True, help="repaired mesh file")
+    p.add_argument("--merge-tol", type=float, default=0.0,
+                   help="merge vertices closer than this (um; default: exact duplicates)")
+    p.add_argument("--max-hole-edges", type=int, default=100,
+                   help="close holes with at most this many edges (default 100)")
+    p.add_argument("--keep-holes", action="store_true", help="do not close holes")
+    p.add_argument("--all-components", action="store_true",
+                   help="keep every component (default: the largest)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+
+
+def _cmd_repair(args) -> int:
+    from .mesh_io import load_mesh, save_mesh
+    from .repair import repair_mesh
+
+    out = Path(args.output)
+    if out.exists() and not args.overwrite:
+        raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    mesh = load_mesh(args.mesh, validate="none")
+    fixed, rep = repair_mesh(
+        mesh, merge_tol_um=args.merge_tol, close_holes=not args.keep_holes,
+        max_hole_edges=args.max_hole_edges, keep_largest=not args.all_components,
+    )
+    if fixed.n_faces == 0:
+        raise CLIError(f"{args.mesh}: nothing is left after repair ({'; '.join(rep.actions)})")
+    save_mesh(out, fixed, overwrite=args.overwrite)
+    print(f"{out}: {rep}")
+    if not rep.ok:
+        print(f"warning: {out} still has problems: {'; '.join(rep.after.problems)}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+# -- validate -------------------------------------------------------------------------------
+def _add_validate(sub) -> None:
+    p = sub.add_parser(
+        "validate",
+        help="reproduce the paper's polka-dot validation (Fig. 3, Supp. 3-8) as a report",
+    )
+    p.add_argument("-o", "--output", required=True, help="report folder (report.md + PNG/CSV)")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster run (smoke test)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing report")
+
+
+def _cmd_validate(args) -> int:
+    import time
+
+    from .validation import REPORT_NAME, run_validation
+
+    t0 = time.perf_counter()
+    result = run_validation(
+        args.output, quick=args.quick, overwrite=args.overwrite,
+        progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+    )
+    print(result.summary_table())
+    n_pass = sum(c.passed for c in result.checks)
+    print(
+        f"{Path(args.output) / REPORT_NAME}: {n_pass}/{len(result.checks)} criteria pass"
+        f" ({time.perf_counter() - t0:.0f} s)"
+    )
+    return 0 if result.passed else 1
+
+
 COMMANDS: dict[str, tuple[Callable, Callable]] = {
     "spectrum": (_add_spectrum, _cmd_spectrum),
     "demo": (_add_demo, _cmd_demo),
+    "check": (_add_check, _cmd_check),
+    "repair": (_add_repair, _cmd_repair),
+    "batch": (_add_batch, _cmd_batch),
+    "plot": (_add_plot, _cmd_plot),
+    "validate": (_add_validate, _cmd_validate),
 }
 
 

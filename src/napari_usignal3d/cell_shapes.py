@@ -1,0 +1,472 @@
+"""Seeded generators of closed, cell-like test surfaces for the validation experiments.
+
+Every shape here is a *radial graph* over the unit sphere, ``x(d) = r(d) d`` for unit
+directions ``d`` and a smooth radius function ``r > 0``:
+
+- the body is an ellipsoid with randomly perturbed semi-axes;
+- blebs are smooth hemispherical caps (``blebby_cell_shape``);
+- filopodia are thin, long, tapered spikes (``filopodia_cell_shape``);
+- lamellipodia are flat, sheet-like fans that are thin in one direction
+  (``lamellipodia_cell_shape``).
+
+Why radial graphs: the triangulation is the spherical Delaunay triangulation (convex hull) of
+the vertex directions, and scaling every direction by a positive radius keeps each triangle's
+orientation seen from the centre, so the result is always a closed, embedded, outward-oriented
+genus-0 2-manifold, i.e. it passes :class:`~napari_usignal3d.Mesh` strict validation by
+construction.  Vertices are placed by farthest-point sampling of a dense candidate set *on the
+displaced surface* (uniform by area, also along steep protrusions), then relaxed a few times
+(umbrella step in 3D, projected back along the direction), and the radius gets a light
+smoothing at the end.  The vertex count is exactly ``n_vertices``.
+
+All lengths are micrometres; vertices are returned in (z, y, x) order like every Mesh.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import ConvexHull
+
+from .mesh import Mesh
+
+__all__ = [
+    "fibonacci_sphere",
+    "radial_mesh",
+    "sphere_shape",
+    "spheroid_shape",
+    "ellipsoid_shape",
+    "blebby_cell_shape",
+    "filopodia_cell_shape",
+    "lamellipodia_cell_shape",
+    "cell_library",
+    "MORPHOLOGIES",
+]
+
+MORPHOLOGIES = ("blebs", "filopodia", "lamellipodia")
+
+RadiusFunction = Callable[[np.ndarray], np.ndarray]
+
+
+# -- triangulation of radial graphs ---------------------------------------------------------
+def fibonacci_sphere(n_points: int) -> np.ndarray:
+    """``n_points`` nearly uniform unit vectors (x, y, z) on the sphere (Fibonacci lattice)."""
+    n = int(n_points)
+    if n < 4:
+        raise ValueError(f"n_points must be >= 4, got {n_points}")
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    phi = np.pi * (1.0 + 5**0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _hull_faces(directions: np.ndarray) -> np.ndarray:
+    """Spherical Delaunay triangulation of unit vectors, faces oriented outward."""
+    f = ConvexHull(directions).simplices.astype(np.int64)
+    p = directions[f]
+    det = np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2]))
+    f[det < 0] = f[det < 0][:, ::-1]
+    return np.ascontiguousarray(f)
+
+
+def _umbrella_matrix(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """Row-normalised vertex adjacency (mean of the 1-ring)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(float)
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return sp.diags(1.0 / deg) @ adj
+
+
+def _farthest_points(x: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Indices of ``n`` rows of ``x`` chosen by Euclidean farthest-point sampling."""
+    cols = [np.ascontiguousarray(x[:, k]) for k in range(x.shape[1])]
+    chosen = np.empty(n, dtype=np.int64)
+    d = np.full(len(x), np.inf)
+    tmp = np.empty(len(x))
+    acc = np.empty(len(x))
+    j = int(start)
+    for k in range(n):
+        chosen[k] = j
+        # column-wise squared distances: ~10x faster than a row-wise reduction
+        np.subtract(cols[0], cols[0][j], out=acc)
+        np.multiply(acc, acc, out=acc)
+        for c in cols[1:]:
+            np.subtract(c, c[j], out=tmp)
+            np.multiply(tmp, tmp, out=tmp)
+            acc += tmp
+        np.minimum(d, acc, out=d)
+        j = int(np.argmax(d))
+    return chosen
+
+
+def radial_mesh(
+    radius_fn: RadiusFunction,
+    n_vertices: int = 3000,
+    *,
+    relax_iterations: int = 3,
+    smoothing_steps: int = 1,
+    oversample: int = 8,
+    name: str | None = None,
+) -> Mesh:
+    """Closed genus-0 mesh of the radial graph ``x(d) = radius_fn(d) d``.
+
+    Parameters
+    ----------
+    radius_fn : callable
+        Maps (M, 3) unit directions (x, y, z) to (M,) radii in micrometres (must be > 0).
+    n_vertices : int
+        Exact number of vertices (>= 12).
+    relax_iterations : int
+        Umbrella relaxation steps (each followed by a re-triangulation) that even out the
+        triangles on steep protrusions.
+    smoothing_steps : int
+        Light smoothing of the radius over the final mesh (each step moves a vertex's radius
+        halfway to the mean of its neighbours).
+    oversample : int
+        Candidate directions per vertex for the area-uniform farthest-point sampling; 1 skips
+        it (a Fibonacci lattice, then the relaxation only: fast for large, mildly bumpy
+        shapes, since the sampling costs ``O(n_vertices^2 * oversample)``).
+    name : str, optional
+
+    Returns
+    -------
+    Mesh
+        Vertices (z, y, x) in micrometres, centred on the origin of ``radius_fn``; validated
+        strictly (closed, manifold, outward oriented).
+    """
+    n = int(n_vertices)
+    if n < 12:
+        raise ValueError(f"n_vertices must be >= 12, got {n_vertices}")
+
+    def radii(d: np.ndarray) -> np.ndarray:
+        r = np.asarray(radius_fn(d), dtype=float)
+        if r.shape != (len(d),) or not np.all(np.isfinite(r)) or r.min() <= 0:
+            raise ValueError("radius_fn must return one finite, positive radius per direction")
+        return r
+
+    if int(oversample) <= 1:
+        d = fibonacci_sphere(n)
+    else:
+        cand = fibonacci_sphere(int(oversample) * n)
+        pts = radii(cand)[:, None] * cand
+        d = cand[_farthest_points(pts, n)]
+    f = _hull_faces(d)
+    for _ in range(int(relax_iterations)):
+        x = radii(d)[:, None] * d
+        c = _umbrella_matrix(f, n) @ x
+        d = c / np.linalg.norm(c, axis=1, keepdims=True)
+        f = _hull_faces(d)
+    r = radii(d)
+    if smoothing_steps:
+        um = _umbrella_matrix(f, n)
+        for _ in range(int(smoothing_steps)):
+            r = 0.5 * r + 0.5 * (um @ r)
+    x = r[:, None] * d
+    # (x, y, z) outward orientation is kept when the columns are reversed to (z, y, x).
+    return Mesh(x[:, ::-1], f, name=name)
+
+
+# -- bodies ---------------------------------------------------------------------------------
+def _ellipsoid_radius(semi_axes_xyz: np.ndarray) -> RadiusFunction:
+    a = np.asarray(semi_axes_xyz, dtype=float)
+
+    def fn(d: np.ndarray) -> np.ndarray:
+        return 1.0 / np.sqrt(np.sum((d / a) ** 2, axis=1))
+
+    return fn
+
+
+def sphere_shape(n_vertices: int = 3000, radius_um: float = 5.0) -> Mesh:
+    """Sphere of radius ``radius_um`` with exactly ``n_vertices`` nearly uniform vertices."""
+    return radial_mesh(
+        lambda d: np.full(len(d), float(radius_um)), n_vertices, relax_iterations=0,
+        smoothing_steps=0, oversample=1, name="sphere",
+    )
+
+
+def ellipsoid_shape(semi_axes_um=(4.0, 5.0, 7.0), n_vertices: int = 3000) -> Mesh:
+    """Ellipsoid with semi-axes (a_z, a_y, a_x) in um, vertices uniform by area."""
+    ax = np.asarray(semi_axes_um, dtype=float)
+    if ax.shape != (3,) or ax.min() <= 0:
+        raise ValueError(f"semi_axes_um must be three positive lengths, got {semi_axes_um}")
+    return radial_mesh(_ellipsoid_radius(ax[::-1]), n_vertices, relax_iterations=2,
+                       smoothing_steps=0, name="ellipsoid")
+
+
+def spheroid_shape(
+    eccentricity: float, *, equivalent_radius_um: float = 5.0, n_vertices: int = 3000,
+    oblate: bool = False,
+) -> Mesh:
+    """Prolate (or oblate) spheroid of a given eccentricity and the volume of a sphere.
+
+    Parameters
+    ----------
+    eccentricity : float
+        ``e = sqrt(1 - b^2 / a^2)`` in [0, 1) with ``a`` the long and ``b`` the short semi-axis.
+    equivalent_radius_um : float
+        Radius of the sphere of equal volume.
+    n_vertices : int
+    oblate : bool
+        Two long axes and one short one (a flattened cell) instead of one long axis.
+    """
+    e = float(eccentricity)
+    if not 0.0 <= e < 1.0:
+        raise ValueError(f"eccentricity must be in [0, 1), got {eccentricity}")
+    q = np.sqrt(1.0 - e * e)  # b / a
+    R = float(equivalent_radius_um)
+    if oblate:  # a a b = R^3
+        a = R / q ** (1 / 3)
+        axes = (q * a, a, a)
+    else:  # a b b = R^3
+        a = R / q ** (2 / 3)
+        axes = (q * a, q * a, a)
+    m = ellipsoid_shape(axes, n_vertices)
+    m.name = f"spheroid_e{e:.2f}{'_oblate' if oblate else ''}"
+    return m
+
+
+# -- cell-like shapes -----------------------------------------------------------------------
+def _random_directions(rng: np.random.Generator, n: int, min_angle_rad: float) -> np.ndarray:
+    """``n`` random unit vectors at least ``min_angle_rad`` apart (relaxed when crowded)."""
+    out: list[np.ndarray] = []
+    angle = float(min_angle_rad)
+    tries = 0
+    while len(out) < n:
+        v = rng.normal(size=3)
+        v /= np.linalg.norm(v)
+        if all(np.arccos(np.clip(v @ w, -1, 1)) >= angle for w in out):
+            out.append(v)
+            tries = 0
+        else:
+            tries += 1
+            if tries > 200:  # too crowded for this angle: accept closer neighbours
+                angle *= 0.9
+                tries = 0
+    return np.array(out).reshape(-1, 3)
+
+
+def _body(rng: np.random.Generator, radius_um: float, variation: float) -> np.ndarray:
+    return radius_um * (1.0 + variation * rng.uniform(-1.0, 1.0, size=3))
+
+
+def _check_positive(**kw) -> None:
+    for k, v in kw.items():
+        a = np.atleast_1d(np.asarray(v, dtype=float))
+        if not np.all(np.isfinite(a)) or a.min() <= 0:
+            raise ValueError(f"{k} must be positive, got {v}")
+
+
+def _range(rng: np.random.Generator, value, n: int) -> np.ndarray:
+    """A scalar (fixed) or a (low, high) range (uniform draws)."""
+    a = np.atleast_1d(np.asarray(value, dtype=float))
+    if a.size == 1:
+        return np.full(n, float(a[0]))
+    if a.size != 2 or a[0] > a[1]:
+        raise ValueError(f"expected a number or a (low, high) range, got {value}")
+    return rng.uniform(a[0], a[1], size=n)
+
+
+def blebby_cell_shape(
+    n_blebs: int = 10,
+    *,
+    radius_um: float = 5.0,
+    bleb_radius_um=(0.8, 1.6),
+    body_variation: float = 0.12,
+    n_vertices: int = 3000,
+    seed: int = 0,
+    oversample: int = 8,
+) -> Mesh:
+    """A rounded cell body covered with hemispherical blebs (like MV3 melanoma cells).
+
+    Parameters
+    ----------
+    n_blebs : int
+        Number of blebs.
+    radius_um : float
+        Mean radius of the ellipsoidal body.
+    bleb_radius_um : float or (low, high)
+        Bleb radius (the cap's base radius and height), drawn uniformly from the range.
+    body_variation : float
+        Relative random change of each body semi-axis (0.12 = up to +-12 %).
+    n_vertices : int
+    seed : int
+        Seeds the bleb positions, sizes and the body; the same seed gives the same mesh.
+    oversample : int
+        See :func:`radial_mesh` (1 is much faster for meshes of tens of thousands of vertices).
+    """
+    _check_positive(radius_um=radius_um, bleb_radius_um=bleb_radius_um)
+    rng = np.random.default_rng(seed)
+    axes = _body(rng, radius_um, body_variation)
+    nb = int(n_blebs)
+    if nb < 0:
+        raise ValueError(f"n_blebs must be >= 0, got {n_blebs}")
+    b = _range(rng, bleb_radius_um, nb)
+    w = b / radius_um  # angular base radius
+    centres = _random_directions(rng, nb, 1.6 * float(np.median(w)) if nb else 0.0)
+    body = _ellipsoid_radius(axes)
+
+    def fn(d: np.ndarray) -> np.ndarray:
+        r0 = body(d)
+        bump = np.zeros(len(d))
+        for c, wi, bi in zip(centres, w, b):
+            t = np.arccos(np.clip(d @ c, -1.0, 1.0)) / wi
+            # (1 - t^2)^1.5: a cap with a round top that meets the body with zero slope
+            bump = np.maximum(bump, bi * np.clip(1.0 - t * t, 0.0, None) ** 1.5)
+        return r0 + bump
+
+    return radial_mesh(fn, n_vertices, oversample=oversample, name=f"blebs_{seed}")
+
+
+def filopodia_cell_shape(
+    n_filopodia: int = 8,
+    *,
+    radius_um: float = 5.0,
+    length_um=(3.0, 6.0),
+    base_width_um: float = 1.4,
+    body_variation: float = 0.12,
+    n_vertices: int = 3000,
+    seed: int = 0,
+) -> Mesh:
+    """A cell body with thin, long, tapered spikes (like filopodia of HBEC cells).
+
+    Parameters
+    ----------
+    n_filopodia : int
+    radius_um : float
+        Mean radius of the ellipsoidal body.
+    length_um : float or (low, high)
+        Length of each spike beyond the body.
+    base_width_um : float
+        Diameter of a spike where it leaves the body (it tapers to a rounded tip).
+    body_variation : float
+    n_vertices : int
+    seed : int
+    """
+    _check_positive(radius_um=radius_um, length_um=length_um, base_width_um=base_width_um)
+    rng = np.random.default_rng(seed)
+    axes = _body(rng, radius_um, body_variation)
+    nf = int(n_filopodia)
+    if nf < 0:
+        raise ValueError(f"n_filopodia must be >= 0, got {n_filopodia}")
+    lengths = _range(rng, length_um, nf)
+    w = 0.5 * float(base_width_um) / radius_um
+    centres = _random_directions(rng, nf, 6.0 * w)
+    body = _ellipsoid_radius(axes)
+
+    def fn(d: np.ndarray) -> np.ndarray:
+        r0 = body(d)
+        spike = np.zeros(len(d))
+        for c, li in zip(centres, lengths):
+            t = np.arccos(np.clip(d @ c, -1.0, 1.0)) / w
+            # (1 - t^2)^2: smooth at the base (zero slope) and a rounded tip
+            spike = np.maximum(spike, li * np.clip(1.0 - t * t, 0.0, None) ** 2)
+        return r0 + spike
+
+    return radial_mesh(fn, n_vertices, relax_iterations=4, name=f"filopodia_{seed}")
+
+
+def lamellipodia_cell_shape(
+    n_lamellipodia: int = 1,
+    *,
+    radius_um: float = 5.0,
+    extent_um=(4.0, 6.0),
+    span_deg=(70.0, 110.0),
+    thickness_um: float = 1.2,
+    body_variation: float = 0.12,
+    n_vertices: int = 3000,
+    seed: int = 0,
+) -> Mesh:
+    """A cell body with flat, sheet-like fans (like lamellipodia of dendritic cells).
+
+    Each lamellipodium is a fan in a plane through the cell centre: it reaches ``extent_um``
+    beyond the body, spans ``span_deg`` degrees within its plane and is about
+    ``thickness_um`` thick (thinning to a rounded edge).
+
+    Parameters
+    ----------
+    n_lamellipodia : int
+    radius_um : float
+    extent_um : float or (low, high)
+    span_deg : float or (low, high)
+        Opening angle of the fan, in degrees.
+    thickness_um : float
+    body_variation : float
+    n_vertices : int
+    seed : int
+    """
+    _check_positive(radius_um=radius_um, extent_um=extent_um, span_deg=span_deg,
+                    thickness_um=thickness_um)
+    rng = np.random.default_rng(seed)
+    axes = _body(rng, radius_um, body_variation)
+    nl = int(n_lamellipodia)
+    if nl < 0:
+        raise ValueError(f"n_lamellipodia must be >= 0, got {n_lamellipodia}")
+    ext = _range(rng, extent_um, nl)
+    half_span = 0.5 * np.deg2rad(_range(rng, span_deg, nl))
+    axis_dirs = _random_directions(rng, nl, np.pi / 2)
+    frames = []
+    for c in axis_dirs:
+        t = np.cross(c, rng.normal(size=3))
+        t /= np.linalg.norm(t)
+        frames.append((c, t, np.cross(c, t)))  # axis, in-plane direction, sheet normal
+    body = _ellipsoid_radius(axes)
+
+    def fn(d: np.ndarray) -> np.ndarray:
+        r0 = body(d)
+        sheet = np.zeros(len(d))
+        for (c, t, nrm), e, hs in zip(frames, ext, half_span):
+            beta = np.arctan2(d @ t, d @ c)  # angle within the sheet plane
+            gamma = np.arcsin(np.clip(d @ nrm, -1.0, 1.0))  # angle out of the plane
+            # half-thickness (thickness / 2) at mid-extent for the (1 - s^4)^2 profile
+            g0 = 0.5 * float(thickness_um) / ((radius_um + 0.5 * e) * 0.735)
+            s = np.abs(gamma) / g0
+            across = np.clip(1.0 - s**4, 0.0, None) ** 2
+            u = np.abs(beta) / hs
+            # flat-topped fan that rounds off smoothly at its two sides
+            along = np.where(u < 0.6, 1.0, np.cos(np.clip((u - 0.6) / 0.4, 0, 1) * np.pi / 2) ** 2)
+            sheet = np.maximum(sheet, e * across * along)
+        return r0 + sheet
+
+    return radial_mesh(fn, n_vertices, relax_iterations=4, name=f"lamellipodia_{seed}")
+
+
+def cell_library(
+    n_per_morphology: int = 4,
+    *,
+    n_vertices: int = 3000,
+    radius_um: float = 5.0,
+    seed: int = 0,
+) -> list[tuple[str, str, Mesh]]:
+    """A reproducible set of generated cells, ``n_per_morphology`` of each morphology.
+
+    Shape parameters (number of blebs, filopodia, lamellipodia) vary from cell to cell and are
+    drawn from ``seed``.
+
+    Returns
+    -------
+    list of (name, morphology, Mesh)
+        ``morphology`` is one of :data:`MORPHOLOGIES`.
+    """
+    rng = np.random.default_rng(seed)
+    out: list[tuple[str, str, Mesh]] = []
+    for i in range(int(n_per_morphology)):
+        s = int(rng.integers(2**31))
+        m = blebby_cell_shape(int(rng.integers(6, 15)), radius_um=radius_um,
+                              n_vertices=n_vertices, seed=s)
+        out.append((f"blebs_{i}", "blebs", m))
+    for i in range(int(n_per_morphology)):
+        s = int(rng.integers(2**31))
+        m = filopodia_cell_shape(int(rng.integers(4, 11)), radius_um=radius_um,
+                                 n_vertices=n_vertices, seed=s)
+        out.append((f"filopodia_{i}", "filopodia", m))
+    for i in range(int(n_per_morphology)):
+        s = int(rng.integers(2**31))
+        m = lamellipodia_cell_shape(int(rng.integers(1, 3)), radius_um=radius_um,
+                                    n_vertices=n_vertices, seed=s)
+        out.append((f"lamellipodia_{i}", "lamellipodia", m))
+    for name, _, m in out:
+        m.name = name
+    return out

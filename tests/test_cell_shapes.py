@@ -1,0 +1,83 @@
+"""Generated cell-like shapes: closed genus-0 manifolds, exact vertex counts, seeded."""
+
+import numpy as np
+import pytest
+
+import napari_usignal3d as us
+from napari_usignal3d import cell_shapes as cs
+
+N_V = 600
+
+GENERATORS = [
+    ("blebs", lambda seed: cs.blebby_cell_shape(8, n_vertices=N_V, seed=seed)),
+    ("filopodia", lambda seed: cs.filopodia_cell_shape(6, n_vertices=N_V, seed=seed)),
+    ("lamellipodia", lambda seed: cs.lamellipodia_cell_shape(2, n_vertices=N_V, seed=seed)),
+    ("sphere", lambda seed: cs.sphere_shape(N_V)),
+    ("spheroid", lambda seed: cs.spheroid_shape(0.8, n_vertices=N_V)),
+]
+
+
+@pytest.mark.parametrize("name, make", GENERATORS, ids=[g[0] for g in GENERATORS])
+def test_shapes_are_closed_genus0_manifolds(name, make):
+    m = make(3)
+    rep = us.check_mesh(m.vertices, m.faces)
+    assert rep.ok, rep.problems
+    assert rep.genus == 0 and rep.n_components == 1 and rep.outward
+    assert m.n_vertices == N_V
+    assert m.volume > 0
+    # strict validation again from the raw arrays (what a user would pass around)
+    us.Mesh(m.vertices, m.faces, validate="strict")
+
+
+@pytest.mark.parametrize("name, make", GENERATORS[:3], ids=[g[0] for g in GENERATORS[:3]])
+def test_shapes_are_seeded(name, make):
+    a, b, c = make(5), make(5), make(6)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+    assert not np.allclose(a.vertices, c.vertices)
+
+
+def test_protrusions_change_the_shape():
+    body = cs.blebby_cell_shape(0, n_vertices=N_V, seed=1, body_variation=0.0)
+    r0 = np.linalg.norm(body.vertices, axis=1)
+    assert np.allclose(r0, 5.0, rtol=1e-2)  # no blebs, no variation: a sphere of 5 um
+    filo = cs.filopodia_cell_shape(4, n_vertices=N_V, seed=1, length_um=5.0, body_variation=0)
+    rf = np.linalg.norm(filo.vertices, axis=1)
+    assert rf.max() > 9.0  # spikes reach ~5 um beyond the body
+    lam = cs.lamellipodia_cell_shape(1, n_vertices=N_V, seed=1, extent_um=5.0, body_variation=0)
+    # a sheet: large extent in its plane, thin across -> much more area than the body alone
+    assert lam.area > 1.3 * body.area
+    # vertices follow the area: the protrusions get vertices, not only the body
+    assert np.mean(rf > 6.5) > 0.05
+
+
+def test_spheroid_eccentricity_and_volume():
+    e = 0.9
+    m = cs.spheroid_shape(e, equivalent_radius_um=4.0, n_vertices=1500)
+    ext = np.ptp(m.vertices, axis=0) / 2
+    a, b = ext.max(), ext.min()
+    assert np.sqrt(1 - (b / a) ** 2) == pytest.approx(e, abs=0.02)
+    assert m.volume == pytest.approx(4 / 3 * np.pi * 4.0**3, rel=0.02)
+    ob = cs.spheroid_shape(e, n_vertices=800, oblate=True)
+    ext = np.sort(np.ptp(ob.vertices, axis=0))
+    assert ext[1] == pytest.approx(ext[2], rel=0.02) and ext[0] < 0.6 * ext[2]
+
+
+def test_cell_library():
+    lib = cs.cell_library(1, n_vertices=400, seed=2)
+    assert [m for _, m, _ in lib] == list(cs.MORPHOLOGIES)
+    assert len({name for name, _, _ in lib}) == 3
+    lib2 = cs.cell_library(1, n_vertices=400, seed=2)
+    assert all(np.array_equal(a[2].vertices, b[2].vertices) for a, b in zip(lib, lib2))
+
+
+def test_bad_parameters():
+    with pytest.raises(ValueError, match="n_vertices"):
+        cs.sphere_shape(5)
+    with pytest.raises(ValueError, match="eccentricity"):
+        cs.spheroid_shape(1.0)
+    with pytest.raises(ValueError, match="positive"):
+        cs.blebby_cell_shape(3, bleb_radius_um=-1.0, n_vertices=100)
+    with pytest.raises(ValueError, match="range"):
+        cs.filopodia_cell_shape(3, length_um=(5.0, 1.0), n_vertices=100)
+    with pytest.raises(ValueError, match="positive radius"):
+        cs.radial_mesh(lambda d: -np.ones(len(d)), 50)
