@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.special import sph_harm_y
 from scipy.spatial.transform import Rotation
+from scipy.special import sph_harm_y
 
 import napari_usignal3d as us
 

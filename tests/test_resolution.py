@@ -55,7 +55,8 @@ def test_estimate_tracks_errors_measured_now():
 
 def test_10k_sphere_at_level_50_warns_with_vertex_count(no_solve):
     mesh = us.icosphere(5)
-    with pytest.warns(UserWarning, match=r"max_level=50 exceeds.*10242 vertices.*about \d+ vertices"):
+    expected = r"max_level=50 exceeds.*10242 vertices.*about \d+ vertices"
+    with pytest.warns(UserWarning, match=expected):
         with pytest.raises(_Stop):
             us.compute_basis(mesh, 50)
 

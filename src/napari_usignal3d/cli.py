@@ -330,7 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return int(run(args) or 0)
         except KeyboardInterrupt:
-            print("usignal3d: interrupted; finished outputs are kept, re-run to resume", file=sys.stderr)
+            msg = "usignal3d: interrupted; finished outputs are kept, re-run to resume"
+            print(msg, file=sys.stderr)
             return 130
         except Exception as exc:
             if args.debug or not _is_user_error(exc):

@@ -47,7 +47,9 @@ def cotan_stiffness(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
     return (off + sp.diags(diag)).tocsr()
 
 
-def lumped_mass(vertices: np.ndarray, faces: np.ndarray, *, normalize: bool = True) -> sp.dia_matrix:
+def lumped_mass(
+    vertices: np.ndarray, faces: np.ndarray, *, normalize: bool = True
+) -> sp.dia_matrix:
     """Lumped barycentric mass: each vertex gets a third of each incident triangle's area.
 
     With ``normalize=True`` (default) the matrix is divided by its trace (total area), so the

@@ -118,9 +118,11 @@ def save_mesh(
         data[k] = a
     meshio = _meshio()
     m = meshio.Mesh(mesh.vertices, [("triangle", mesh.faces.astype(np.int32))], point_data=data)
-    fmt = {".ply": "ply", ".obj": "obj", ".off": "off", ".stl": "stl", ".vtk": "vtk", ".vtu": "vtu"}[ext]
+    fmt = ext[1:]
     if data and ext in (".obj", ".off", ".stl"):
-        warnings.warn(f"{ext} files cannot hold per-vertex values; they are not written", stacklevel=2)
+        warnings.warn(
+            f"{ext} files cannot hold per-vertex values; they are not written", stacklevel=2
+        )
         m = meshio.Mesh(mesh.vertices, [("triangle", mesh.faces.astype(np.int32))])
     kwargs = {}
     if fmt in ("ply", "vtk", "stl"):

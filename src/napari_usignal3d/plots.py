@@ -53,8 +53,8 @@ def shade_unresolved(ax, resolved_level: int | None, max_level: int | None) -> N
     if resolved_level is None or max_level is None or resolved_level >= max_level:
         return
     ax.axvspan(resolved_level + 0.5, max_level + 0.5, color="0.5", alpha=0.18, lw=0, zorder=0)
-    ax.text(resolved_level + 0.7, 0.98, "not resolved by the mesh", transform=ax.get_xaxis_transform(),
-            ha="left", va="top", fontsize=7, color="0.35")
+    ax.text(resolved_level + 0.7, 0.98, "not resolved by the mesh", ha="left", va="top",
+            transform=ax.get_xaxis_transform(), fontsize=7, color="0.35")
 
 
 def _first_unresolved_level(df) -> int | None:

@@ -113,7 +113,8 @@ def geodesic_sphere_arrays(frequency: int) -> tuple[np.ndarray, np.ndarray]:
     w = np.column_stack([f_ - ij.sum(axis=1), ij[:, 0], ij[:, 1]]) / f_
     pts = np.einsum("pk,fkd->fpd", w, v0[faces0]).reshape(-1, 3)
     pts /= np.linalg.norm(pts, axis=1, keepdims=True)
-    all_faces = (tris[None, :, :] + (np.arange(len(faces0)) * len(ij))[:, None, None]).reshape(-1, 3)
+    offsets = np.arange(len(faces0)) * len(ij)
+    all_faces = (tris[None, :, :] + offsets[:, None, None]).reshape(-1, 3)
     # merge the copies of shared edge / corner points
     key = np.round(pts * 1e9).astype(np.int64)
     _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)

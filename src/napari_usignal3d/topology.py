@@ -349,13 +349,11 @@ def _check_arrays(
         p = vf[good]
         e = [p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]]
         ln = [np.linalg.norm(x, axis=1) for x in e]
-        longest = np.max(ln, axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
             # smallest angle via sin(theta_min) = 2 * area / (product of the two longest edges)
             s = np.sort(np.stack(ln, axis=1), axis=1)
             sin_min = 2 * areas[~degenerate_idx] / (s[:, 1] * s[:, 2])
         slivers = int((np.nan_to_num(sin_min) < np.sin(np.deg2rad(sliver_angle_deg))).sum())
-        del longest
 
     return MeshReport(
         n_vertices=n,
