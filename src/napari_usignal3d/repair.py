@@ -125,7 +125,11 @@ class _State:
         self.v = self.v[used]
         self.f = new[self.f]
         self.values = {k: a[used] for k, a in self.values.items()}
-        self.old_to_cur = np.where(self.old_to_cur >= 0, new[np.maximum(self.old_to_cur, 0)], -1)
+        if len(new):
+            mapped = new[np.maximum(self.old_to_cur, 0)]
+            self.old_to_cur = np.where(self.old_to_cur >= 0, mapped, -1)
+        else:  # nothing was left to map onto
+            self.old_to_cur = np.full_like(self.old_to_cur, -1)
         return int((~used).sum())
 
 

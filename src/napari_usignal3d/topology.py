@@ -56,7 +56,12 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     f = np.asarray(faces, dtype=np.int64)
     half = np.concatenate([f[:, [1, 2]], f[:, [2, 0]], f[:, [0, 1]]], axis=0)
     und = np.sort(half, axis=1)
-    edges, inverse, counts = np.unique(und, axis=0, return_inverse=True, return_counts=True)
+    # 1D integer keys: np.unique(axis=0) sorts row views and is ~10x slower at 100k vertices
+    n = int(und.max()) + 1 if len(und) else 1
+    keys, inverse, counts = np.unique(
+        und[:, 0] * n + und[:, 1], return_inverse=True, return_counts=True
+    )
+    edges = np.stack([keys // n, keys % n], axis=1)
     face_edge = inverse.reshape(3, -1).T
     return edges, face_edge, counts
 
@@ -153,9 +158,19 @@ def _nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     g = sp.csr_matrix((np.ones(m), (inv[:m], inv[m:])), shape=(len(keys), len(keys)))
     _, lab = connected_components(g, directed=False)
     owner = keys // n_vertices
-    pairs = np.unique(np.stack([owner, lab], axis=1), axis=0)
-    fans = np.bincount(pairs[:, 0], minlength=n_vertices)
+    n_lab = int(lab.max()) + 1
+    pairs = np.unique(owner * n_lab + lab)
+    fans = np.bincount(pairs // n_lab, minlength=n_vertices)
     return np.flatnonzero(fans > 1)
+
+
+def _count_unique_rows(a: np.ndarray) -> int:
+    """Number of distinct rows (lexsort + neighbour comparison; faster than unique(axis=0))."""
+    if len(a) == 0:
+        return 0
+    order = np.lexsort(a.T[::-1])
+    s = a[order]
+    return int(1 + np.any(s[1:] != s[:-1], axis=1).sum())
 
 
 def _boundary_loops(edges: np.ndarray, n_vertices: int) -> int:
@@ -276,7 +291,7 @@ def _check_arrays(
     n_degenerate = int((degenerate_idx | zero_area).sum())
     if n_degenerate:
         problems.append(f"{n_degenerate} degenerate (zero-area or repeated-vertex) faces")
-    n_dup_faces = len(f) - len(np.unique(np.sort(f, axis=1), axis=0)) if len(f) else 0
+    n_dup_faces = len(f) - _count_unique_rows(np.sort(f, axis=1)) if len(f) else 0
     if n_dup_faces:
         problems.append(f"{n_dup_faces} duplicated faces")
 
@@ -288,7 +303,7 @@ def _check_arrays(
         pairs = cKDTree(vfin).query_pairs(duplicate_tol, output_type="ndarray")
         n_dup_v = len(np.unique(pairs[:, 1])) if len(pairs) else 0
     else:
-        n_dup_v = len(vfin) - len(np.unique(vfin, axis=0)) if len(vfin) else 0
+        n_dup_v = len(vfin) - _count_unique_rows(vfin) if len(vfin) else 0
     if n_dup_v:
         problems.append(f"{n_dup_v} duplicated vertices (same position, different index)")
 
