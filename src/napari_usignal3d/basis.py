@@ -145,7 +145,9 @@ class Basis:
         try:
             with np.load(path, allow_pickle=False) as z:
                 vals = z["eigenvalues"]
-                vecs = z["eigenvectors"]
+                vecs = _npz_member_memmap(path, "eigenvectors")
+                if vecs is None:
+                    vecs = z["eigenvectors"]
                 m = z["mass"]
                 n = len(m)
                 W = sp.csr_matrix(
@@ -162,6 +164,45 @@ class Basis:
             raise ValueError(f"{path}: not a readable basis file ({exc})") from exc
         res = resolution_report(n, max_level, h2, tol)
         return cls(vals, vecs, sp.diags(m).todia(), W, max_level, lap, area, res, h)
+
+
+def _npz_member_memmap(path: Path, name: str, min_bytes: int = 1 << 26):
+    """Copy-on-write memory map of an uncompressed ``.npz`` member, or None.
+
+    ``np.load`` reads a member through ``zipfile`` (CRC check, one copy); a 1 GB float32
+    basis then takes ~10 s.  Mapping the stored bytes makes loading instant; pages are read on
+    first use and in-memory edits never reach the file.  Small or compressed members -> None.
+    """
+    import struct
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            info = zf.getinfo(name + ".npy")
+        if info.compress_type != zipfile.ZIP_STORED or info.file_size < min_bytes:
+            return None
+        with open(path, "rb") as fh:
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if local[:4] != b"PK\x03\x04":
+                return None
+            n_name, n_extra = struct.unpack("<HH", local[26:30])
+            start = info.header_offset + 30 + n_name + n_extra
+            fh.seek(start)
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            offset = fh.tell()
+        nbytes = int(np.prod(shape)) * dtype.itemsize
+        if dtype.hasobject or offset - start + nbytes > info.file_size:
+            return None
+        mm = np.memmap(path, dtype=dtype, mode="c", offset=offset, shape=shape,
+                       order="F" if fortran else "C")
+        return mm.view(np.ndarray)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, struct.error):
+        return None
 
 
 def _cache_file(cache_dir: Path, h: str, laplacian: str, dtype) -> Path:
@@ -231,15 +272,15 @@ def compute_basis(
     _check_for_basis(mesh, laplacian)
     k = n_pairs(max_level)
     n = mesh.n_vertices
+    resolution = estimate_resolution(mesh.vertices, mesh.faces, max_level, resolution_tolerance)
     if k >= n:
         lmax = int(np.floor(np.sqrt(n - 1))) - 1
         raise MeshError(
             f"max_level={max_level} needs {k} eigenpairs but the mesh has only {n} vertices;"
             f" use max_level <= {lmax} or a finer mesh (at least {k + 1} vertices, better"
-            f" ~{estimate_resolution(mesh.vertices, mesh.faces, max_level).vertices_needed(max_level)})"
+            f" ~{resolution.vertices_needed(max_level)})"
         )
     h = mesh_hash(mesh.vertices, mesh.faces)
-    resolution = estimate_resolution(mesh.vertices, mesh.faces, max_level, resolution_tolerance)
     msg = resolution.message(max_level)
     if msg and warn_resolution:
         warnings.warn(msg, UserWarning, stacklevel=2)

@@ -3,28 +3,73 @@
 ``solve_eigenpairs`` is the single entry point used by :func:`napari_usignal3d.compute_basis`.
 Methods:
 
+``"slicing"`` (what ``"auto"`` picks above 1500 vertices)
+    Spectrum slicing with shift-invert block Lanczos.  The wanted part of the spectrum
+    ``[0, lambda_k]`` is cut into consecutive windows of ~160 pairs; each window has its own
+    shift ``sigma`` and its own sparse factorisation ``W - sigma A = L D L^T`` (scipy's SuperLU
+    in symmetric mode with diagonal pivots, on a nested-dissection ordering computed once), and
+    a block Lanczos process (block size 8) for ``(W - sigma A)^{-1} A`` in the ``A`` inner
+    product: multi-right-hand-side solves, local three-term recurrence plus one full
+    reorthogonalisation pass per block.  A window stops when every eigenvalue from the previous
+    cut up to ``sigma`` has converged (Lanczos residual <= ``tol |theta|``) and a spectral gap
+    has converged above ``sigma``; the next cut is placed in the middle of the widest gap high
+    in the converged range -- never inside a cluster narrower than half the local mean spacing,
+    so exact ``(2l+1)``-fold multiplets of a sphere are not split (a window grows until a gap
+    converges) -- and the next shift about one convergence radius above the cut.  Windows are
+    small because the reorthogonalisation (~N ncv^2 per window, memory bound) dominates.
+
+    **No eigenvalue is missed or duplicated** -- Sylvester's law of inertia: ``W - sigma A``
+    is congruent to ``D``, so the number of negative pivots of ``D`` is the number of
+    eigenvalues below ``sigma``.  After each window the number of kept eigenvalues below its
+    ``sigma`` (all earlier windows plus this window's from the previous cut to ``sigma``) must
+    equal that count exactly, and the run ends only when a counted shift lies above the
+    ``k``-th kept eigenvalue (one extra inertia-only factorisation in a gap above ``lambda_k``
+    when the last window's shift does not).  A window whose count disagrees is extended until it
+    covers the previous shift and recounted over ``[sigma_prev, sigma)`` with its own pairs;
+    a remaining disagreement raises :class:`EigenSolverError`.  The count is exact for the
+    computed factorisation; it equals the count of the pencil while the factorisation's backward
+    error stays below ``dist(sigma, spectrum) * min(diag A)`` (Weyl), and the first solve's
+    backward error of every window is recorded (``last_info["max_solve_backward_error"]``,
+    ~1e-12).  Every kept pair is then checked explicitly: ``lambda`` is the Rayleigh quotient,
+    ``max ||W x - lambda A x|| / lambda`` (``last_info["max_relative_residual"]``, an error
+    above 1e-6) and the ``A``-orthogonality between neighbouring windows are measured; pairs
+    next to a cut are re-orthogonalised by a small Rayleigh-Ritz step when the seam exceeds
+    1e-9.  Windows are ``A``-orthonormal internally by construction.
 ``"eigsh"``
     One shift-invert Lanczos run (``scipy.sparse.linalg.eigsh``, SuperLU) at ``sigma = -1e-6``,
     the reference method (it is what the original tool does with MATLAB ``eigs``).
 ``"dense"``
     ``scipy.linalg.eigh`` on the densified pencil; a robust fallback for small meshes.
+
+Optional accelerator: with ``pymetis`` installed (``pip install pymetis``, MIT licence) the
+fill-reducing ordering comes from METIS, which cuts factorisation and solve times on large
+meshes by ~2x; without it a pure scipy nested dissection (level-structure separators) is used
+(still ~3x less factorisation time than SuperLU's own minimum-degree ordering at 100k vertices).
+Set ``USIGNAL3D_ORDERING=scipy`` to force the fallback.  Diagnostics of the last call
+(windows, timings, checks) are in :data:`last_info`.
 """
 
 from __future__ import annotations
 
+import os
+import time
 from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse import csgraph
 from threadpoolctl import threadpool_limits
 
-__all__ = ["solve_eigenpairs", "EigenSolverError", "METHODS"]
+__all__ = ["solve_eigenpairs", "EigenSolverError", "METHODS", "last_info", "fill_reducing_order"]
 
-METHODS = ("auto", "eigsh", "dense")
+METHODS = ("auto", "slicing", "eigsh", "dense")
 
 ProgressCallback = Callable[[int, int], None]
+
+#: Diagnostics of the last :func:`solve_eigenpairs` call (method, windows, timings, checks).
+last_info: dict = {}
 
 
 class EigenSolverError(RuntimeError):
@@ -33,17 +78,20 @@ class EigenSolverError(RuntimeError):
 
 def _finish(w: np.ndarray, x: np.ndarray, A) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(w, kind="stable")
-    w, x = w[order], x[:, order]
+    if not np.array_equal(order, np.arange(len(w))):
+        w, x = w[order], x[:, order]
     # A-normalise (ARPACK already does to ~1e-12; make it exact) and fix a sign convention:
     # the entry of largest magnitude of each eigenvector is positive, so results are
-    # reproducible across solvers.
+    # reproducible across solvers.  In place and in column chunks: at 100k x 4900 every full
+    # temporary costs 4 GB.
     d = A.diagonal() if sp.issparse(A) else np.diag(A)
-    norms = np.sqrt(np.einsum("ij,i,ij->j", x, d, x))
-    x = x / norms
-    idx = np.abs(x).argmax(axis=0)
-    signs = np.sign(x[idx, np.arange(x.shape[1])])
-    signs[signs == 0] = 1.0
-    x = x * signs
+    for c0 in range(0, x.shape[1], 256):
+        xc = x[:, c0 : c0 + 256]
+        norms = np.sqrt(np.einsum("ij,i,ij->j", xc, d, xc))
+        idx = np.abs(xc).argmax(axis=0)
+        signs = np.sign(xc[idx, np.arange(xc.shape[1])])
+        signs[signs == 0] = 1.0
+        xc *= signs / norms
     w = np.where(w < 0, 0.0, w)  # round-off below zero for the constant mode
     return w, x
 
@@ -53,7 +101,11 @@ def _eigsh(W, A, k, *, tol: float, sigma: float, progress):
     ncv = min(n, max(2 * k + 1, k + 32))
     lu = spla.splu((W - sigma * A).tocsc())
     op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
-    w, x = spla.eigsh(W, k=k, M=A.tocsr(), sigma=sigma, which="LM", OPinv=op, tol=tol, ncv=ncv)
+    # a seeded start vector: ARPACK's own random start differs between calls in one process,
+    # which rotates eigenvectors within degenerate levels from run to run
+    v0 = np.random.default_rng(0).uniform(-1.0, 1.0, n)
+    w, x = spla.eigsh(W, k=k, M=A.tocsr(), sigma=sigma, which="LM", OPinv=op, tol=tol, ncv=ncv,
+                      v0=v0)
     if progress:
         progress(k, k)
     return w, x
@@ -66,6 +118,536 @@ def _dense(W, A, k, *, progress):
     if progress:
         progress(k, k)
     return w, x
+
+
+# -- fill-reducing ordering ---------------------------------------------------------------------
+
+
+def _pattern(W) -> sp.csr_matrix:
+    """Adjacency graph of the sparsity pattern of ``W`` (symmetrised, no diagonal, unit weights)."""
+    G = sp.csr_matrix(W, copy=True)
+    G = (abs(G) + abs(G.T)).tocsr()
+    G.setdiag(0)
+    G.eliminate_zeros()
+    G.data[:] = 1.0
+    return G
+
+
+def _nested_dissection(G: sp.csr_matrix, leaf: int = 64) -> np.ndarray:
+    """Nested-dissection ordering from breadth-first level structures (George 1973).
+
+    A pseudo-peripheral vertex is found by two breadth-first sweeps; the level set near the
+    median that best balances size and smallness becomes the separator, which is numbered after
+    both halves.  Surface meshes have separators of ~sqrt(N) vertices, so the factors have
+    ~N log N entries (minimum-degree orderings leave about twice as many on these meshes).
+    """
+    out: list[np.ndarray] = []
+
+    def rec(nodes: np.ndarray, g: sp.csr_matrix) -> None:
+        m = len(nodes)
+        if m <= leaf:
+            out.append(nodes)
+            return
+        ncomp, lab = csgraph.connected_components(g, directed=False)
+        if ncomp > 1:
+            for c in range(ncomp):
+                idx = np.flatnonzero(lab == c)
+                rec(nodes[idx], g[idx][:, idx])
+            return
+        d = csgraph.shortest_path(g, method="D", unweighted=True, indices=0)
+        d = csgraph.shortest_path(g, method="D", unweighted=True, indices=int(np.argmax(d)))
+        lev = d.astype(np.int64)
+        cnt = np.bincount(lev)
+        nl = len(cnt)
+        if nl < 3:
+            out.append(nodes)
+            return
+        cum = np.cumsum(cnt)
+        mid = int(np.searchsorted(cum, m / 2))
+        span = max(1, nl // 10)
+        lo, hi = max(1, mid - span), min(nl - 2, mid + span)
+        cand = np.arange(lo, hi + 1)
+        below, above = cum[cand - 1], m - cum[cand]
+        score = cnt[cand] * (1.0 + 4.0 * np.abs(below - above) / m)
+        best = int(cand[np.argmin(score)])
+        for part in (np.flatnonzero(lev < best), np.flatnonzero(lev > best)):
+            if len(part):
+                rec(nodes[part], g[part][:, part])
+        out.append(nodes[lev == best])
+
+    rec(np.arange(G.shape[0]), G)
+    return np.concatenate(out)
+
+
+def fill_reducing_order(W, *, backend: str = "auto") -> tuple[np.ndarray, str]:
+    """Symmetric fill-reducing permutation for factorising ``W - sigma A``.
+
+    Parameters
+    ----------
+    W : sparse (N, N)
+    backend : {"auto", "metis", "scipy"}
+        ``"metis"`` needs the optional ``pymetis`` package; ``"auto"`` uses it when installed
+        and falls back to the pure scipy nested dissection otherwise.
+
+    Returns
+    -------
+    perm : (N,) int array, the new-to-old vertex map
+    backend : str, the backend that was used
+    """
+    G = _pattern(W)
+    if backend in ("auto", "metis"):
+        try:
+            import pymetis
+
+            adj = pymetis.CSRAdjacency(G.indptr, G.indices) if hasattr(
+                pymetis, "CSRAdjacency"
+            ) else None
+            if adj is not None:
+                perm, _ = pymetis.nested_dissection(adj)
+            else:  # older pymetis
+                perm, _ = pymetis.nested_dissection(xadj=G.indptr, adjncy=G.indices)
+            perm = np.asarray(perm, dtype=np.int64)
+            if len(perm) == G.shape[0] and len(np.unique(perm)) == G.shape[0]:
+                return perm, "metis"
+        except ImportError:
+            if backend == "metis":
+                raise ValueError(
+                    "backend='metis' needs the optional package pymetis (pip install pymetis)"
+                ) from None
+    return _nested_dissection(G), "scipy"
+
+
+# -- shift-invert factorisation with inertia ------------------------------------------------------
+
+
+class _ShiftFactor:
+    """``W - sigma A = P^T L D L^T P`` via SuperLU with diagonal pivots; knows its inertia."""
+
+    def __init__(self, Wp: sp.csc_matrix, mp: np.ndarray, sigma: float):
+        n = Wp.shape[0]
+        for attempt in range(4):
+            K = (Wp - sp.diags(sigma * mp, format="csc")).tocsc()
+            lu = spla.splu(
+                K,
+                permc_spec="NATURAL",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+            # Diagonal pivots only: then U = D L^T and the signs of diag(U) are the inertia.
+            if np.array_equal(lu.perm_r, lu.perm_c) and np.array_equal(lu.perm_c, np.arange(n)):
+                break
+            # An exactly zero pivot forced a row swap: move the shift slightly and refactor.
+            sigma = sigma + 1e-7 * (1.0 + abs(sigma)) * (attempt + 1)
+        else:
+            raise EigenSolverError(
+                f"could not factorise W - sigma A with diagonal pivots near sigma = {sigma:g}"
+            )
+        self.lu = lu
+        self.sigma = float(sigma)
+        u = lu.U.diagonal()
+        self.n_below = int(np.count_nonzero(u < 0))
+        self.n_zero = int(np.count_nonzero(u == 0))
+        self.K = K
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        return self.lu.solve(np.asfortranarray(B))
+
+    def backward_error(self, X: np.ndarray, B: np.ndarray) -> float:
+        """Normwise backward error of a solve ``K X = B`` (max over columns)."""
+        R = self.K @ X - B
+        knorm = spla.norm(self.K, 1)
+        num = np.linalg.norm(R, axis=0)
+        den = knorm * np.linalg.norm(X, axis=0) + np.linalg.norm(B, axis=0)
+        return float((num / den).max())
+
+
+# -- block Lanczos for C = (W - sigma A)^{-1} A in the A inner product -----------------------------
+
+
+def _a_orthonormalise(Z: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``Z = Q R`` with ``Q^T diag(m) Q = I`` by Cholesky QR; a second pass only when ``Z`` is
+    ill-conditioned (CholQR2).  A rank-deficient ``Z`` (an invariant subspace was found) gets
+    its null directions regularised instead of failing."""
+    R = np.eye(Z.shape[1])
+    for _ in range(3):
+        G = Z.T @ (m[:, None] * Z)
+        G = 0.5 * (G + G.T)
+        try:
+            L = np.linalg.cholesky(G)
+        except np.linalg.LinAlgError:
+            s, U = np.linalg.eigh(G)
+            s = np.maximum(s, s.max() * 1e-28 + 1e-300)
+            L = np.linalg.cholesky((U * s) @ U.T)
+        Linv = sla.solve_triangular(L, np.eye(len(L)), lower=True, check_finite=False)
+        Z = Z @ Linv.T
+        R = L.T @ R
+        d = np.abs(np.diag(L))
+        if d.min() > 1e-2 * d.max():  # well conditioned: one pass is exact to ~1e-12
+            break
+    return Z, R
+
+
+class _BlockLanczos:
+    """Block Lanczos for ``C = (W - sigma A)^{-1} A``, self-adjoint in the ``A`` inner product.
+
+    Each step solves for ``b`` right-hand sides at once, applies the local three-term
+    recurrence and then one full reorthogonalisation pass against the whole basis.
+    """
+
+    def __init__(self, fac: _ShiftFactor, m: np.ndarray, b: int, cap: int, rng, start=None):
+        n = len(m)
+        self.fac, self.m, self.b = fac, m, b
+        self.rng = rng
+        self.cap = cap
+        self.Q = np.empty((n, cap + b), order="F")
+        self.T = np.zeros((cap + b, cap + b))
+        X = rng.standard_normal((n, b))
+        if start is not None and start.shape[1]:
+            s = start[:, : b // 2]
+            X[:, : s.shape[1]] = s / np.sqrt(np.mean(s * s, axis=0)) + 0.1 * X[:, : s.shape[1]]
+        X, _ = _a_orthonormalise(X, m)
+        self.Q[:, :b] = X
+        self.j = 0  # number of basis vectors whose image under C has been taken
+        self.n_solves = 0
+        self.backward_error = 0.0
+
+    @property
+    def full(self) -> bool:
+        return self.j + self.b > self.cap
+
+    def grow(self, cap: int) -> bool:
+        """Enlarge the basis storage to ``cap`` vectors; False when it cannot grow."""
+        cap = max(self.b, cap // self.b * self.b)
+        if cap <= self.cap:
+            return False
+        Q = np.empty((self.Q.shape[0], cap + self.b), order="F")
+        Q[:, : self.j + self.b] = self.Q[:, : self.j + self.b]
+        T = np.zeros((cap + self.b, cap + self.b))
+        T[: self.T.shape[0], : self.T.shape[1]] = self.T
+        self.Q, self.T, self.cap = Q, T, cap
+        return True
+
+    def step(self) -> None:
+        b, j, m = self.b, self.j, self.m
+        Qj = self.Q[:, j : j + b]
+        B = m[:, None] * Qj
+        Z = self.fac.solve(B)
+        if self.n_solves == 0:
+            self.backward_error = self.fac.backward_error(Z, B)
+        self.n_solves += b
+        Aj = B.T @ Z
+        Aj = 0.5 * (Aj + Aj.T)
+        Z -= Qj @ Aj
+        if j:
+            Z -= self.Q[:, j - b : j] @ self.T[j : j + b, j - b : j].T
+        # One full pass suffices: after the local recurrence only ~1e-5 of Z lies in the
+        # span of older vectors.
+        Qa = self.Q[:, : j + b]
+        Z -= Qa @ (Qa.T @ (m[:, None] * Z))
+        Z, R = _a_orthonormalise(Z, m)
+        d = np.abs(np.diag(R))
+        if d.min() < 1e-6 * max(d.max(), 1e-300):
+            # (Near) breakdown: the block almost spans an invariant subspace, and normalising
+            # amplified what little was left, older directions included.  Orthogonalise the
+            # normalised block once more; directions that vanish are replaced by random ones
+            # (their coupling in T is ~0, as it should be for an invariant subspace).
+            weak = d < 1e-6 * max(d.max(), 1e-300)
+            Z[:, weak] = self.rng.standard_normal((len(m), int(weak.sum())))
+            for _ in range(2):
+                Z -= Qa @ (Qa.T @ (m[:, None] * Z))
+            Z, R2 = _a_orthonormalise(Z, m)
+            R[weak, :] = 0.0
+            R = R2 @ R
+        self.T[j : j + b, j : j + b] = Aj
+        self.T[j + b : j + 2 * b, j : j + b] = R
+        self.T[j : j + b, j + b : j + 2 * b] = R.T
+        self.Q[:, j + b : j + 2 * b] = Z
+        self.j = j + b
+
+    def ritz(self, radius: float = np.inf):
+        """Ritz values ``theta``, vectors ``Y`` (in the basis) and residual norms.
+
+        Only Ritz values with ``|theta| >= 1 / radius`` (eigenvalues within ``radius`` of
+        sigma) are computed, from the band form of the block tridiagonal ``T`` (LAPACK
+        ``dsbevx``: O(ncv^2 b) work instead of O(ncv^3)).
+        """
+        j, b = self.j, self.b
+        T = self.T[:j, :j]
+        if not np.isfinite(radius) or j <= 4 * b:
+            th, Y = sla.eigh(T, check_finite=False, driver="evd")
+        else:
+            band = np.zeros((b + 1, j))
+            for d in range(b + 1):
+                band[d, : j - d] = np.diagonal(T, -d)
+            parts = []
+            for rng_ in ((-np.inf, -1.0 / radius), (1.0 / radius, np.inf)):
+                lo_, hi_ = rng_
+                lo_ = lo_ if np.isfinite(lo_) else -2.0 * np.abs(T).sum(axis=0).max()
+                hi_ = hi_ if np.isfinite(hi_) else 2.0 * np.abs(T).sum(axis=0).max()
+                w_, v_ = sla.eig_banded(band, lower=True, select="v", select_range=(lo_, hi_),
+                                        check_finite=False)
+                parts.append((w_, v_))
+            th = np.concatenate([p[0] for p in parts])
+            Y = np.hstack([p[1] for p in parts])
+        Bl = self.T[j : j + b, j - b : j]
+        res = np.linalg.norm(Bl @ Y[j - b : j, :], axis=0)
+        return th, Y, res
+
+    def vectors(self, Y: np.ndarray) -> np.ndarray:
+        return self.Q[:, : self.j] @ Y
+
+
+# -- spectrum slicing -----------------------------------------------------------------------------
+
+
+def _choose_cut(lam_up: np.ndarray, lo: float, hi: float, min_gap: float):
+    """Middle of the widest gap between consecutive converged eigenvalues, inside ``[lo, hi]``.
+
+    Returns ``(cut, gap)``, or ``(None, gap)`` when no gap there is at least ``min_gap`` wide
+    (the range sits inside a cluster, e.g. a sphere's multiplet).
+    """
+    v = np.sort(lam_up)
+    if len(v) < 2:
+        return None, 0.0
+    gaps = np.diff(v)
+    mids = 0.5 * (v[1:] + v[:-1])
+    g = np.where((mids >= lo) & (mids <= hi), gaps, -1.0)
+    i = int(np.argmax(g))
+    if g[i] < 0 or g[i] < min_gap:
+        return None, float(max(g[i], 0.0))
+    return float(mids[i]), float(g[i])
+
+
+def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | None,
+             window: int | None, ordering: str, seed: int):
+    t_start = time.perf_counter()
+    m_full = np.asarray(A.diagonal(), dtype=np.float64).ravel()
+    n = len(m_full)
+    if sp.issparse(A) and (sp.csr_matrix(A) - sp.diags(m_full)).count_nonzero():
+        raise ValueError("method='slicing' needs a diagonal (lumped) mass matrix A")
+    if not np.all(m_full > 0):
+        raise ValueError("the mass matrix has non-positive diagonal entries")
+    Wc = sp.csr_matrix(W)
+    perm, order_backend = fill_reducing_order(Wc, backend=ordering)
+    Wp = Wc[perm][:, perm].tocsc()
+    mp = m_full[perm]
+    info["ordering"] = order_backend
+    info["t_ordering_s"] = time.perf_counter() - t_start
+    rng = np.random.default_rng(seed)
+
+    # Window size and block size: the reorthogonalisation (memory bound, ~N ncv^2 per window)
+    # dominates, so windows stay small and blocks narrow (measured at 10k vertices / 1296
+    # pairs: 160 pairs & b = 8 took 15.9 s, 240 & 12 22.5 s, 400 & 8 ~2x that).  The block
+    # must exceed every exact multiplicity (a block Krylov space holds at most b vectors of an
+    # exactly degenerate eigenspace): mesh symmetries give at most 5 (icosahedral group), and
+    # b = 4 indeed made the s=5 icosphere 4x slower.  A window whose upper part holds no gap
+    # (inside a sphere multiplet) runs on until one has converged.
+    want = window or 160
+    b = block or 8
+    b = max(1, min(b, max(1, (n - 1) // 8)))
+    cap = max(b, min(n - 2 * b, int(4.5 * want) // b * b))
+    hard_cap = max(cap, min(n - 2 * b, 4000))  # a window may grow this far (large clusters)
+    spacing = 4.0 * np.pi / float(mp.sum())  # Weyl: N(lambda) ~ lambda area / (4 pi)
+
+    X = np.empty((n, k))  # kept eigenvectors, original vertex order, ascending eigenvalues
+    lam_all: list[float] = []  # every kept eigenvalue (may run past k in the last window)
+    windows: list[dict] = []
+    lo = -np.inf  # the previous cut
+    sigma_prev = None
+    sigma = 0.45 * min(want, k + 8) * spacing
+    vec_per_pair = 2.0  # Lanczos vectors per pair in [lo, sigma], learnt window by window
+    t_fact = t_lanczos = t_ritz = 0.0
+    total_solves = 0
+    max_be = 0.0
+    start_block = None
+    while True:
+        ts = time.perf_counter()
+        fac = _ShiftFactor(Wp, mp, sigma)
+        sigma = fac.sigma
+        t_fact += time.perf_counter() - ts
+        ts = time.perf_counter()
+        lz = _BlockLanczos(fac, mp, b, cap, rng, start=start_block)
+        lower_need = sigma - (lo if np.isfinite(lo) else 0.0)
+        radius = 1.7 * lower_need + 4 * spacing  # Ritz pairs further out are not looked at
+        # First Ritz check where the previous windows suggest convergence, then every ~8 %.
+        expect_pairs = max(fac.n_below - len(lam_all), 1)
+        next_check = min(cap, max(2 * b, int(0.9 * vec_per_pair * expect_pairs) // b * b))
+        while True:
+            lz.step()
+            if lz.j < next_check and not lz.full:
+                continue
+            th, Y, res = lz.ritz(radius)
+            lam, conv, dist, rho = _classify(th, res, sigma, tol, radius)
+            covered = rho > 1.02 * lower_need + 1e-6 * spacing
+            cut = gap = None
+            if covered:
+                inside = lam[conv & (dist < rho)]
+                # sigma + rho bounds the converged region: nothing lies between the top
+                # converged eigenvalue and it, so it closes a (lower bound of a) gap too.
+                lam_c = np.append(inside[inside > sigma], sigma + rho)
+                if np.isfinite(rho):
+                    local = np.ptp(inside) / max(len(inside) - 1, 1)
+                    # Prefer a cut high up (less converged work thrown away); widen the search
+                    # when no real gap is there (a sphere multiplet spans the range).
+                    for frac in (0.8, 0.6, 0.3):
+                        cut, gap = _choose_cut(
+                            lam_c, sigma + frac * rho, sigma + rho,
+                            max(0.5 * local, 1e-6 * abs(sigma + rho)),
+                        )
+                        if cut is not None:
+                            break
+                else:  # the whole space converged (tiny problems)
+                    cut, gap = float(lam.max()) + spacing, np.inf
+            if cut is not None:
+                break
+            if lz.full and lz.grow(min(hard_cap, 2 * lz.cap)):
+                continue
+            if lz.full:
+                if covered:  # no wide gap: take the widest one above sigma
+                    cut, gap = _choose_cut(lam_c, sigma, sigma + rho, 0.0)
+                if cut is None:
+                    raise EigenSolverError(
+                        f"spectrum slicing did not converge near sigma = {sigma:.6g}"
+                        f" ({lz.j} Lanczos vectors); use method='eigsh'"
+                    )
+                break
+            next_check = lz.j + max(b, int(0.08 * lz.j) // b * b)
+        t_lanczos += time.perf_counter() - ts
+        ts = time.perf_counter()
+        ok = conv & (dist < rho)
+        n_below = len(lam_all) + int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
+        if n_below != fac.n_below and sigma_prev is not None:
+            # Count mismatch: extend this window until it covers the previous shift, then count
+            # [sigma_prev, sigma) with this window's pairs alone (everything below sigma_prev is
+            # already verified).  The previous window's pairs above sigma_prev are dropped.
+            radius = 1.3 * (sigma - sigma_prev)
+            while not rho > 1.02 * (sigma - sigma_prev):
+                if lz.full and not lz.grow(min(hard_cap, 2 * lz.cap)):
+                    break
+                lz.step()
+                th, Y, res = lz.ritz(radius)
+                lam, conv, dist, rho = _classify(th, res, sigma, tol, radius)
+            ok = conv & (dist < rho)
+            lam_all = [v for v in lam_all if v < sigma_prev]
+            lo = sigma_prev
+            if not sigma < cut < sigma + rho:
+                cut = sigma + 0.5 * rho
+            n_below = len(lam_all) + int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
+            windows[-1]["cut_high"] = lo
+            windows[-1]["pairs"] = len(lam_all) - windows[-1]["first"]
+        if n_below != fac.n_below:
+            raise EigenSolverError(
+                f"inertia check failed at sigma = {sigma:.6g}: {fac.n_below} eigenvalues lie"
+                f" below it but {n_below} were found; use method='eigsh' or 'dense'"
+            )
+        sel = np.flatnonzero(ok & (lam >= lo) & (lam < cut))
+        sel = sel[np.argsort(lam[sel], kind="stable")]
+        first = len(lam_all)
+        room = max(0, min(len(sel), k - first))
+        if room:
+            X[perm, first : first + room] = lz.vectors(Y[:, sel[:room]])
+        lam_all.extend(lam[sel].tolist())
+        # Seed the next window with the best not yet kept Ritz vectors just above the cut.
+        above = np.flatnonzero(lam >= cut)
+        above = above[np.argsort(lam[above])][: b // 2]
+        start_block = lz.vectors(Y[:, above]) if len(above) else None
+        max_be = max(max_be, lz.backward_error)
+        total_solves += lz.n_solves
+        pairs_lower = int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
+        windows.append(
+            {"sigma": sigma, "cut_low": float(lo), "cut_high": float(cut), "pairs": len(sel),
+             "first": first, "lanczos_vectors": lz.j, "radius": rho, "gap": gap,
+             "n_below": fac.n_below}
+        )
+        vec_per_pair = lz.j / max(2 * pairs_lower, 1)
+        local = (cut - (lo if np.isfinite(lo) else 0.0)) / max(len(sel), 1)
+        t_ritz += time.perf_counter() - ts
+        if progress:
+            progress(min(len(lam_all), k), k)
+        if fac.n_below >= k:  # every eigenvalue below a counted shift is kept: done
+            break
+        if len(lam_all) >= k:
+            # All k found, not all counted yet: one inertia-only factorisation in a gap above.
+            allv = np.asarray(lam_all)
+            c, _ = _choose_cut(allv[allv > sigma], allv[k - 1], cut, 0.0)
+            ts = time.perf_counter()
+            fin = _ShiftFactor(Wp, mp, cut if c is None else c)
+            t_fact += time.perf_counter() - ts
+            nb = int(np.count_nonzero(allv < fin.sigma))
+            if nb != fin.n_below:
+                raise EigenSolverError(
+                    f"final inertia check failed at {fin.sigma:.6g}: {fin.n_below} eigenvalues"
+                    f" below it, {nb} found; use method='eigsh'"
+                )
+            windows.append({"sigma": fin.sigma, "inertia_only": True, "n_below": fin.n_below})
+            break
+        del lz, fac, Y
+        sigma_prev, lo = sigma, cut
+        step = 0.9 * rho if np.isfinite(rho) else 0.5 * want * local
+        # Near the end aim just above the k-th eigenvalue (local spacing estimate).
+        sigma = cut + min(step, (k - len(lam_all) + 6) * local)
+    lam = np.asarray(lam_all[:k])
+
+    # Explicit checks: Rayleigh quotients, residuals, A-orthogonality at the seams (in column
+    # chunks, so that no second N x k array is needed).
+    ts = time.perf_counter()
+    chunks = range(0, k, 256)
+    lam = np.concatenate([np.einsum("ij,ij->j", X[:, c : c + 256], Wc @ X[:, c : c + 256])
+                          for c in chunks])
+    seam_max = 0.0
+    ranges = [(w["first"], min(w["first"] + w["pairs"], k)) for w in windows if "first" in w]
+    for (a0, a1), (b0, b1) in zip(ranges[:-1], ranges[1:]):
+        if a1 <= a0 or b1 <= b0:
+            continue
+        G = X[:, a0:a1].T @ (m_full[:, None] * X[:, b0:b1])
+        if np.abs(G).max() > 1e-9:
+            # Re-orthogonalise the pairs next to the cut by a small Rayleigh-Ritz step.
+            idx = np.r_[max(a0, a1 - 24) : a1, b0 : min(b1, b0 + 24)]
+            U, _ = _a_orthonormalise(X[:, idx], m_full)
+            WU = Wc @ U
+            w2, Y2 = np.linalg.eigh(0.5 * (U.T @ WU + WU.T @ U))
+            X[:, idx] = U @ Y2
+            lam[idx] = w2
+            G = X[:, a0:a1].T @ (m_full[:, None] * X[:, b0:b1])
+        seam_max = max(seam_max, float(np.abs(G).max()))
+    rnorm = np.concatenate([
+        np.linalg.norm(Wc @ X[:, c : c + 256] - (m_full[:, None] * X[:, c : c + 256])
+                       * lam[c : c + 256], axis=0)
+        for c in chunks
+    ])
+    pos = lam > 1e-8 * max(float(np.abs(lam).max()), 1.0)
+    max_res = float((rnorm[pos] / lam[pos]).max()) if pos.any() else 0.0
+    info["t_check_s"] = time.perf_counter() - ts
+    info.update(
+        windows=windows,
+        n_windows=len([w for w in windows if not w.get("inertia_only")]),
+        block=b,
+        window_target=want,
+        lanczos_solves=total_solves,
+        solves_per_pair=total_solves / max(k, 1),
+        t_factor_s=t_fact,
+        t_lanczos_s=t_lanczos,
+        t_ritz_s=t_ritz,
+        max_relative_residual=max_res,
+        max_seam_orthogonality=seam_max,
+        max_solve_backward_error=max_be,
+        inertia="Sylvester count of the LDL^T negative pivots at every shift",
+    )
+    if max_res > 1e-6:
+        raise EigenSolverError(
+            f"spectrum slicing produced residuals up to {max_res:.2g} (> 1e-6); use method='eigsh'"
+        )
+    return lam, X
+
+
+def _classify(th, res, sigma, tol, radius=np.inf):
+    """Eigenvalues of Ritz values, converged mask, distance to sigma, convergence radius."""
+    conv = res <= tol * np.abs(th)
+    lam = sigma + 1.0 / th
+    dist = np.abs(lam - sigma)
+    rho = float(dist[~conv].min()) if (~conv).any() else np.inf
+    rho = min(rho, radius)
+    return lam, conv, dist, rho
 
 
 def solve_eigenpairs(
@@ -88,13 +670,19 @@ def solve_eigenpairs(
         mass.
     k : int
         Number of eigenpairs, ``k < N``.
-    method : {"auto", "eigsh", "dense"}
+    method : {"auto", "slicing", "eigsh", "dense"}
+        ``"auto"``: ``"dense"`` for N <= 1500, else ``"slicing"`` (see the module docstring).
     tol : float
-        Relative eigenvalue tolerance handed to the iterative solver.
+        Relative residual tolerance of the iterative solvers (ARPACK's ``tol``; for
+        ``"slicing"`` the Lanczos residual relative to the shift-inverted eigenvalue, at most
+        1e-10 so that windows stay A-orthogonal to ~1e-8).
+    sigma : float
+        Shift of the ``"eigsh"`` reference method.
     progress : callable(done, total), optional
-        Called with the number of eigenpairs finished.
+        Called with the number of eigenpairs finished (after each window for ``"slicing"``).
     threads : int or None
-        BLAS threads during the solve (1 is fastest for ARPACK on this kind of machine).
+        BLAS threads during the solve (1 is fastest for these memory-bound kernels on a
+        2-core machine; ``None`` leaves the BLAS default).
 
     Returns
     -------
@@ -102,16 +690,30 @@ def solve_eigenpairs(
     eigenvectors : (N, k), A-orthonormal
     """
     n = W.shape[0]
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise ValueError(f"k must be an integer, got {k!r}")
+    k = int(k)
     if not 0 < k < n:
         raise ValueError(f"k must be between 1 and N - 1 = {n - 1}, got {k}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if W.shape != A.shape or W.shape[0] != W.shape[1]:
+        raise ValueError(f"W and A must be square of the same shape, got {W.shape} and {A.shape}")
     if method == "auto":
-        method = "dense" if n <= 1500 else "eigsh"
+        method = "dense" if n <= 1500 else "slicing"
+    last_info.clear()
+    last_info.update(method=method, n=n, k=k)
+    t0 = time.perf_counter()
     with threadpool_limits(threads):
         try:
             if method == "dense":
                 w, x = _dense(W, A, k, progress=progress)
+            elif method == "slicing":
+                w, x = _slicing(
+                    W, A, k, tol=min(tol, 1e-10), progress=progress, info=last_info,
+                    block=None, window=None, ordering=os.environ.get(
+                        "USIGNAL3D_ORDERING", "auto"), seed=0,
+                )
             else:
                 w, x = _eigsh(W, A, k, tol=tol, sigma=sigma, progress=progress)
         except spla.ArpackNoConvergence as exc:  # pragma: no cover - rare
@@ -119,4 +721,5 @@ def solve_eigenpairs(
                 f"the eigensolver did not converge for {k} eigenpairs on {n} vertices;"
                 " try a smaller max_level or method='dense'"
             ) from exc
+    last_info["t_total_s"] = time.perf_counter() - t0
     return _finish(np.asarray(w, float), np.asarray(x, float), A)

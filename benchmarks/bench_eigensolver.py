@@ -1,0 +1,201 @@
+"""Benchmark of the Laplace-Beltrami eigensolvers (issue 5: level 50 on a 100k-vertex cell).
+
+Run ``python benchmarks/bench_eigensolver.py`` (all cases, ~20-40 min on 2 cores) or name cases:
+``python benchmarks/bench_eigensolver.py dgemm sphere10k cell20k``.  Each case runs in its own
+subprocess (clean peak-memory figure) with one BLAS thread and prints one line.
+
+Meshes: ``sphere10k`` is the s=5 icosphere (10 242 vertices); ``cellNk`` are "blebby cells",
+class-I geodesic spheres (10 f^2 + 2 vertices) with 40 smooth radial bumps, built here so the
+benchmark depends on nothing but the package.  Timings are noisy on a shared machine: the
+baseline ``eigsh`` (shift-invert ARPACK + SuperLU, the reference method) is run in the same
+process where it fits in time and ratios are printed; ``cpu`` is the process CPU time.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+CASES = {
+    # name: (mesh, pairs, baseline eigsh pairs or 0)
+    "sphere10k": ("sphere10k", 2601, 441),
+    "sphere10k_1296": ("sphere10k", 1296, 0),
+    "cell20k": ("cell20k", 961, 0),
+    "cell40k": ("cell40k", 2601, 0),
+    "cell100k": ("cell100k", 2601, 0),
+    "cell100k_4900": ("cell100k", 4900, 0),
+}
+
+
+def geodesic_sphere(freq: int):
+    """Class-I geodesic sphere (unit radius, 10 freq^2 + 2 vertices), (x, y, z), outward."""
+    from napari_usignal3d.shapes import _icosahedron
+
+    v0, f0 = _icosahedron()
+    n = freq
+    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    keep = ii + jj <= n
+    ii, jj = ii[keep], jj[keep]
+    loc = -np.ones((n + 1, n + 1), int)
+    loc[ii, jj] = np.arange(len(ii))
+    tris = []
+    for i in range(n):
+        for j in range(n - i):
+            tris.append((loc[i, j], loc[i + 1, j], loc[i, j + 1]))
+            if i + j < n - 1:
+                tris.append((loc[i + 1, j], loc[i + 1, j + 1], loc[i, j + 1]))
+    tris = np.array(tris)
+    pts, faces = [], []
+    for t, (a, b, c) in enumerate(f0):
+        w1, w2 = ii / n, jj / n
+        pts.append((1 - w1 - w2)[:, None] * v0[a] + w1[:, None] * v0[b] + w2[:, None] * v0[c])
+        faces.append(tris + t * len(ii))
+    p = np.vstack(pts)
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    _, first, inv = np.unique(np.round(p * 1e9).astype(np.int64), axis=0, return_index=True,
+                              return_inverse=True)
+    v, f = p[first], inv.ravel()[np.vstack(faces)]
+    q = v[f]
+    if np.einsum("ij,ij->i", q[:, 0], np.cross(q[:, 1], q[:, 2])).sum() < 0:
+        f = f[:, ::-1]
+    return v, np.ascontiguousarray(f)
+
+
+def blebby_cell(freq: int, n_bumps: int = 40, seed: int = 0):
+    v, f = geodesic_sphere(freq)
+    rng = np.random.default_rng(seed)
+    c = rng.normal(size=(n_bumps, 3))
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    amp = 0.25 * rng.uniform(0.3, 1.0, n_bumps)
+    width = rng.uniform(0.12, 0.3, n_bumps)
+    ang = np.arccos(np.clip(v @ c.T, -1, 1))
+    return v * (1 + (amp * np.exp(-((ang / width) ** 2))).sum(1))[:, None], f
+
+
+def make_mesh(name: str):
+    from napari_usignal3d.shapes import icosphere_arrays
+
+    if name == "sphere10k":
+        return icosphere_arrays(5)
+    freq = {"cell20k": 45, "cell40k": 63, "cell100k": 100}[name]
+    return blebby_cell(freq)
+
+
+def dgemm_gflops(n: int = 2000) -> float:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        a, b = np.random.rand(n, n), np.random.rand(n, n)
+        a @ b
+        best = np.inf
+        for _ in range(3):
+            t = time.perf_counter()
+            a @ b
+            best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def run_case(name: str) -> dict:
+    from napari_usignal3d import eigensolver as es
+    from napari_usignal3d.laplacian import cotan_stiffness, lumped_mass
+
+    if name == "dgemm":
+        return {"case": "dgemm", "gflops_1thread": round(dgemm_gflops(), 1)}
+    if name == "cache":
+        return cache_case()
+    mesh, k, base_k = CASES[name]
+    v, f = make_mesh(mesh)
+    W, A = cotan_stiffness(v, f), lumped_mass(v, f)
+    n = W.shape[0]
+    out = {"case": name, "N": n, "pairs": k}
+    calls = []
+    t, c = time.perf_counter(), time.process_time()
+    w, x = es.solve_eigenpairs(W, A, k, method="slicing", progress=lambda d, t: calls.append(d))
+    out["wall_s"] = round(time.perf_counter() - t, 2)
+    out["cpu_s"] = round(time.process_time() - c, 2)
+    info = es.last_info
+    for key in ("n_windows", "solves_per_pair", "t_ordering_s", "t_factor_s", "t_lanczos_s",
+                "t_ritz_s", "t_check_s", "max_relative_residual", "max_seam_orthogonality",
+                "ordering"):
+        val = info.get(key)
+        out[key] = round(val, 3) if isinstance(val, float) and val > 1e-3 else val
+    out["progress_calls"] = len(calls)
+    m = A.diagonal()
+    out["orth_err"] = max(
+        float(np.abs(x[:, c : c + 512].T @ (m[:, None] * x) - np.eye(k)[c : c + 512]).max())
+        for c in range(0, k, 512)
+    )
+    g = dgemm_gflops()
+    out["floor_Nk2_s"] = round(n * k * k / (g * 1e9), 2)
+    out["x_floor"] = round(out["wall_s"] / out["floor_Nk2_s"], 1)
+    if base_k:
+        t = time.perf_counter()
+        wb, _ = es.solve_eigenpairs(W, A, base_k, method="eigsh", tol=1e-12)
+        out[f"eigsh_{base_k}_s"] = round(time.perf_counter() - t, 2)
+        t = time.perf_counter()
+        ws, _ = es.solve_eigenpairs(W, A, base_k, method="slicing")
+        out[f"slicing_{base_k}_s"] = round(time.perf_counter() - t, 2)
+        out[f"speedup_{base_k}"] = round(out[f"eigsh_{base_k}_s"] / out[f"slicing_{base_k}_s"], 1)
+        out["max_rel_eig_err_vs_eigsh"] = float(np.max(np.abs(w[1:base_k] - wb[1:]) / wb[1:]))
+        # perf-notes: eigsh needs ~39x the 441-pair time for 2601 pairs (20 s -> 778 s).
+        out["speedup_2601_est"] = round(out[f"eigsh_{base_k}_s"] * 778 / 20 / out["wall_s"], 1)
+    out["peak_rss_GB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2)
+    return out
+
+
+def cache_case(n: int = 100_002, k: int = 2601) -> dict:
+    """Save and load a float32 100k x 2601 basis through Basis.save/load."""
+    import tempfile
+
+    import scipy.sparse as sp
+
+    from napari_usignal3d.basis import Basis
+    from napari_usignal3d.resolution import resolution_report
+
+    rng = np.random.default_rng(0)
+    vecs = rng.standard_normal((n, k), dtype=np.float32)
+    W = sp.diags([np.ones(n - 1), -2 * np.ones(n), np.ones(n - 1)], [-1, 0, 1]).tocsr()
+    b = Basis(np.arange(k, dtype=float), vecs, sp.diags(np.full(n, 1.0 / n)), W, 50, "cotan",
+              1.0, resolution_report(n, 50, 1e-4, 0.05), "x" * 40)
+    with tempfile.TemporaryDirectory() as d:
+        path = f"{d}/b.npz"
+        t = time.perf_counter()
+        b.save(path)
+        ts = time.perf_counter() - t
+        t = time.perf_counter()
+        b2 = Basis.load(path)
+        tl = time.perf_counter() - t
+        ok = b2.eigenvectors.dtype == np.float32 and b2.eigenvectors.shape == (n, k)
+        t = time.perf_counter()
+        same = bool(np.array_equal(b2.eigenvectors[:, -1], vecs[:, -1]))
+        coeffs = b2.eigenvectors.T @ (b2.mass_diagonal.astype(np.float32) * vecs[:, 5])
+        tp = time.perf_counter() - t
+        del b2
+    return {"case": "cache", "N": n, "pairs": k, "save_s": round(ts, 2), "load_s": round(tl, 2),
+            "first_projection_s": round(tp, 2), "float32": bool(ok), "identical": same,
+            "coeff_5": round(float(coeffs[5]), 3), "GB": round(vecs.nbytes / 1e9, 2)}
+
+
+def main(argv: list[str]) -> None:
+    if argv[:1] == ["--one"]:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1):
+            print(json.dumps(run_case(argv[1])), flush=True)
+        return
+    names = argv or ["dgemm", "cache", *CASES]
+    for name in names:
+        proc = subprocess.run([sys.executable, __file__, "--one", name], capture_output=True,
+                              text=True)
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+        print(lines[-1] if lines else f'{{"case": "{name}", "error": {proc.stderr[-400:]!r}}}',
+              flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
