@@ -41,7 +41,8 @@ def main() -> None:
     p.add_argument("--method", default="auto")
     p.add_argument("--cases", nargs="*", default=["10242:20", "10242:30", "40962:20", "40962:30"])
     args = p.parse_args()
-    print(f"{'vertices':>9} {'L':>3} {'pairs':>6} {'seconds':>9} {'peak MB':>8}  method={args.method}")
+    head = f"{'vertices':>9} {'L':>3} {'pairs':>6} {'seconds':>9} {'peak MB':>8}"
+    print(f"{head}  method={args.method}")
     for case in args.cases:
         n, L = case.split(":")
         out = subprocess.run(
