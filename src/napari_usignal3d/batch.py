@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .files import atomic_path
+from .files import atomic_path, write_json
 from .mesh_io import MESH_EXTENSIONS
 
 __all__ = [
@@ -416,20 +416,7 @@ def _fingerprint(path: str) -> dict:
 
 # -- one cell -------------------------------------------------------------------------------
 def _write_json(path: Path, obj: dict) -> None:
-    with atomic_path(path, overwrite=True) as tmp:
-        tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    return str(o)
+    write_json(path, obj, overwrite=True)
 
 
 def _clear_cell_folder(folder: Path) -> None:

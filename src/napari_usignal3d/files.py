@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "OutputExistsError"]
+import numpy as np
+
+__all__ = ["atomic_path", "OutputExistsError", "json_default", "write_json"]
 
 
 class OutputExistsError(FileExistsError):
@@ -49,3 +52,23 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def json_default(o):
+    """``json.dumps(default=...)`` for numpy scalars and arrays and paths (else ``str``)."""
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def write_json(path: str | os.PathLike, obj, *, overwrite: bool = False) -> Path:
+    """Write ``obj`` as indented JSON, atomically (see :func:`atomic_path`)."""
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1, default=json_default))
+    return Path(path)

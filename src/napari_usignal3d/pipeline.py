@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .files import atomic_path
+from .files import atomic_path, json_default, write_json
 from .image_io import ImageData, as_stack, check_voxel_size, read_image
 from .mesh import Mesh
 
@@ -335,23 +335,10 @@ class ImageAnalysis:
             "summary": self.summary(),
             "info": self.info,
         }
-        with atomic_path(paths["parameters"], overwrite=overwrite) as tmp:
-            tmp.write_text(json.dumps(record, indent=1, default=_json_default))
+        write_json(paths["parameters"], record, overwrite=overwrite)
         return paths
 
 
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    return str(o)
 
 
 def _channel_list(n_channels: int, channels) -> list[int]:
@@ -588,6 +575,6 @@ def batch_image_signals(
         "voxel_size_source": img.voxel_size_source,
         "surface_channel": int(seg_c),
         "n_unreached": unreached,
-        "surface": json.loads(json.dumps(sinfo, default=_json_default)),
+        "surface": json.loads(json.dumps(sinfo, default=json_default)),
     }
     return mesh, signals, info
