@@ -310,7 +310,10 @@ def compute_basis(
         if progress:
             progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1)
 
-    vals, vecs = solve_eigenpairs(W, A, k, method=method, tol=tol, progress=_progress)
+    solver_info: dict = {}
+    vals, vecs = solve_eigenpairs(
+        W, A, k, method=method, tol=tol, progress=_progress, info=solver_info
+    )
     basis = Basis(
         vals,
         vecs.astype(dtype, copy=False),
@@ -321,7 +324,7 @@ def compute_basis(
         float(mesh.area),
         resolution,
         h,
-        {"method": method, "tol": tol},
+        {"method": method, "tol": tol, "solver": solver_info},
     )
     if cache_dir is not None:
         try:

@@ -660,6 +660,7 @@ def solve_eigenpairs(
     sigma: float = -1e-6,
     progress: ProgressCallback | None = None,
     threads: int | None = 1,
+    info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest ``k`` eigenpairs of the pencil ``(W, A)``.
 
@@ -683,6 +684,9 @@ def solve_eigenpairs(
     threads : int or None
         BLAS threads during the solve (1 is fastest for these memory-bound kernels on a
         2-core machine; ``None`` leaves the BLAS default).
+    info : dict, optional
+        Receives this call's diagnostics (windows, timings, residual and orthogonality checks);
+        :data:`last_info` holds a copy of the latest call's for interactive use.
 
     Returns
     -------
@@ -701,8 +705,7 @@ def solve_eigenpairs(
         raise ValueError(f"W and A must be square of the same shape, got {W.shape} and {A.shape}")
     if method == "auto":
         method = "dense" if n <= 1500 else "slicing"
-    last_info.clear()
-    last_info.update(method=method, n=n, k=k)
+    diag: dict = {"method": method, "n": n, "k": k}
     t0 = time.perf_counter()
     with threadpool_limits(threads):
         try:
@@ -710,7 +713,7 @@ def solve_eigenpairs(
                 w, x = _dense(W, A, k, progress=progress)
             elif method == "slicing":
                 w, x = _slicing(
-                    W, A, k, tol=min(tol, 1e-10), progress=progress, info=last_info,
+                    W, A, k, tol=min(tol, 1e-10), progress=progress, info=diag,
                     block=None, window=None, ordering=os.environ.get(
                         "USIGNAL3D_ORDERING", "auto"), seed=0,
                 )
@@ -721,5 +724,9 @@ def solve_eigenpairs(
                 f"the eigensolver did not converge for {k} eigenpairs on {n} vertices;"
                 " try a smaller max_level or method='dense'"
             ) from exc
-    last_info["t_total_s"] = time.perf_counter() - t0
+    diag["t_total_s"] = time.perf_counter() - t0
+    last_info.clear()
+    last_info.update(diag)
+    if info is not None:
+        info.update(diag)
     return _finish(np.asarray(w, float), np.asarray(x, float), A)
