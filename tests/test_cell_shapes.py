@@ -81,3 +81,41 @@ def test_bad_parameters():
         cs.filopodia_cell_shape(3, length_um=(5.0, 1.0), n_vertices=100)
     with pytest.raises(ValueError, match="positive radius"):
         cs.radial_mesh(lambda d: -np.ones(len(d)), 50)
+
+
+def _obtuse_fraction(m, deg=120.0):
+    v = m.vertices[m.faces]
+    worst = np.zeros(len(v))
+    for k in range(3):
+        p, q, r = v[:, k], v[:, (k + 1) % 3], v[:, (k + 2) % 3]
+        a, b = q - p, r - p
+        c = np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+        worst = np.maximum(worst, np.degrees(np.arccos(np.clip(c, -1, 1))))
+    return float((worst > deg).mean())
+
+
+def test_surface_delaunay_flips_remove_slivers_on_protrusions():
+    # the spherical triangulation of the directions leaves long obtuse slivers on the flanks
+    # of a spike; flips towards a Delaunay triangulation of the surface remove most of them
+    axis = np.array([0.0, 0.0, 1.0])
+
+    def spike(d):
+        t = np.arccos(np.clip(d @ axis, -1, 1)) / 0.15
+        return 5.0 + 5.0 * np.clip(1 - t * t, 0, None) ** 2
+
+    plain = cs.radial_mesh(spike, 2000, surface_delaunay=False)
+    flipped = cs.radial_mesh(spike, 2000)
+    assert np.array_equal(flipped.vertices, plain.vertices)
+    assert not np.array_equal(flipped.faces, plain.faces)
+    assert _obtuse_fraction(plain) > 0.01
+    assert _obtuse_fraction(flipped) < 0.3 * _obtuse_fraction(plain)
+    rep = us.check_mesh(flipped.vertices, flipped.faces)
+    assert rep.ok and rep.genus == 0 and rep.outward
+    # a sphere's hull is already Delaunay: nothing to flip
+    def ball(d):
+        return np.full(len(d), 5.0)
+
+    kw = dict(oversample=1, relax_iterations=0, smoothing_steps=0)
+    s = cs.radial_mesh(ball, 500, **kw)
+    s0 = cs.radial_mesh(ball, 500, surface_delaunay=False, **kw)
+    assert np.array_equal(s.faces, s0.faces)

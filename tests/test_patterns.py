@@ -84,6 +84,26 @@ def test_farthest_points_are_spread(sphere3):
     assert fps_min >= 0.5 * 5.0 * 1.0515
 
 
+def test_maxmin_seeds_are_even_and_seeded(sphere3):
+    # the paper's seeds (gptoolbox farthest_points): at least as spread as the greedy ones
+    v = sphere3.vertices
+
+    def min_dist(s):
+        d = np.linalg.norm(v[s][:, None] - v[s][None], axis=2)
+        return d[np.triu_indices(len(s), 1)].min()
+
+    greedy = pt.farthest_point_seeds(sphere3, 12, distance="euclidean", seed=0)
+    mm = pt.farthest_point_seeds(sphere3, 12, seed=0, method="maxmin")
+    assert len(set(mm.tolist())) == 12
+    assert min_dist(mm) >= 0.95 * min_dist(greedy)
+    assert np.array_equal(mm, pt.farthest_point_seeds(sphere3, 12, seed=0, method="maxmin"))
+    assert len(pt.farthest_point_seeds(sphere3, 1, method="maxmin")) == 1
+    u = pt.polka_dots(sphere3, 12, seed=0, seed_method="maxmin")
+    assert abs(_frac(sphere3, u) - 0.3) < 0.02
+    with pytest.raises(ValueError, match="method"):
+        pt.farthest_point_seeds(sphere3, 4, method="lloyd")
+
+
 def test_bad_pattern_input(sphere3):
     with pytest.raises(ValueError, match="area_fraction"):
         pt.polka_dots(sphere3, 4, 1.2)

@@ -15,8 +15,10 @@ orientation seen from the centre, so the result is always a closed, embedded, ou
 genus-0 2-manifold, i.e. it passes :class:`~napari_usignal3d.Mesh` strict validation by
 construction.  Vertices are placed by farthest-point sampling of a dense candidate set *on the
 displaced surface* (uniform by area, also along steep protrusions), then relaxed a few times
-(umbrella step in 3D, projected back along the direction), and the radius gets a light
-smoothing at the end.  The vertex count is exactly ``n_vertices``.
+(umbrella step in 3D, projected back along the direction), the radius gets a light
+smoothing, and edges are flipped towards a Delaunay triangulation of the displaced surface
+(keeping the triangulation of the directions valid, so the guarantees above hold).  The
+vertex count is exactly ``n_vertices``.
 
 All lengths are micrometres; vertices are returned in (z, y, x) order like every Mesh.
 """
@@ -30,6 +32,7 @@ import scipy.sparse as sp
 from scipy.spatial import ConvexHull
 
 from .mesh import Mesh
+from .topology import unique_edges
 
 __all__ = [
     "fibonacci_sphere",
@@ -102,6 +105,86 @@ def _farthest_points(x: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     return chosen
 
 
+def _opposite_angle_cos(p: np.ndarray, q: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Cosine of the angle at ``o`` in the triangles (p, q, o), rows of (M, 3) arrays."""
+    u = p - o
+    v = q - o
+    den = np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)
+    return np.einsum("ij,ij->i", u, v) / np.where(den > 0, den, 1.0)
+
+
+def _delaunay_flips(x: np.ndarray, d: np.ndarray, faces: np.ndarray,
+                    max_passes: int = 50) -> np.ndarray:
+    """Flip edges towards a Delaunay triangulation *of the displaced surface* ``x``.
+
+    The spherical Delaunay triangulation of the directions ``d`` is Delaunay on the unit sphere,
+    not on the surface: where the radius changes fast (the flanks of filopodia and
+    lamellipodia) a small angle between directions is a long distance on the surface, and the
+    hull leaves long, obtuse slivers there.  An edge is flipped when its two opposite angles
+    (in 3D) sum to more than pi and both new triangles are positively oriented *seen from the
+    centre* (in ``d``), so the result stays a triangulation of the directions and the surface
+    stays a closed, embedded radial graph.  Each pass flips a set of edges that share no
+    triangle, the worst first, until no edge qualifies.
+    """
+    f = faces.copy()
+    n = len(x)
+    for _ in range(int(max_passes)):
+        e, fe, counts = unique_edges(f)
+        if np.any(counts != 2):  # cannot happen for a hull; keep the input rather than guess
+            return faces
+        # the two faces of every edge and their opposite vertices
+        # every edge has exactly two (face, corner) entries; fe[:, k] is the edge opposite
+        # corner k, so sorting the entries by edge pairs them up
+        order = np.argsort(fe.ravel(), kind="stable")
+        owner = (order // 3).reshape(-1, 2)
+        opp = f.ravel()[order].reshape(-1, 2)
+        a, b = e[:, 0], e[:, 1]
+        c, dd = opp[:, 0], opp[:, 1]
+        cos_c = _opposite_angle_cos(x[a], x[b], x[c])
+        cos_d = _opposite_angle_cos(x[a], x[b], x[dd])
+        # alpha + beta > pi  <=>  sin(alpha + beta) < 0 with both in (0, pi)
+        sin_c = np.sqrt(np.clip(1 - cos_c**2, 0, None))
+        sin_d = np.sqrt(np.clip(1 - cos_d**2, 0, None))
+        viol = -(sin_c * cos_d + cos_c * sin_d)
+        cand = np.flatnonzero(viol > 1e-9)
+        if len(cand) == 0:
+            break
+        cand = cand[np.argsort(-viol[cand], kind="stable")]
+        # new faces: keep the orientation of the face (a, b, c) or (b, a, c), whichever it was
+        f0 = f[owner[cand, 0]]
+        ab_forward = np.any((f0 == a[cand, None]) & (np.roll(f0, -1, axis=1) == b[cand, None]),
+                            axis=1)
+        p0 = np.where(ab_forward, a[cand], b[cand])  # f0 = (p0, p1, c) in cyclic order
+        p1 = np.where(ab_forward, b[cand], a[cand])
+        cc, dc = c[cand], dd[cand]
+        new1 = np.stack([p0, dc, cc], axis=1)
+        new2 = np.stack([p1, cc, dc], axis=1)
+
+        def positive(tri):
+            q = d[tri]
+            return np.einsum("ij,ij->i", q[:, 0], np.cross(q[:, 1], q[:, 2])) > 0
+
+        keys = np.minimum(cc, dc) * n + np.maximum(cc, dc)
+        exists = np.isin(keys, e[:, 0] * n + e[:, 1])
+        ok = positive(new1) & positive(new2) & ~exists & (cc != dc)
+        used = np.zeros(len(f), dtype=bool)
+        new_keys: set[int] = set()
+        flips = []
+        for j in np.flatnonzero(ok):
+            g0, g1 = owner[cand[j]]
+            if used[g0] or used[g1] or int(keys[j]) in new_keys:
+                continue
+            used[g0] = used[g1] = True
+            new_keys.add(int(keys[j]))
+            flips.append(j)
+        if not flips:
+            break
+        flips = np.asarray(flips)
+        f[owner[cand[flips], 0]] = new1[flips]
+        f[owner[cand[flips], 1]] = new2[flips]
+    return np.ascontiguousarray(f)
+
+
 def radial_mesh(
     radius_fn: RadiusFunction,
     n_vertices: int = 3000,
@@ -109,6 +192,7 @@ def radial_mesh(
     relax_iterations: int = 3,
     smoothing_steps: int = 1,
     oversample: int = 8,
+    surface_delaunay: bool = True,
     name: str | None = None,
 ) -> Mesh:
     """Closed genus-0 mesh of the radial graph ``x(d) = radius_fn(d) d``.
@@ -129,6 +213,10 @@ def radial_mesh(
         Candidate directions per vertex for the area-uniform farthest-point sampling; 1 skips
         it (a Fibonacci lattice, then the relaxation only: fast for large, mildly bumpy
         shapes, since the sampling costs ``O(n_vertices^2 * oversample)``).
+    surface_delaunay : bool
+        Finally flip edges towards a Delaunay triangulation of the displaced surface (only flips
+        that keep a valid triangulation of the directions), which removes the long obtuse
+        slivers the spherical triangulation leaves on steep protrusions.
     name : str, optional
 
     Returns
@@ -165,6 +253,8 @@ def radial_mesh(
         for _ in range(int(smoothing_steps)):
             r = 0.5 * r + 0.5 * (um @ r)
     x = r[:, None] * d
+    if surface_delaunay:
+        f = _delaunay_flips(x, d, f)
     # (x, y, z) outward orientation is kept when the columns are reversed to (z, y, x).
     return Mesh(x[:, ::-1], f, name=name)
 
@@ -329,6 +419,7 @@ def filopodia_cell_shape(
     body_variation: float = 0.12,
     n_vertices: int = 3000,
     seed: int = 0,
+    oversample: int = 8,
 ) -> Mesh:
     """A cell body with thin, long, tapered spikes (like filopodia of HBEC cells).
 
@@ -344,6 +435,8 @@ def filopodia_cell_shape(
     body_variation : float
     n_vertices : int
     seed : int
+    oversample : int
+        See :func:`radial_mesh`.
     """
     _check_positive(radius_um=radius_um, length_um=length_um, base_width_um=base_width_um)
     rng = np.random.default_rng(seed)
@@ -365,7 +458,8 @@ def filopodia_cell_shape(
             spike = np.maximum(spike, li * np.clip(1.0 - t * t, 0.0, None) ** 2)
         return r0 + spike
 
-    return radial_mesh(fn, n_vertices, relax_iterations=4, name=f"filopodia_{seed}")
+    return radial_mesh(fn, n_vertices, relax_iterations=4, oversample=oversample,
+                       name=f"filopodia_{seed}")
 
 
 def lamellipodia_cell_shape(
@@ -378,6 +472,7 @@ def lamellipodia_cell_shape(
     body_variation: float = 0.12,
     n_vertices: int = 3000,
     seed: int = 0,
+    oversample: int = 8,
 ) -> Mesh:
     """A cell body with flat, sheet-like fans (like lamellipodia of dendritic cells).
 
@@ -396,6 +491,8 @@ def lamellipodia_cell_shape(
     body_variation : float
     n_vertices : int
     seed : int
+    oversample : int
+        See :func:`radial_mesh`.
     """
     _check_positive(radius_um=radius_um, extent_um=extent_um, span_deg=span_deg,
                     thickness_um=thickness_um)
@@ -430,7 +527,8 @@ def lamellipodia_cell_shape(
             sheet = np.maximum(sheet, e * across * along)
         return r0 + sheet
 
-    return radial_mesh(fn, n_vertices, relax_iterations=4, name=f"lamellipodia_{seed}")
+    return radial_mesh(fn, n_vertices, relax_iterations=4, oversample=oversample,
+                       name=f"lamellipodia_{seed}")
 
 
 def cell_library(
@@ -439,11 +537,13 @@ def cell_library(
     n_vertices: int = 3000,
     radius_um: float = 5.0,
     seed: int = 0,
+    oversample: int = 8,
 ) -> list[tuple[str, str, Mesh]]:
     """A reproducible set of generated cells, ``n_per_morphology`` of each morphology.
 
     Shape parameters (number of blebs, filopodia, lamellipodia) vary from cell to cell and are
-    drawn from ``seed``.
+    drawn from ``seed``.  ``oversample`` is passed to :func:`radial_mesh` (fewer candidates
+    are enough, and much faster, for meshes of >= 10^4 vertices).
 
     Returns
     -------
@@ -455,17 +555,17 @@ def cell_library(
     for i in range(int(n_per_morphology)):
         s = int(rng.integers(2**31))
         m = blebby_cell_shape(int(rng.integers(6, 15)), radius_um=radius_um,
-                              n_vertices=n_vertices, seed=s)
+                              n_vertices=n_vertices, seed=s, oversample=oversample)
         out.append((f"blebs_{i}", "blebs", m))
     for i in range(int(n_per_morphology)):
         s = int(rng.integers(2**31))
         m = filopodia_cell_shape(int(rng.integers(4, 11)), radius_um=radius_um,
-                                 n_vertices=n_vertices, seed=s)
+                                 n_vertices=n_vertices, seed=s, oversample=oversample)
         out.append((f"filopodia_{i}", "filopodia", m))
     for i in range(int(n_per_morphology)):
         s = int(rng.integers(2**31))
         m = lamellipodia_cell_shape(int(rng.integers(1, 3)), radius_um=radius_um,
-                                    n_vertices=n_vertices, seed=s)
+                                    n_vertices=n_vertices, seed=s, oversample=oversample)
         out.append((f"lamellipodia_{i}", "lamellipodia", m))
     for name, _, m in out:
         m.name = name

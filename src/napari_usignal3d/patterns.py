@@ -120,22 +120,28 @@ def _check_count(n: int, n_vertices: int, what: str) -> int:
 
 def farthest_point_seeds(
     mesh, n_seeds: int, *, distance: str = "geodesic", seed: int = 0,
-    solver: SurfaceDistance | None = None,
+    solver: SurfaceDistance | None = None, method: str = "greedy",
 ) -> np.ndarray:
     """Vertex indices of ``n_seeds`` points spread as far apart as possible on the surface.
 
-    The first seed is a random vertex (area-weighted, from ``seed``); each further seed is the
-    vertex farthest from all seeds so far (greedy farthest-point sampling).
+    ``method="greedy"``: the first seed is a random vertex (area-weighted, from ``seed``); each
+    further seed is the vertex farthest from all seeds so far (greedy farthest-point sampling).
+    ``method="maxmin"``: the paper's seeds (gptoolbox ``farthest_points``, Euclidean): random
+    vertices, then every seed in turn moves to the vertex of its Voronoi cell farthest from the
+    other seeds, sweeping until no seed moves (at most 100 sweeps), a local maximum of the sum
+    of the nearest-neighbour distances.
 
     Parameters
     ----------
     mesh : Mesh or (vertices, faces)
     n_seeds : int
     distance : {"geodesic", "euclidean"}
-        Geodesic distances by the heat method (potpourri3d) or straight-line distances.
+        Geodesic distances by the heat method (potpourri3d) or straight-line distances
+        (``"maxmin"`` always uses straight-line distances, as the paper).
     seed : int
     solver : SurfaceDistance, optional
         A prepared distance solver of this mesh (its ``distance`` wins), to reuse its set-up.
+    method : {"greedy", "maxmin"}
 
     Returns
     -------
@@ -143,6 +149,10 @@ def farthest_point_seeds(
     """
     m = _mesh_for_patterns(mesh)
     k = _check_count(n_seeds, m.n_vertices, "n_seeds")
+    if method not in ("greedy", "maxmin"):
+        raise ValueError(f"method must be 'greedy' or 'maxmin', got {method!r}")
+    if method == "maxmin":
+        return _maxmin_seeds(m.vertices, k, np.random.default_rng(seed))
     dist = _solver_for(m, distance, solver)
     distance = dist.distance
     a = vertex_areas(m)
@@ -159,6 +169,36 @@ def farthest_point_seeds(
         nxt = int(np.argmax(mind))
         seeds[j] = nxt
         np.minimum(mind, dist.from_vertex(nxt), out=mind)
+    return seeds
+
+
+def _maxmin_seeds(x: np.ndarray, k: int, rng: np.random.Generator,
+                  max_sweeps: int = 100) -> np.ndarray:
+    """Euclidean max-min seeds by the iterative heuristic of gptoolbox ``farthest_points``."""
+    n = len(x)
+    seeds = rng.permutation(n)[:k].astype(np.int64)
+    if k == 1:
+        return seeds
+    dist, near = cKDTree(x[seeds]).query(x)
+    others = np.arange(k)
+    for _ in range(int(max_sweeps)):
+        moved = False
+        for p in range(k):
+            cell = np.flatnonzero(near == p)
+            rest = np.delete(others, p)
+            # the cell's distances to the other seeds; the farthest vertex becomes the seed
+            d, j = cKDTree(x[seeds[rest]]).query(x[cell])
+            dist[cell] = d
+            near[cell] = rest[j]
+            new = int(cell[np.argmax(d)])
+            moved |= new != seeds[p]
+            seeds[p] = new
+            dp = np.linalg.norm(x - x[new], axis=1)
+            closer = dp < dist
+            dist[closer] = dp[closer]
+            near[closer] = p
+        if not moved:
+            break
     return seeds
 
 
@@ -252,6 +292,7 @@ def polka_dots(
     patch_fraction: float = 0.25,
     centres=None,
     solver: SurfaceDistance | None = None,
+    seed_method: str = "greedy",
 ) -> np.ndarray:
     """Polka-dot pattern: ``n_dots`` equal dots painting ``area_fraction`` of the surface area.
 
@@ -291,6 +332,10 @@ def polka_dots(
         :func:`farthest_point_seeds` when several patterns share the same centres.
     solver : SurfaceDistance, optional
         A prepared distance solver of this mesh, reused across calls (its ``distance`` wins).
+    seed_method : {"greedy", "maxmin"}
+        How uniform centres are found (:func:`farthest_point_seeds`): greedy farthest-point
+        sampling with ``distance`` (design.md), or ``"maxmin"``, the paper's Euclidean max-min
+        seeds; the dots are grown with ``distance`` either way.
 
     Returns
     -------
@@ -298,9 +343,10 @@ def polka_dots(
 
     Notes
     -----
-    The paper's seeds maximise the minimum pairwise Euclidean distance; design.md asks for
-    geodesic farthest-point sampling, the default here (``distance="euclidean"`` gives the
-    former).
+    The paper finds the seeds by maximising the minimum pairwise Euclidean distance (gptoolbox
+    ``farthest_points``) and grows the dots with fast-marching geodesic distances:
+    ``seed_method="maxmin", distance="geodesic"``.  design.md asks for geodesic greedy
+    farthest-point sampling, the default here.
     """
     m = _mesh_for_patterns(mesh)
     k = _check_count(n_dots, m.n_vertices, "n_dots")
@@ -323,7 +369,7 @@ def polka_dots(
     elif placement == "random":
         seeds = rng.choice(m.n_vertices, size=k, replace=False, p=a / a.sum())
     else:
-        seeds = farthest_point_seeds(m, k, seed=seed, solver=dist)
+        seeds = farthest_point_seeds(m, k, seed=seed, solver=dist, method=seed_method)
     u = threshold_by_area(dist.from_set(seeds), a, area_fraction, edge, edge_range)
     if placement == "patchy":
         u = u * _patch_mask(m, seeds, a, float(patch_fraction), rng)

@@ -82,8 +82,14 @@ class ValidationConfig:
     sphere_n_dots: tuple[int, ...] = (1, 16, 64, 256, 1024)
     area_fraction_n_dots: int = 64
     area_fractions: tuple[float, ...] = (0.1, 0.3, 0.5, 0.6)
-    shape_vertices: int = 2500
+    # 12k vertices resolve level ~34 within 10 % (the N = 256 peak is at ~30); the slicing
+    # solver needs ~20 s per shape for (36 + 1)^2 pairs on one core
+    shape_vertices: int = 12000
     shape_max_level: int = 36
+    shape_oversample: int = 4
+    # the paper's seeds (Euclidean max-min, gptoolbox farthest_points) on the shapes; the
+    # dots grow with geodesic distances either way
+    shape_seed_method: str = "maxmin"
     n_cells_per_morphology: int = 4
     eccentricities: tuple[float, ...] = (0.6, 0.8, 0.9)
     shape_n_dots: tuple[int, ...] = (1, 4, 16, 64, 256)
@@ -112,6 +118,7 @@ def validation_config(quick: bool = False) -> ValidationConfig:
         sphere_n_dots=(1, 16, 64, 256),
         shape_vertices=1000,
         shape_max_level=20,
+        shape_oversample=8,
         n_cells_per_morphology=2,
         eccentricities=(0.8,),
         shape_n_dots=(1, 4, 16, 64),
@@ -593,6 +600,24 @@ def _check_area_fraction(run: _Run, fine: _Fine) -> None:
     ax.legend(fontsize=7)
     name = run.save_fig(fig, "fig3b_area_fraction.png")
     err = max(abs(m - q) for m, q in zip(measured, cfg.area_fractions))
+    # Why a peak can move: the two highest local maxima of every spectrum, and where the form
+    # factor of one dot (a disk of radius r) has its first zero, J1(k r) = 0 at k r = 3.83,
+    # i.e. level ~ 3.83 R / r on a sphere of radius R.  Below that the dots' lattice
+    # harmonics keep most of their (mean) energy and compete with the fundamental.
+    comp = []
+    for q, s in zip(cfg.area_fractions, specs):
+        d = s.density
+        top = sorted(_local_maxima(d), key=lambda lv: -d[lv])[:2]
+        r = polka_dot_radius_um(fine.mesh, n, q)
+        comp.append(f"{100 * q:.0f} % (dot radius {r:.2f} um, form-factor zero ~ level"
+                    f" {3.83 * cfg.radius_um / r:.0f}): maxima "
+                    + ", ".join(f"{lv} ({d[lv] / d.max():.2f})" for lv in top))
+    run.notes.append(
+        f"Fig. 3B ({n} dots, spacing ~{np.sqrt(fine.mesh.area / n):.2f} um): the two highest"
+        " local maxima of each spectrum (density relative to its top): " + "; ".join(comp)
+        + ". Where two maxima are within a few % of each other the peak level (the argmax)"
+        " is decided by the seed set, not by the dot size."
+    )
     run.checks.append(ValidationCheck(
         "2", "Fig. 3B: area fraction",
         f"{n} dots painting {', '.join(f'{100 * q:.0f}' for q in cfg.area_fractions)} % of the"
@@ -624,7 +649,7 @@ def _shape_list(cfg: ValidationConfig):
         out.append((f"spheroid_e{e:.2f}", "ellipsoid",
                     spheroid_shape(e, equivalent_radius_um=cfg.radius_um, n_vertices=nv)))
     out += cell_library(cfg.n_cells_per_morphology, n_vertices=nv, radius_um=cfg.radius_um,
-                        seed=cfg.seed)
+                        seed=cfg.seed, oversample=cfg.shape_oversample)
     return out
 
 
@@ -651,7 +676,9 @@ def _shape_experiments(run: _Run, fine: _Fine) -> _ShapeRun:
         res.supported.append(estimate_resolution(
             mesh.vertices, mesh.faces, cfg.shape_max_level, cfg.support_tolerance).resolved_level)
         solver = SurfaceDistance(mesh)
-        sigs = [polka_dots(mesh, n, seed=cfg.seed, solver=solver) for n in cfg.shape_n_dots]
+        sigs = [polka_dots(mesh, n, seed=cfg.seed, solver=solver,
+                           seed_method=cfg.shape_seed_method)
+                for n in cfg.shape_n_dots]
         for n, s in zip(cfg.shape_n_dots, spectrum(basis, np.array(sigs))):
             res.spectra[(i, n)] = s
         if name == "sphere":  # the exact basis on the same mesh: is the discrete one right?
@@ -727,10 +754,12 @@ def _shape_experiments(run: _Run, fine: _Fine) -> _ShapeRun:
         f" Resolution guard: levels up to {min(res.resolved)}-{max(res.resolved)} within 5 %,"
         f" {min(res.supported)}-{max(res.supported)} within"
         f" {100 * cfg.support_tolerance:.0f} % eigenvalue error. The N = {hi} peak (median"
-        f" level {lv}) lies beyond that ({cfg.shape_vertices / hi:.0f} vertices per dot);"
-        f" resolving it needs ~{need} vertices per shape, so N = {hi} enters the PCA but not the"
-        " spread criterion. N = 1024 (level ~60) is run on the fine sphere only: on cells it"
-        " would need ~10^5 vertices and ~3700 eigenpairs per shape."
+        f" level {lv}, {cfg.shape_vertices / hi:.0f} vertices per dot) "
+        + (f"is judged (within {100 * cfg.support_tolerance:.0f} %)." if hi in res.judged else
+           f"lies beyond that; resolving it needs ~{need} vertices per shape, so N = {hi}"
+           " enters the PCA but not the spread criterion.")
+        + " N = 1024 (level ~60) is run on the fine sphere only: on cells it would need ~10^5"
+        " vertices and ~3700 eigenpairs per shape."
     )
     return res
 
@@ -775,7 +804,8 @@ def _figure_gallery(run: _Run, res: _ShapeRun) -> None:
     for i, m in enumerate(res.meshes):
         ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
         x, y, z = m.vertices[:, 2], m.vertices[:, 1], m.vertices[:, 0]
-        u = polka_dots(m, pattern_n, seed=run.cfg.seed)
+        u = polka_dots(m, pattern_n, seed=run.cfg.seed,
+                       seed_method=run.cfg.shape_seed_method)
         fc = u[m.faces].mean(axis=1)
         surf = ax.plot_trisurf(x, y, z, triangles=m.faces, linewidth=0, antialiased=False)
         surf.set_array(fc)
@@ -1142,8 +1172,11 @@ def _write_report(run: _Run, result: ValidationResult) -> None:
     ]
     lines += [f"- {note}" for note in result.notes]
     lines += [
-        f"- Polka dots: farthest-point seeds with heat-method geodesics (potpourri3d), painted"
-        f" area chosen by area quantile of the lumped vertex areas, default 30 %, seed {cfg.seed}.",
+        f"- Polka dots: dots grown with heat-method geodesics (potpourri3d), painted area chosen"
+        f" by area quantile of the lumped vertex areas, default 30 %, seed {cfg.seed}. Seeds on"
+        f" the shapes: '{cfg.shape_seed_method}' ('maxmin' = the paper's Euclidean max-min"
+        " seeds, gptoolbox farthest_points; 'greedy' = geodesic greedy farthest-point"
+        " sampling, design.md); on the fine sphere: Euclidean greedy farthest points.",
         f"- Decimation: qslim edge collapse, signal carried over by area-weighted averaging;"
         f" {cfg.decimation_n_dots} smooth-edged dots.",
         "",
