@@ -280,10 +280,9 @@ def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
     out = []
     for r in range(len(a2)):
         row = a2[r]
-        span = np.ptp(row)
-        scale = max(np.abs(row).max(), 1e-300)
+        constant = np.ptp(row) <= 1e-12 * max(np.abs(row).max(), 1e-300)
         c = coeffs[r]
-        if span <= 1e-12 * scale:
+        if constant:
             warnings.warn(
                 "the signal is constant: its Dirichlet energy is zero at every level and the"
                 " density is defined as zeros",
@@ -299,11 +298,10 @@ def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
             resolved_level=min(basis.resolution.resolved_level, L),
             name=names[r],
         )
-        if span <= 1e-12 * scale:
-            # lambda_0 is zero up to round-off; a constant has exactly zero Dirichlet energy
-            for attr in ("index_energy", "level_energy", "level_energy_sum", "level_energy_max"):
-                getattr(spec, attr)[:] = 0.0
-            for attr in ("density", "density_sum", "density_max"):
+        if constant:
+            # lambda_0 is zero only up to round-off; a constant has exactly zero energy
+            for attr in ("index_energy", "level_energy", "level_energy_sum", "level_energy_max",
+                         "density", "density_sum", "density_max"):
                 getattr(spec, attr)[:] = 0.0
         out.append(spec)
     return out[0] if np.ndim(u) == 1 else out
