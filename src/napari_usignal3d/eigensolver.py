@@ -290,15 +290,24 @@ def _a_orthonormalise(Z: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndar
 class _BlockLanczos:
     """Block Lanczos for ``C = (W - sigma A)^{-1} A``, self-adjoint in the ``A`` inner product.
 
-    Each step solves for ``b`` right-hand sides at once, applies the local three-term
-    recurrence and then one full reorthogonalisation pass against the whole basis.
+    Each step solves for ``b`` right-hand sides at once and applies the local three-term
+    recurrence (with a second local pass against the last two blocks).  Orthogonality against
+    older blocks is kept by *partial reorthogonalisation* (Simon 1984; block form as in
+    Grimes, Lewis & Simon 1994): the block omega recurrence estimates ``Q_k^T A Q_{j+1}`` for
+    every older block at O(j b^2) cost, and only when an estimate exceeds ``sqrt(eps)`` are the
+    new block and the next one orthogonalised against the whole basis.  The basis therefore
+    stays semi-orthogonal (|Q^T A Q - I| <= ~1e-8), which keeps the block tridiagonal ``T``
+    equal to the projection of ``C`` to working precision (Ritz values exact, no spurious
+    copies); the kept Ritz vectors are orthonormalised by a Rayleigh-Ritz step per window.
     """
 
-    def __init__(self, fac: _ShiftFactor, m: np.ndarray, b: int, cap: int, rng, start=None):
+    def __init__(self, fac: _ShiftFactor, m: np.ndarray, b: int, cap: int, rng, start=None,
+                 partial: bool = True):
         n = len(m)
         self.fac, self.m, self.b = fac, m, b
         self.rng = rng
         self.cap = cap
+        self.partial = partial
         self.Q = np.empty((n, cap + b), order="F")
         self.T = np.zeros((cap + b, cap + b))
         X = rng.standard_normal((n, b))
@@ -309,7 +318,14 @@ class _BlockLanczos:
         self.Q[:, :b] = X
         self.j = 0  # number of basis vectors whose image under C has been taken
         self.n_solves = 0
+        self.n_reorth = 0
         self.backward_error = 0.0
+        # omega recurrence state: om[k] ~ Q_k^T A Q_p for the current block p, om_prev for p-1
+        self._eps = np.finfo(float).eps * np.sqrt(n)
+        self._om = np.eye(b)[None].copy()
+        self._om_prev = np.zeros((0, b, b))
+        self._force = False
+        self._cnorm = 0.0
 
     @property
     def full(self) -> bool:
@@ -327,8 +343,36 @@ class _BlockLanczos:
         self.Q, self.T, self.cap = Q, T, cap
         return True
 
+    def _blocks(self, p: int):
+        """Diagonal blocks A_0..A_p and sub-diagonal blocks R_0 (= 0)..R_p of ``T``."""
+        b = self.b
+        T = self.T[: (p + 1) * b, : (p + 1) * b].reshape(p + 1, b, p + 1, b)
+        idx = np.arange(p + 1)
+        Ab = T[idx, :, idx, :]
+        Rb = np.zeros_like(Ab)
+        if p:
+            Rb[1:] = T[idx[1:], :, idx[:-1], :]
+        return Ab, Rb
+
+    def _omega(self, p: int, R: np.ndarray) -> np.ndarray:
+        """Estimates of ``Q_k^T A Q_{p+1}`` for k = 0..p-1 (block omega recurrence)."""
+        om, omp = self._om, self._om_prev  # (p+1, b, b), (p, b, b)
+        Ab, Rb = self._blocks(p)
+        s = np.matmul(Rb[1:].transpose(0, 2, 1), om[1:])  # R_{k+1}^T W_{k+1,p}
+        s += np.matmul(Ab[:p], om[:p])  # A_k W_{k,p}
+        s[1:] += np.matmul(Rb[1:p], om[: p - 1])  # R_k W_{k-1,p}
+        s -= om[:p] @ Ab[p]
+        s -= omp[:p] @ Rb[p].T
+        noise = self._eps * self._cnorm * np.sign(self.rng.standard_normal(s.shape))
+        try:
+            Rinv = np.linalg.inv(R)
+        except np.linalg.LinAlgError:
+            return np.full_like(s, np.inf)
+        return (s + noise) @ Rinv
+
     def step(self) -> None:
         b, j, m = self.b, self.j, self.m
+        p = j // b
         Qj = self.Q[:, j : j + b]
         B = m[:, None] * Qj
         Z = self.fac.solve(B)
@@ -340,55 +384,66 @@ class _BlockLanczos:
         Z -= Qj @ Aj
         if j:
             Z -= self.Q[:, j - b : j] @ self.T[j : j + b, j - b : j].T
-        # One full pass suffices: after the local recurrence only ~1e-5 of Z lies in the
-        # span of older vectors.
+        # second local pass (cheap: 2b columns) so the omega recurrence may start at eps
+        Ql = self.Q[:, max(0, j - b) : j + b]
+        Z -= Ql @ (Ql.T @ (m[:, None] * Z))
         Qa = self.Q[:, : j + b]
-        Z -= Qa @ (Qa.T @ (m[:, None] * Z))
+        if not self.partial:
+            Z -= Qa @ (Qa.T @ (m[:, None] * Z))
         Z, R = _a_orthonormalise(Z, m)
+        self._cnorm = max(self._cnorm, float(np.abs(Aj).max()), float(np.abs(R).max()))
         d = np.abs(np.diag(R))
-        if d.min() < 1e-6 * max(d.max(), 1e-300):
+        weak = d < 1e-6 * max(d.max(), 1e-300)
+        if weak.any():
             # (Near) breakdown: the block almost spans an invariant subspace, and normalising
             # amplified what little was left, older directions included.  Orthogonalise the
             # normalised block once more; directions that vanish are replaced by random ones
             # (their coupling in T is ~0, as it should be for an invariant subspace).
-            weak = d < 1e-6 * max(d.max(), 1e-300)
             Z[:, weak] = self.rng.standard_normal((len(m), int(weak.sum())))
             for _ in range(2):
                 Z -= Qa @ (Qa.T @ (m[:, None] * Z))
             Z, R2 = _a_orthonormalise(Z, m)
             R[weak, :] = 0.0
             R = R2 @ R
+            om_new = None
+            self._force = True
+        elif self.partial and p:
+            om_new = self._omega(p, R)
+            if self._force or not np.abs(om_new).max() < np.sqrt(np.finfo(float).eps):
+                # Semi-orthogonality about to be lost: orthogonalise this block (and the next,
+                # whose recurrence still carries the loss of Q_p) against the whole basis.
+                Z -= Qa @ (Qa.T @ (m[:, None] * Z))
+                Z, R2 = _a_orthonormalise(Z, m)
+                R = R2 @ R
+                self.n_reorth += 1
+                self._force = not self._force
+                om_new = None
+        else:
+            om_new = None
         self.T[j : j + b, j : j + b] = Aj
         self.T[j + b : j + 2 * b, j : j + b] = R
         self.T[j : j + b, j + b : j + 2 * b] = R.T
         self.Q[:, j + b : j + 2 * b] = Z
         self.j = j + b
+        if om_new is None:  # freshly orthogonalised (or p == 0): loss at rounding level
+            om_new = self._eps * np.sign(self.rng.standard_normal((p, b, b)))
+        tiny = self._eps * np.sign(self.rng.standard_normal((1, b, b)))
+        self._om_prev = self._om
+        self._om = np.concatenate([om_new, tiny, np.eye(b)[None]])
 
     def ritz(self, radius: float = np.inf):
         """Ritz values ``theta``, vectors ``Y`` (in the basis) and residual norms.
 
         Only Ritz values with ``|theta| >= 1 / radius`` (eigenvalues within ``radius`` of
-        sigma) are computed, from the band form of the block tridiagonal ``T`` (LAPACK
-        ``dsbevx``: O(ncv^2 b) work instead of O(ncv^3)).
+        sigma) are returned.  A dense divide-and-conquer ``eigh`` of ``T`` is used: measured
+        here it is 2-3x faster than the banded LAPACK drivers at these sizes (j ~ 300-1000,
+        bandwidth 8), whose inverse-iteration step is slow on clustered Ritz values.
         """
         j, b = self.j, self.b
-        T = self.T[:j, :j]
-        if not np.isfinite(radius) or j <= 4 * b:
-            th, Y = sla.eigh(T, check_finite=False, driver="evd")
-        else:
-            band = np.zeros((b + 1, j))
-            for d in range(b + 1):
-                band[d, : j - d] = np.diagonal(T, -d)
-            parts = []
-            for rng_ in ((-np.inf, -1.0 / radius), (1.0 / radius, np.inf)):
-                lo_, hi_ = rng_
-                lo_ = lo_ if np.isfinite(lo_) else -2.0 * np.abs(T).sum(axis=0).max()
-                hi_ = hi_ if np.isfinite(hi_) else 2.0 * np.abs(T).sum(axis=0).max()
-                w_, v_ = sla.eig_banded(band, lower=True, select="v", select_range=(lo_, hi_),
-                                        check_finite=False)
-                parts.append((w_, v_))
-            th = np.concatenate([p[0] for p in parts])
-            Y = np.hstack([p[1] for p in parts])
+        th, Y = sla.eigh(self.T[:j, :j], check_finite=False, driver="evd")
+        if np.isfinite(radius):
+            keep = np.abs(th) >= 1.0 / radius
+            th, Y = th[keep], Y[:, keep]
         Bl = self.T[j : j + b, j - b : j]
         res = np.linalg.norm(Bl @ Y[j - b : j, :], axis=0)
         return th, Y, res
@@ -459,6 +514,8 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
     t_fact = t_lanczos = t_ritz = 0.0
     total_solves = 0
     max_be = 0.0
+    max_window_orth = 0.0
+    total_reorth = total_steps = 0
     start_block = None
     while True:
         ts = time.perf_counter()
@@ -469,9 +526,12 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         lz = _BlockLanczos(fac, mp, b, cap, rng, start=start_block)
         lower_need = sigma - (lo if np.isfinite(lo) else 0.0)
         radius = 1.7 * lower_need + 4 * spacing  # Ritz pairs further out are not looked at
-        # First Ritz check where the previous windows suggest convergence, then every ~8 %.
+        # First Ritz check where the previous windows suggest convergence; later ones where the
+        # growth of the convergence radius per Lanczos vector predicts it (each check costs a
+        # dense eigh of T, ~40 ms at 600 vectors).
         expect_pairs = max(fac.n_below - len(lam_all), 1)
-        next_check = min(cap, max(2 * b, int(0.9 * vec_per_pair * expect_pairs) // b * b))
+        next_check = min(cap, max(2 * b, int(0.95 * vec_per_pair * expect_pairs) // b * b))
+        history: list[tuple[int, float]] = []
         while True:
             lz.step()
             if lz.j < next_check and not lz.full:
@@ -511,7 +571,15 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
                         f" ({lz.j} Lanczos vectors); use method='eigsh'"
                     )
                 break
-            next_check = lz.j + max(b, int(0.08 * lz.j) // b * b)
+            target = 1.05 * lower_need + 2 * spacing if not covered else 1.15 * rho
+            history.append((lz.j, rho))
+            grow = 0.15 * lz.j
+            if len(history) >= 2 and np.isfinite(rho):
+                (j0, r0), (j1, r1) = history[-2], history[-1]
+                if r1 > r0:
+                    grow = 1.1 * (target - r1) * (j1 - j0) / (r1 - r0)
+            grow = min(max(grow, 2 * b), 0.4 * lz.j)
+            next_check = lz.j + max(b, int(grow) // b * b)
         t_lanczos += time.perf_counter() - ts
         ts = time.perf_counter()
         ok = conv & (dist < rho)
@@ -545,7 +613,21 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         first = len(lam_all)
         room = max(0, min(len(sel), k - first))
         if room:
-            X[perm, first : first + room] = lz.vectors(Y[:, sel[:room]])
+            Xw = lz.vectors(Y[:, sel[:room]])
+            G = Xw.T @ (mp[:, None] * Xw)
+            orth = float(np.abs(G - np.eye(room)).max())
+            max_window_orth = max(max_window_orth, orth)
+            if orth > 1e-12:
+                # The Lanczos basis is only semi-orthogonal: orthonormalise the kept Ritz
+                # vectors and rotate them back to eigenvectors by a Rayleigh-Ritz step (an
+                # orthonormalisation alone would mix pairs at the 1e-8 level, which is a large
+                # relative residual for the smallest eigenvalues of the window).
+                Xw, _ = _a_orthonormalise(Xw, mp)
+                H = Xw.T @ (Wp @ Xw)
+                wr, V = np.linalg.eigh(0.5 * (H + H.T))
+                Xw = Xw @ V
+                lam[sel[:room]] = wr
+            X[perm, first : first + room] = Xw
         lam_all.extend(lam[sel].tolist())
         # Seed the next window with the best not yet kept Ritz vectors just above the cut.
         above = np.flatnonzero(lam >= cut)
@@ -553,6 +635,8 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         start_block = lz.vectors(Y[:, above]) if len(above) else None
         max_be = max(max_be, lz.backward_error)
         total_solves += lz.n_solves
+        total_reorth += lz.n_reorth
+        total_steps += lz.j // b
         pairs_lower = int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
         windows.append(
             {"sigma": sigma, "cut_low": float(lo), "cut_high": float(cut), "pairs": len(sel),
@@ -624,6 +708,9 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         block=b,
         window_target=want,
         lanczos_solves=total_solves,
+        reorthogonalised_blocks=total_reorth,
+        lanczos_blocks=total_steps,
+        max_window_orthogonality_before_rr=max_window_orth,
         solves_per_pair=total_solves / max(k, 1),
         t_factor_s=t_fact,
         t_lanczos_s=t_lanczos,
