@@ -51,8 +51,11 @@ Set ``USIGNAL3D_ORDERING=scipy`` to force the fallback.  Diagnostics of the last
 
 from __future__ import annotations
 
+import mmap
 import os
+import sys
 import time
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -62,7 +65,10 @@ import scipy.sparse.linalg as spla
 from scipy.sparse import csgraph
 from threadpoolctl import threadpool_limits
 
-__all__ = ["solve_eigenpairs", "EigenSolverError", "METHODS", "last_info", "fill_reducing_order"]
+__all__ = [
+    "solve_eigenpairs", "EigenSolverError", "METHODS", "last_info", "fill_reducing_order",
+    "default_workers",
+]
 
 METHODS = ("auto", "slicing", "eigsh", "dense")
 
@@ -473,63 +479,85 @@ def _choose_cut(lam_up: np.ndarray, lo: float, hi: float, min_gap: float):
     return float(mids[i]), float(g[i])
 
 
-def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | None,
-             window: int | None, ordering: str, seed: int):
-    t_start = time.perf_counter()
-    m_full = np.asarray(A.diagonal(), dtype=np.float64).ravel()
-    n = len(m_full)
-    if sp.issparse(A) and (sp.csr_matrix(A) - sp.diags(m_full)).count_nonzero():
-        raise ValueError("method='slicing' needs a diagonal (lumped) mass matrix A")
-    if not np.all(m_full > 0):
-        raise ValueError("the mass matrix has non-positive diagonal entries")
-    Wc = sp.csr_matrix(W)
-    perm, order_backend = fill_reducing_order(Wc, backend=ordering)
-    Wp = Wc[perm][:, perm].tocsc()
-    mp = m_full[perm]
-    info["ordering"] = order_backend
-    info["t_ordering_s"] = time.perf_counter() - t_start
-    rng = np.random.default_rng(seed)
+class _Job:
+    """One worker's share of the spectrum: consecutive windows from a start shift upwards."""
 
-    # Window size and block size: the reorthogonalisation (memory bound, ~N ncv^2 per window)
-    # dominates, so windows stay small and blocks narrow (measured at 10k vertices / 1296
-    # pairs: 160 pairs & b = 8 took 15.9 s, 240 & 12 22.5 s, 400 & 8 ~2x that).  The block
-    # must exceed every exact multiplicity (a block Krylov space holds at most b vectors of an
-    # exactly degenerate eigenspace): mesh symmetries give at most 5 (icosahedral group), and
-    # b = 4 indeed made the s=5 icosphere 4x slower.  A window whose upper part holds no gap
-    # (inside a sphere multiplet) runs on until one has converged.
-    want = window or 160
-    b = block or 8
-    b = max(1, min(b, max(1, (n - 1) // 8)))
-    cap = max(b, min(n - 2 * b, int(4.5 * want) // b * b))
-    hard_cap = max(cap, min(n - 2 * b, 4000))  # a window may grow this far (large clusters)
-    spacing = 4.0 * np.pi / float(mp.sum())  # Weyl: N(lambda) ~ lambda area / (4 pi)
+    def __init__(self, index: int, sigma0: float, split_next: float, seed: int):
+        self.index = index
+        self.sigma0 = sigma0  # first shift
+        self.split_next = split_next  # where the next worker starts (inf for the last)
+        self.seed = seed
+        self.send_lower = None  # connection: (lower cut, count below it) to the worker below
+        self.recv_upper = None  # connection: the same from the worker above
+        self.events = None  # connection: progress to the parent (children only)
 
-    X = np.empty((n, k))  # kept eigenvectors, original vertex order, ascending eigenvalues
-    lam_all: list[float] = []  # every kept eigenvalue (may run past k in the last window)
+
+def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
+    """Run one worker's windows; write its eigenvectors into ``X`` (original vertex order).
+
+    Worker 0 starts at the bottom of the spectrum.  Any other worker starts with a shift at its
+    split point, chooses its lower cut in a spectral gap below that shift, counts the
+    eigenvalues below the cut by inertia (its global column offset) and sends both to the
+    worker below, which stops exactly there.  The last worker stops at ``k`` pairs.
+    """
+    Wp, mp, perm, k, tol = S["Wp"], S["mp"], S["perm"], S["k"], S["tol"]
+    b, want, cap, hard_cap, spacing = S["b"], S["want"], S["cap"], S["hard_cap"], S["spacing"]
+    rng = np.random.default_rng(job.seed)
+    first_worker = job.index == 0
+    last_worker = not np.isfinite(job.split_next)
+    lam_all: list[float] = []  # this worker's kept eigenvalues
     windows: list[dict] = []
-    lo = -np.inf  # the previous cut
+    offset = 0 if first_worker else None  # global index of this worker's first pair
+    lo = -np.inf if first_worker else None  # the previous cut (None: still to be chosen)
+    upper = None  # (cut, count below it) sent by the worker above
     sigma_prev = None
-    sigma = 0.45 * min(want, k + 8) * spacing
+    sigma = job.sigma0
     vec_per_pair = 2.0  # Lanczos vectors per pair in [lo, sigma], learnt window by window
     t_fact = t_lanczos = t_ritz = 0.0
-    total_solves = 0
-    max_be = 0.0
-    max_window_orth = 0.0
-    total_reorth = total_steps = 0
+    total_solves = total_reorth = total_steps = 0
+    max_be = max_window_orth = 0.0
     start_block = None
+    rho_last = None
+
+    def fetch_upper(block: bool):
+        nonlocal upper
+        if upper is None and job.recv_upper is not None and (block or job.recv_upper.poll()):
+            try:
+                msg = job.recv_upper.recv()
+            except EOFError:
+                msg = None
+            if msg is None:
+                raise EigenSolverError("the neighbouring slicing worker failed")
+            upper = (float(msg[0]), int(msg[1]))
+
+    def report():
+        if job.events is not None:
+            job.events.send(("progress", job.index, len(lam_all)))
+        elif S["progress"] is not None:
+            S["progress"](job.index, len(lam_all))
+
     while True:
+        fetch_upper(block=False)
         ts = time.perf_counter()
         fac = _ShiftFactor(Wp, mp, sigma)
         sigma = fac.sigma
         t_fact += time.perf_counter() - ts
         ts = time.perf_counter()
         lz = _BlockLanczos(fac, mp, b, cap, rng, start=start_block)
-        lower_need = sigma - (lo if np.isfinite(lo) else 0.0)
-        radius = 1.7 * lower_need + 4 * spacing  # Ritz pairs further out are not looked at
+        if lo is None:  # first window of an upper worker: any lower cut in a gap below sigma
+            lower_need = 0.45 * min(want, k) * spacing
+        else:
+            lower_need = sigma - (lo if np.isfinite(lo) else 0.0)
+        final = upper is not None and upper[0] - sigma < 1.5 * lower_need + 4 * spacing
+        upper_need = (upper[0] - sigma) if final else 0.0
+        radius = 1.7 * max(lower_need, upper_need) + 4 * spacing
         # First Ritz check where the previous windows suggest convergence; later ones where the
         # growth of the convergence radius per Lanczos vector predicts it (each check costs a
         # dense eigh of T, ~40 ms at 600 vectors).
-        expect_pairs = max(fac.n_below - len(lam_all), 1)
+        if offset is not None:
+            expect_pairs = max(fac.n_below - offset - len(lam_all), 1)
+        else:
+            expect_pairs = int(0.45 * min(want, k))
         next_check = min(cap, max(2 * b, int(0.95 * vec_per_pair * expect_pairs) // b * b))
         history: list[tuple[int, float]] = []
         while True:
@@ -538,10 +566,22 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
                 continue
             th, Y, res = lz.ritz(radius)
             lam, conv, dist, rho = _classify(th, res, sigma, tol, radius)
+            inside = lam[conv & (dist < rho)]
             covered = rho > 1.02 * lower_need + 1e-6 * spacing
-            cut = gap = None
-            if covered:
-                inside = lam[conv & (dist < rho)]
+            cut = gap = low_cut = None
+            if covered and lo is None:
+                below = np.append(inside[inside < sigma], sigma - rho)
+                local = np.ptp(inside) / max(len(inside) - 1, 1)
+                for frac in (0.6, 0.3):
+                    low_cut, _ = _choose_cut(below, sigma - rho, sigma - frac * rho,
+                                             max(0.5 * local, 1e-6 * abs(sigma)))
+                    if low_cut is not None:
+                        break
+                covered = low_cut is not None
+            if covered and final:
+                if rho > 1.02 * upper_need + 1e-6 * spacing:
+                    cut, gap = upper[0], np.nan
+            elif covered:
                 # sigma + rho bounds the converged region: nothing lies between the top
                 # converged eigenvalue and it, so it closes a (lower bound of a) gap too.
                 lam_c = np.append(inside[inside > sigma], sigma + rho)
@@ -563,7 +603,7 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
             if lz.full and lz.grow(min(hard_cap, 2 * lz.cap)):
                 continue
             if lz.full:
-                if covered:  # no wide gap: take the widest one above sigma
+                if covered and not final:  # no wide gap: take the widest one above sigma
                     cut, gap = _choose_cut(lam_c, sigma, sigma + rho, 0.0)
                 if cut is None:
                     raise EigenSolverError(
@@ -571,7 +611,7 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
                         f" ({lz.j} Lanczos vectors); use method='eigsh'"
                     )
                 break
-            target = 1.05 * lower_need + 2 * spacing if not covered else 1.15 * rho
+            target = 1.05 * max(lower_need, upper_need) + 2 * spacing if not covered else 1.15 * rho
             history.append((lz.j, rho))
             grow = 0.15 * lz.j
             if len(history) >= 2 and np.isfinite(rho):
@@ -583,7 +623,15 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         t_lanczos += time.perf_counter() - ts
         ts = time.perf_counter()
         ok = conv & (dist < rho)
-        n_below = len(lam_all) + int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
+        if lo is None:
+            # This worker's lower end: count below the cut by inertia, tell the worker below.
+            lo = low_cut
+            ts_ = time.perf_counter()
+            offset = _ShiftFactor(Wp, mp, lo).n_below
+            t_fact += time.perf_counter() - ts_
+            if job.send_lower is not None:
+                job.send_lower.send((lo, offset))
+        n_below = offset + len(lam_all) + int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
         if n_below != fac.n_below and sigma_prev is not None:
             # Count mismatch: extend this window until it covers the previous shift, then count
             # [sigma_prev, sigma) with this window's pairs alone (everything below sigma_prev is
@@ -600,17 +648,25 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
             lo = sigma_prev
             if not sigma < cut < sigma + rho:
                 cut = sigma + 0.5 * rho
-            n_below = len(lam_all) + int(np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
+            n_below = offset + len(lam_all) + int(
+                np.count_nonzero(ok & (lam >= lo) & (lam < sigma)))
             windows[-1]["cut_high"] = lo
-            windows[-1]["pairs"] = len(lam_all) - windows[-1]["first"]
+            windows[-1]["pairs"] = len(lam_all) - windows[-1]["first"] + offset
         if n_below != fac.n_below:
             raise EigenSolverError(
                 f"inertia check failed at sigma = {sigma:.6g}: {fac.n_below} eigenvalues lie"
                 f" below it but {n_below} were found; use method='eigsh' or 'dense'"
             )
+        # The worker above may have chosen its lower cut by now; near it, wait for it.
+        if not last_worker and upper is None and cut + 3.2 * rho > job.split_next:
+            fetch_upper(block=True)
+        if upper is not None and cut >= upper[0]:
+            if upper[0] <= lo:
+                raise EigenSolverError("slicing workers overlapped; rerun with workers=1")
+            cut, final = upper[0], True
         sel = np.flatnonzero(ok & (lam >= lo) & (lam < cut))
         sel = sel[np.argsort(lam[sel], kind="stable")]
-        first = len(lam_all)
+        first = offset + len(lam_all)
         room = max(0, min(len(sel), k - first))
         if room:
             Xw = lz.vectors(Y[:, sel[:room]])
@@ -641,36 +697,216 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         windows.append(
             {"sigma": sigma, "cut_low": float(lo), "cut_high": float(cut), "pairs": len(sel),
              "first": first, "lanczos_vectors": lz.j, "radius": rho, "gap": gap,
-             "n_below": fac.n_below}
+             "n_below": fac.n_below, "worker": job.index}
         )
         vec_per_pair = lz.j / max(2 * pairs_lower, 1)
-        local = (cut - (lo if np.isfinite(lo) else 0.0)) / max(len(sel), 1)
+        local = (cut - (lo if np.isfinite(lo) else cut - len(sel) * spacing)) / max(len(sel), 1)
+        rho_last = rho
         t_ritz += time.perf_counter() - ts
-        if progress:
-            progress(min(len(lam_all), k), k)
-        if fac.n_below >= k:  # every eigenvalue below a counted shift is kept: done
+        report()
+        if final:
+            # The worker above starts at this cut: the count below it closes this range.
+            if offset + len(lam_all) != upper[1]:
+                raise EigenSolverError(
+                    f"inertia check failed at the cut {upper[0]:.6g} between workers:"
+                    f" {upper[1]} eigenvalues below it, {offset + len(lam_all)} found;"
+                    " rerun with workers=1"
+                )
             break
-        if len(lam_all) >= k:
+        if last_worker and fac.n_below >= k:  # all below a counted shift are kept: done
+            break
+        if last_worker and offset + len(lam_all) >= k:
             # All k found, not all counted yet: one inertia-only factorisation in a gap above.
             allv = np.asarray(lam_all)
-            c, _ = _choose_cut(allv[allv > sigma], allv[k - 1], cut, 0.0)
+            kk = k - offset
+            c, _ = _choose_cut(allv[allv > sigma], allv[kk - 1], cut, 0.0)
             ts = time.perf_counter()
             fin = _ShiftFactor(Wp, mp, cut if c is None else c)
             t_fact += time.perf_counter() - ts
-            nb = int(np.count_nonzero(allv < fin.sigma))
+            nb = offset + int(np.count_nonzero(allv < fin.sigma))
             if nb != fin.n_below:
                 raise EigenSolverError(
                     f"final inertia check failed at {fin.sigma:.6g}: {fin.n_below} eigenvalues"
                     f" below it, {nb} found; use method='eigsh'"
                 )
-            windows.append({"sigma": fin.sigma, "inertia_only": True, "n_below": fin.n_below})
+            windows.append({"sigma": fin.sigma, "inertia_only": True, "n_below": fin.n_below,
+                            "worker": job.index})
             break
         del lz, fac, Y
         sigma_prev, lo = sigma, cut
         step = 0.9 * rho if np.isfinite(rho) else 0.5 * want * local
-        # Near the end aim just above the k-th eigenvalue (local spacing estimate).
-        sigma = cut + min(step, (k - len(lam_all) + 6) * local)
-    lam = np.asarray(lam_all[:k])
+        if upper is not None and upper[0] - cut < 1.8 * step:
+            sigma = 0.5 * (cut + upper[0])  # the last window spans [cut, upper cut)
+        elif last_worker:
+            # Near the end aim just above the k-th eigenvalue (local spacing estimate).
+            sigma = cut + min(step, (k - offset - len(lam_all) + 6) * local)
+        else:
+            sigma = cut + step
+    del rho_last
+    return {
+        "index": job.index, "offset": offset, "lam": lam_all, "windows": windows,
+        "t_factor_s": t_fact, "t_lanczos_s": t_lanczos, "t_ritz_s": t_ritz,
+        "solves": total_solves, "reorth": total_reorth, "steps": total_steps,
+        "max_be": max_be, "max_window_orth": max_window_orth,
+    }
+
+
+def _child(job: _Job, S: dict, X: np.ndarray, conn) -> None:  # pragma: no cover - subprocess
+    """Entry point of a forked slicing worker: run, send the summary, exit without cleanup."""
+    code = 0
+    try:
+        with threadpool_limits(1):
+            out = _run_windows(job, S, X)
+        conn.send(("done", job.index, out))
+    except BaseException as exc:  # report every failure to the parent
+        code = 1
+        try:
+            conn.send(("error", job.index, f"{type(exc).__name__}: {exc}"))
+            if job.send_lower is not None:
+                job.send_lower.send(None)
+        except Exception:
+            pass
+    finally:
+        os._exit(code)
+
+
+def _shared_array(shape: tuple[int, int]) -> tuple[np.ndarray, mmap.mmap]:
+    """A float64 array in anonymous shared memory, written by forked workers in place."""
+    size = max(8, int(np.prod(shape)) * 8)
+    buf = mmap.mmap(-1, size, flags=mmap.MAP_SHARED)
+    return np.frombuffer(buf, dtype=np.float64, count=int(np.prod(shape))).reshape(
+        shape, order="F"), buf
+
+
+def default_workers(n: int, k: int) -> int:
+    """Worker processes for spectrum slicing: one per usable core (at most 4), where the
+    problem is large enough (~300 pairs and 4000 vertices per worker) and ``fork`` exists."""
+    import multiprocessing
+
+    if not hasattr(os, "fork") or sys.platform != "linux":
+        return 1
+    if multiprocessing.current_process().daemon:  # a pool worker may not fork
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 4, k // 300, n // 4000))
+
+
+def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | None,
+             window: int | None, ordering: str, seed: int, workers: int = 1):
+    t_start = time.perf_counter()
+    m_full = np.asarray(A.diagonal(), dtype=np.float64).ravel()
+    n = len(m_full)
+    if sp.issparse(A) and (sp.csr_matrix(A) - sp.diags(m_full)).count_nonzero():
+        raise ValueError("method='slicing' needs a diagonal (lumped) mass matrix A")
+    if not np.all(m_full > 0):
+        raise ValueError("the mass matrix has non-positive diagonal entries")
+    Wc = sp.csr_matrix(W)
+    perm, order_backend = fill_reducing_order(Wc, backend=ordering)
+    Wp = Wc[perm][:, perm].tocsc()
+    mp = m_full[perm]
+    info["ordering"] = order_backend
+    info["t_ordering_s"] = time.perf_counter() - t_start
+
+    # Window size and block size: the reorthogonalisation (memory bound, ~N ncv^2 per window)
+    # dominates, so windows stay small and blocks narrow (measured at 10k vertices / 1296
+    # pairs: 160 pairs & b = 8 took 15.9 s, 240 & 12 22.5 s, 400 & 8 ~2x that).  The block
+    # must exceed every exact multiplicity (a block Krylov space holds at most b vectors of an
+    # exactly degenerate eigenspace): mesh symmetries give at most 5 (icosahedral group), and
+    # b = 4 indeed made the s=5 icosphere 4x slower.  A window whose upper part holds no gap
+    # (inside a sphere multiplet) runs on until one has converged.
+    want = window or 160
+    b = block or 8
+    b = max(1, min(b, max(1, (n - 1) // 8)))
+    spacing = 4.0 * np.pi / float(mp.sum())  # Weyl: N(lambda) ~ lambda area / (4 pi)
+    S = {
+        "Wp": Wp, "mp": mp, "perm": perm, "k": k, "tol": tol, "b": b, "want": want,
+        "cap": max(b, min(n - 2 * b, int(4.5 * want) // b * b)),
+        "hard_cap": max(b, min(n - 2 * b, 4000)),  # a window may grow this far (clusters)
+        "spacing": spacing, "progress": None,
+    }
+    workers = max(1, min(int(workers), max(1, k // 150)))
+    done = [0] * workers
+    if progress:
+        def on_progress(i, d):
+            done[i] = d
+            progress(min(sum(done), k), k)
+        S["progress"] = on_progress
+    # Split points by Weyl's law (lambda_n ~ n spacing): equal pair counts per worker.
+    splits = [i * k / workers * spacing for i in range(workers)] + [np.inf]
+    jobs = [_Job(i, splits[i] if i else 0.45 * min(want, k + 8) * spacing, splits[i + 1],
+                 seed + 7919 * i) for i in range(workers)]
+    results: dict[int, dict] = {}
+    if workers == 1:
+        X = np.empty((n, k), order="F")
+        results[0] = _run_windows(jobs[0], S, X)
+    else:
+        import multiprocessing as mp_
+
+        ctx = mp_.get_context("fork")
+        X, _buf = _shared_array((n, k))
+        for i in range(1, workers):
+            a, c = ctx.Pipe(duplex=False)  # a: receiving end for worker i-1, c: sending end
+            jobs[i - 1].recv_upper, jobs[i].send_lower = a, c
+        procs, conns = [], []
+        with warnings.catch_warnings():
+            # The children only run numpy/scipy code on inherited arrays and leave by
+            # os._exit, so the parent's other threads (a GUI) cannot deadlock them.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            for i in range(1, workers):
+                r, w = ctx.Pipe(duplex=False)
+                jobs[i].events = w
+                p = ctx.Process(target=_child, args=(jobs[i], S, X, w), daemon=True)
+                p.start()
+                procs.append(p)
+                conns.append(r)
+                w.close()  # the child's ends: EOF here when a child dies
+                jobs[i].send_lower.close()
+        # The parent is worker 0; between its windows it relays the children's progress.
+        parent_progress = S["progress"]
+
+        def relay():
+            for r in conns:
+                while r.poll():
+                    kind, i, payload = r.recv()
+                    if kind == "progress":
+                        if parent_progress:
+                            parent_progress(i, payload)
+                    elif kind == "done":
+                        results[i] = payload
+                    else:
+                        raise EigenSolverError(f"slicing worker {i} failed: {payload}")
+
+        def progress0(i, d):
+            relay()
+            if parent_progress:
+                parent_progress(i, d)
+
+        S["progress"] = progress0
+        try:
+            results[0] = _run_windows(jobs[0], S, X)
+            while len(results) < workers:
+                ready = mp_.connection.wait(conns, timeout=1.0)
+                if not ready and not all(p.is_alive() for p in procs) and len(results) < workers:
+                    relay()
+                    if len(results) < workers:
+                        raise EigenSolverError("a slicing worker died; rerun with workers=1")
+                relay()
+        finally:
+            for p in procs:
+                p.join(timeout=5)
+                if p.is_alive():  # pragma: no cover
+                    p.terminate()
+            for c in conns:
+                c.close()
+        # X stays in the shared mapping (no 2nd N x k copy); it is unmapped with the array.
+    runs = [results[i] for i in range(workers)]
+    windows = [w for r in runs for w in r["windows"]]
+    lam = np.asarray([v for r in runs for v in r["lam"]])[:k]
+    if len(lam) < k:
+        raise EigenSolverError(f"spectrum slicing found {len(lam)} of {k} eigenpairs")
 
     # Explicit checks: Rayleigh quotients, residuals, A-orthogonality at the seams (in column
     # chunks, so that no second N x k array is needed).
@@ -702,22 +938,24 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
     pos = lam > 1e-8 * max(float(np.abs(lam).max()), 1.0)
     max_res = float((rnorm[pos] / lam[pos]).max()) if pos.any() else 0.0
     info["t_check_s"] = time.perf_counter() - ts
+    total_solves = sum(r["solves"] for r in runs)
     info.update(
         windows=windows,
         n_windows=len([w for w in windows if not w.get("inertia_only")]),
+        workers=workers,
         block=b,
         window_target=want,
         lanczos_solves=total_solves,
-        reorthogonalised_blocks=total_reorth,
-        lanczos_blocks=total_steps,
-        max_window_orthogonality_before_rr=max_window_orth,
+        reorthogonalised_blocks=sum(r["reorth"] for r in runs),
+        lanczos_blocks=sum(r["steps"] for r in runs),
+        max_window_orthogonality_before_rr=max(r["max_window_orth"] for r in runs),
         solves_per_pair=total_solves / max(k, 1),
-        t_factor_s=t_fact,
-        t_lanczos_s=t_lanczos,
-        t_ritz_s=t_ritz,
+        t_factor_s=sum(r["t_factor_s"] for r in runs),
+        t_lanczos_s=sum(r["t_lanczos_s"] for r in runs),
+        t_ritz_s=sum(r["t_ritz_s"] for r in runs),
         max_relative_residual=max_res,
         max_seam_orthogonality=seam_max,
-        max_solve_backward_error=max_be,
+        max_solve_backward_error=max(r["max_be"] for r in runs),
         inertia="Sylvester count of the LDL^T negative pivots at every shift",
     )
     if max_res > 1e-6:
@@ -748,6 +986,7 @@ def solve_eigenpairs(
     progress: ProgressCallback | None = None,
     threads: int | None = 1,
     info: dict | None = None,
+    workers: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest ``k`` eigenpairs of the pencil ``(W, A)``.
 
@@ -771,6 +1010,12 @@ def solve_eigenpairs(
     threads : int or None
         BLAS threads during the solve (1 is fastest for these memory-bound kernels on a
         2-core machine; ``None`` leaves the BLAS default).
+    workers : int or None
+        Processes for ``"slicing"``: the spectrum is split between them (Weyl's law), each
+        runs its windows on one core and writes its eigenvectors into shared memory; the cut
+        between two workers is chosen in a spectral gap and checked by inertia like any other.
+        ``None``: :func:`default_workers` (one per usable core, at most 4, on Linux; 1 for
+        small problems).  Batch runs that already use every core pass 1.
     info : dict, optional
         Receives this call's diagnostics (windows, timings, residual and orthogonality checks);
         :data:`last_info` holds a copy of the latest call's for interactive use.
@@ -803,6 +1048,7 @@ def solve_eigenpairs(
                     W, A, k, tol=min(tol, 1e-10), progress=progress, info=diag,
                     block=None, window=None, ordering=os.environ.get(
                         "USIGNAL3D_ORDERING", "auto"), seed=0,
+                    workers=default_workers(n, k) if workers is None else workers,
                 )
             else:
                 w, x = _eigsh(W, A, k, tol=tol, sigma=sigma, progress=progress)
