@@ -327,10 +327,9 @@ class _BlockLanczos:
         self.n_reorth = 0
         self.backward_error = 0.0
         # omega recurrence state: om[k] ~ Q_k^T A Q_p for the current block p, om_prev for p-1
-        self._eps = np.finfo(float).eps * np.sqrt(n)
+        self._eps = np.finfo(float).eps * np.sqrt(n)  # eps (no sqrt(n)) lost orthogonality
         self._om = np.eye(b)[None].copy()
         self._om_prev = np.zeros((0, b, b))
-        self._force = False
         self._cnorm = 0.0
 
     @property
@@ -379,6 +378,7 @@ class _BlockLanczos:
     def step(self) -> None:
         b, j, m = self.b, self.j, self.m
         p = j // b
+        reset_prev = False
         Qj = self.Q[:, j : j + b]
         B = m[:, None] * Qj
         Z = self.fac.solve(B)
@@ -412,18 +412,23 @@ class _BlockLanczos:
             R[weak, :] = 0.0
             R = R2 @ R
             om_new = None
-            self._force = True
         elif self.partial and p:
             om_new = self._omega(p, R)
-            if self._force or not np.abs(om_new).max() < np.sqrt(np.finfo(float).eps):
-                # Semi-orthogonality about to be lost: orthogonalise this block (and the next,
-                # whose recurrence still carries the loss of Q_p) against the whole basis.
-                Z -= Qa @ (Qa.T @ (m[:, None] * Z))
+            if not np.abs(om_new).max() < np.sqrt(np.finfo(float).eps):
+                # Semi-orthogonality about to be lost: orthogonalise the new block and the
+                # current one (whose loss the recurrence carries forward) against all older
+                # blocks in one pass of 2b columns (Simon 1984), then renormalise both.
+                V = np.concatenate([Qj, Z], axis=1)
+                Qo = self.Q[:, :j]
+                V -= Qo @ (Qo.T @ (m[:, None] * V))
+                Qj[:, :], _ = _a_orthonormalise(V[:, :b], m)
+                Z = V[:, b:]
+                Z -= Qj @ (Qj.T @ (m[:, None] * Z))
                 Z, R2 = _a_orthonormalise(Z, m)
                 R = R2 @ R
                 self.n_reorth += 1
-                self._force = not self._force
                 om_new = None
+                reset_prev = True
         else:
             om_new = None
         self.T[j : j + b, j : j + b] = Aj
@@ -435,6 +440,8 @@ class _BlockLanczos:
             om_new = self._eps * np.sign(self.rng.standard_normal((p, b, b)))
         tiny = self._eps * np.sign(self.rng.standard_normal((1, b, b)))
         self._om_prev = self._om
+        if reset_prev:
+            self._om_prev[:p] = self._eps * np.sign(self.rng.standard_normal((p, b, b)))
         self._om = np.concatenate([om_new, tiny, np.eye(b)[None]])
 
     def ritz(self, radius: float = np.inf):
