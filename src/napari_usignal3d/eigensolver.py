@@ -507,7 +507,7 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
     eigenvalues below the cut by inertia (its global column offset) and sends both to the
     worker below, which stops exactly there.  The last worker stops at ``k`` pairs.
     """
-    Wp, mp, perm, k, tol = S["Wp"], S["mp"], S["perm"], S["k"], S["tol"]
+    Wp, mp, k, tol = S["Wp"], S["mp"], S["k"], S["tol"]
     b, want, cap, hard_cap, spacing = S["b"], S["want"], S["cap"], S["hard_cap"], S["spacing"]
     rng = np.random.default_rng(job.seed)
     first_worker = job.index == 0
@@ -525,6 +525,7 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
     max_be = max_window_orth = 0.0
     start_block = None
     rho_last = None
+    t_begin = time.perf_counter()
 
     def fetch_upper(block: bool):
         nonlocal upper
@@ -681,16 +682,15 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
             orth = float(np.abs(G - np.eye(room)).max())
             max_window_orth = max(max_window_orth, orth)
             if orth > 1e-12:
-                # The Lanczos basis is only semi-orthogonal: orthonormalise the kept Ritz
-                # vectors and rotate them back to eigenvectors by a Rayleigh-Ritz step (an
-                # orthonormalisation alone would mix pairs at the 1e-8 level, which is a large
-                # relative residual for the smallest eigenvalues of the window).
-                Xw, _ = _a_orthonormalise(Xw, mp)
+                # The Lanczos basis is only semi-orthogonal: a Rayleigh-Ritz step on the kept
+                # Ritz vectors, H V = G V diag(w) with V^T G V = I, makes them A-orthonormal
+                # eigenvector approximations again (an orthonormalisation alone would mix
+                # pairs at the 1e-8 level, a large relative residual for the smallest ones).
                 H = Xw.T @ (Wp @ Xw)
-                wr, V = np.linalg.eigh(0.5 * (H + H.T))
+                wr, V = sla.eigh(0.5 * (H + H.T), 0.5 * (G + G.T), check_finite=False)
                 Xw = Xw @ V
                 lam[sel[:room]] = wr
-            X[perm, first : first + room] = Xw
+            X[:, first : first + room] = np.take(Xw, S["iperm"], axis=0)
         lam_all.extend(lam[sel].tolist())
         # Seed the next window with the best not yet kept Ritz vectors just above the cut.
         above = np.flatnonzero(lam >= cut)
@@ -723,12 +723,11 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
         if last_worker and fac.n_below >= k:  # all below a counted shift are kept: done
             break
         if last_worker and offset + len(lam_all) >= k:
-            # All k found, not all counted yet: one inertia-only factorisation in a gap above.
+            # All k found, not all counted yet: one inertia-only factorisation at this
+            # window's cut (in a gap; every eigenvalue below it has been kept).
             allv = np.asarray(lam_all)
-            kk = k - offset
-            c, _ = _choose_cut(allv[allv > sigma], allv[kk - 1], cut, 0.0)
             ts = time.perf_counter()
-            fin = _ShiftFactor(Wp, mp, cut if c is None else c)
+            fin = _ShiftFactor(Wp, mp, cut)
             t_fact += time.perf_counter() - ts
             nb = offset + int(np.count_nonzero(allv < fin.sigma))
             if nb != fin.n_below:
@@ -750,12 +749,75 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
         else:
             sigma = cut + step
     del rho_last
+    # Explicit checks of this worker's columns (in parallel with the other workers): Rayleigh
+    # quotients, residuals, A-orthogonality at the seams between its windows.
+    ts = time.perf_counter()
+    c1 = min(offset + len(lam_all), k)
+    cols = np.arange(offset, c1)
+    Wc, m_full = S["Wc"], S["m"]
+    lam_rq = np.zeros(k)
+    lam_rq[cols], _ = _rayleigh_residuals(Wc, m_full, X, cols)
+    ranges = [(w["first"], min(w["first"] + w["pairs"], k)) for w in windows if "first" in w]
+    seam_max, _ = _seams(Wc, m_full, X, lam_rq, ranges)
+    lam_rq[cols], res = _rayleigh_residuals(Wc, m_full, X, cols)
+    t_check = time.perf_counter() - ts
     return {
-        "index": job.index, "offset": offset, "lam": lam_all, "windows": windows,
+        "index": job.index, "offset": offset, "lam": lam_rq[cols].tolist(), "windows": windows,
+        "res": res, "seam_max": seam_max, "t_check_s": t_check,
+        "t_worker_s": time.perf_counter() - t_begin,
         "t_factor_s": t_fact, "t_lanczos_s": t_lanczos, "t_ritz_s": t_ritz,
         "solves": total_solves, "reorth": total_reorth, "steps": total_steps,
         "max_be": max_be, "max_window_orth": max_window_orth,
     }
+
+
+def _seams(Wc, m: np.ndarray, X: np.ndarray, lam: np.ndarray,
+           ranges: list[tuple[int, int]]) -> tuple[float, list[np.ndarray]]:
+    """A-orthogonality between the pairs of consecutive windows (column ranges of ``X``).
+
+    Where it exceeds 1e-9 the pairs next to the cut are re-orthogonalised by a small
+    Rayleigh-Ritz step (``X`` and ``lam``, indexed by column, are updated in place).
+    Returns the largest remaining value and the columns that were changed.
+    """
+    seam_max, changed = 0.0, []
+    for (a0, a1), (b0, b1) in zip(ranges[:-1], ranges[1:]):
+        if a1 <= a0 or b1 <= b0:
+            continue
+        G = X[:, a0:a1].T @ (m[:, None] * X[:, b0:b1])
+        if np.abs(G).max() > 1e-9:
+            idx = np.r_[max(a0, a1 - 24) : a1, b0 : min(b1, b0 + 24)]
+            U, _ = _a_orthonormalise(X[:, idx], m)
+            WU = Wc @ U
+            w2, Y2 = np.linalg.eigh(0.5 * (U.T @ WU + WU.T @ U))
+            X[:, idx] = U @ Y2
+            lam[idx] = w2
+            changed.append(idx)
+            G = X[:, a0:a1].T @ (m[:, None] * X[:, b0:b1])
+        seam_max = max(seam_max, float(np.abs(G).max()))
+    return seam_max, changed
+
+
+def _rayleigh_residuals(Wc, m: np.ndarray, X: np.ndarray, cols: np.ndarray):
+    """Rayleigh quotients and residual norms ``||W x - lambda A x||`` of columns of ``X``
+    (in chunks, so that no second N x k array is needed)."""
+    lam, res = [], []
+    for c in range(0, len(cols), 256):
+        idx = cols[c : c + 256]
+        Xc = X[:, idx] if not (len(idx) and idx[-1] - idx[0] == len(idx) - 1) else X[
+            :, idx[0] : idx[-1] + 1]
+        WX = Wc @ Xc
+        lc = np.einsum("ij,ij->j", Xc, WX)
+        WX -= (m[:, None] * Xc) * lc
+        lam.append(lc)
+        res.append(np.linalg.norm(WX, axis=0))
+    if not lam:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(lam), np.concatenate(res)
+
+
+def _max_relative(lam: np.ndarray, res: np.ndarray, scale: float) -> float:
+    pos = lam > 1e-8 * max(scale, 1.0)  # the constant mode (lambda ~ 0) has no relative error
+    return float((res[pos] / lam[pos]).max()) if pos.any() else 0.0
 
 
 def _child(job: _Job, S: dict, X: np.ndarray, conn) -> None:  # pragma: no cover - subprocess
@@ -832,7 +894,8 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         "Wp": Wp, "mp": mp, "perm": perm, "k": k, "tol": tol, "b": b, "want": want,
         "cap": max(b, min(n - 2 * b, int(4.5 * want) // b * b)),
         "hard_cap": max(b, min(n - 2 * b, 4000)),  # a window may grow this far (clusters)
-        "spacing": spacing, "progress": None,
+        "spacing": spacing, "progress": None, "Wc": Wc, "m": m_full,
+        "iperm": np.argsort(perm),
     }
     workers = max(1, min(int(workers), max(1, k // 150)))
     done = [0] * workers
@@ -842,7 +905,15 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
             progress(min(sum(done), k), k)
         S["progress"] = on_progress
     # Split points by Weyl's law (lambda_n ~ n spacing): equal pair counts per worker.
-    splits = [i * k / workers * spacing for i in range(workers)] + [np.inf]
+    # Worker i > 0 cuts ~0.3 windows below its first shift and the last one overshoots k by
+    # ~0.3 windows: aim the shifts that much higher for equal shares.
+    aim = [i * (k + 0.6 * want) / workers + 0.3 * want for i in range(workers)]
+    splits = [a * spacing for a in aim] + [np.inf]
+    ts = time.perf_counter()
+    for i in range(1, workers):
+        # One inertia count corrects the estimate (discrete eigenvalues lie below Weyl's).
+        splits[i] *= aim[i] / max(_ShiftFactor(Wp, mp, splits[i]).n_below, 1)
+    t_split = time.perf_counter() - ts
     jobs = [_Job(i, splits[i] if i else 0.45 * min(want, k + 8) * spacing, splits[i + 1],
                  seed + 7919 * i) for i in range(workers)]
     results: dict[int, dict] = {}
@@ -915,41 +986,28 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
     if len(lam) < k:
         raise EigenSolverError(f"spectrum slicing found {len(lam)} of {k} eigenpairs")
 
-    # Explicit checks: Rayleigh quotients, residuals, A-orthogonality at the seams (in column
-    # chunks, so that no second N x k array is needed).
+    # The workers checked their own columns; what is left are the seams between workers.
     ts = time.perf_counter()
-    chunks = range(0, k, 256)
-    lam = np.concatenate([np.einsum("ij,ij->j", X[:, c : c + 256], Wc @ X[:, c : c + 256])
-                          for c in chunks])
-    seam_max = 0.0
-    ranges = [(w["first"], min(w["first"] + w["pairs"], k)) for w in windows if "first" in w]
-    for (a0, a1), (b0, b1) in zip(ranges[:-1], ranges[1:]):
-        if a1 <= a0 or b1 <= b0:
-            continue
-        G = X[:, a0:a1].T @ (m_full[:, None] * X[:, b0:b1])
-        if np.abs(G).max() > 1e-9:
-            # Re-orthogonalise the pairs next to the cut by a small Rayleigh-Ritz step.
-            idx = np.r_[max(a0, a1 - 24) : a1, b0 : min(b1, b0 + 24)]
-            U, _ = _a_orthonormalise(X[:, idx], m_full)
-            WU = Wc @ U
-            w2, Y2 = np.linalg.eigh(0.5 * (U.T @ WU + WU.T @ U))
-            X[:, idx] = U @ Y2
-            lam[idx] = w2
-            G = X[:, a0:a1].T @ (m_full[:, None] * X[:, b0:b1])
-        seam_max = max(seam_max, float(np.abs(G).max()))
-    rnorm = np.concatenate([
-        np.linalg.norm(Wc @ X[:, c : c + 256] - (m_full[:, None] * X[:, c : c + 256])
-                       * lam[c : c + 256], axis=0)
-        for c in chunks
-    ])
-    pos = lam > 1e-8 * max(float(np.abs(lam).max()), 1.0)
-    max_res = float((rnorm[pos] / lam[pos]).max()) if pos.any() else 0.0
-    info["t_check_s"] = time.perf_counter() - ts
+    res = np.concatenate([r["res"] for r in runs])[:k]
+    seam_max = max(r["seam_max"] for r in runs)
+    lam = lam.copy()
+    for r0, r1 in zip(runs[:-1], runs[1:]):
+        w0 = [w for w in r0["windows"] if "first" in w][-1]
+        w1 = [w for w in r1["windows"] if "first" in w][0]
+        rng_ = [(w0["first"], min(w0["first"] + w0["pairs"], k)),
+                (w1["first"], min(w1["first"] + w1["pairs"], k))]
+        sm, changed = _seams(Wc, m_full, X, lam, rng_)
+        seam_max = max(seam_max, sm)
+        for idx in changed:
+            lam[idx], res[idx] = _rayleigh_residuals(Wc, m_full, X, idx)
+    max_res = _max_relative(lam, res, float(np.abs(lam).max()))
+    info["t_check_s"] = time.perf_counter() - ts + max(r["t_check_s"] for r in runs)
     total_solves = sum(r["solves"] for r in runs)
     info.update(
         windows=windows,
         n_windows=len([w for w in windows if not w.get("inertia_only")]),
         workers=workers,
+        t_workers_s=[r["t_worker_s"] for r in runs],
         block=b,
         window_target=want,
         lanczos_solves=total_solves,
@@ -957,7 +1015,7 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         lanczos_blocks=sum(r["steps"] for r in runs),
         max_window_orthogonality_before_rr=max(r["max_window_orth"] for r in runs),
         solves_per_pair=total_solves / max(k, 1),
-        t_factor_s=sum(r["t_factor_s"] for r in runs),
+        t_factor_s=sum(r["t_factor_s"] for r in runs) + t_split,
         t_lanczos_s=sum(r["t_lanczos_s"] for r in runs),
         t_ritz_s=sum(r["t_ritz_s"] for r in runs),
         max_relative_residual=max_res,
