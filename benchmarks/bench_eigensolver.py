@@ -119,12 +119,18 @@ def run_case(name: str) -> dict:
     out["wall_s"] = round(time.perf_counter() - t, 2)
     out["cpu_s"] = round(time.process_time() - c, 2)
     info = es.last_info
-    for key in ("n_windows", "solves_per_pair", "t_ordering_s", "t_factor_s", "t_lanczos_s",
-                "t_ritz_s", "t_check_s", "max_relative_residual", "max_seam_orthogonality",
-                "ordering"):
+    for key in ("workers", "n_windows", "solves_per_pair", "t_ordering_s", "t_factor_s",
+                "t_lanczos_s", "t_ritz_s", "t_check_s", "max_relative_residual",
+                "max_seam_orthogonality", "ordering"):
         val = info.get(key)
         out[key] = round(val, 3) if isinstance(val, float) and val > 1e-3 else val
+    out["t_workers_s"] = [round(t, 2) for t in info.get("t_workers_s", [])]
+    out["reorthogonalised_blocks"] = f'{info["reorthogonalised_blocks"]}/{info["lanczos_blocks"]}'
     out["progress_calls"] = len(calls)
+    # children's peak is taken right after the solve (their pages of the shared eigenvector
+    # array are counted in both figures, so the sum is an upper bound)
+    out["peak_rss_children_GB"] = round(
+        resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6, 2)
     m = A.diagonal()
     out["orth_err"] = max(
         float(np.abs(x[:, c : c + 512].T @ (m[:, None] * x) - np.eye(k)[c : c + 512]).max())
@@ -145,6 +151,7 @@ def run_case(name: str) -> dict:
         # perf-notes: eigsh needs ~39x the 441-pair time for 2601 pairs (20 s -> 778 s).
         out["speedup_2601_est"] = round(out[f"eigsh_{base_k}_s"] * 778 / 20 / out["wall_s"], 1)
     out["peak_rss_GB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2)
+    out["peak_rss_sum_GB"] = round(out["peak_rss_GB"] + out["peak_rss_children_GB"], 2)
     return out
 
 

@@ -208,3 +208,68 @@ def test_basis_npz_eigenvectors_memory_map(tmp_path):
     mm[0, 0] = 123.0  # copy-on-write: the file is untouched
     np.testing.assert_array_equal(np.load(path)["eigenvectors"], b.eigenvectors)
     assert _npz_member_memmap(path, "no_such_member", min_bytes=0) is None
+
+
+def test_two_workers_match_eigsh_and_meet_in_a_counted_gap(bumpy):
+    """Two forked workers split the spectrum; the cut between them is inertia-checked."""
+    W, A, k, ref_w, ref_x = bumpy
+    progress = []
+    info = {}
+    w, x = es.solve_eigenpairs(W, A, k, method="slicing", workers=2, info=info,
+                               progress=lambda d, t: progress.append(d))
+    assert info["workers"] == 2
+    np.testing.assert_array_less(np.abs(w[1:] - ref_w[1:]) / ref_w[1:], 1e-8)
+    _check_pairs(W, A, w, x)
+    m = A.diagonal()
+    overlap = np.abs(np.einsum("ij,i,ij->j", x, m, ref_x))
+    assert overlap.min() > 1 - 1e-6
+    wins = [win for win in info["windows"] if "first" in win]
+    by_worker = {i: [win for win in wins if win["worker"] == i] for i in (0, 1)}
+    assert by_worker[0] and by_worker[1]  # both did real work
+    last0, first1 = by_worker[0][-1], by_worker[1][0]
+    # worker 0 stops exactly at worker 1's lower cut, which lies in a gap of the spectrum
+    assert last0["cut_high"] == first1["cut_low"]
+    cut = first1["cut_low"]
+    n_cut = int(np.count_nonzero(ref_w < cut))
+    assert first1["first"] == n_cut == last0["first"] + last0["pairs"]
+    assert np.abs(ref_w - cut).min() > 1e-6 * cut
+    assert progress[-1] == k and all(a <= b for a, b in zip(progress, progress[1:]))
+    # same pairs as one process
+    w1, _ = es.solve_eigenpairs(W, A, k, method="slicing", workers=1)
+    np.testing.assert_allclose(w, w1, rtol=1e-10, atol=1e-9)
+
+
+def test_a_failing_worker_is_reported_not_hung(bumpy, monkeypatch):
+    W, A, k, _, _ = bumpy
+    real = es._run_windows
+
+    def broken(job, S, X):
+        if job.index == 1:
+            raise MemoryError("simulated")
+        return real(job, S, X)
+
+    monkeypatch.setattr(es, "_run_windows", broken)
+    with pytest.raises(es.EigenSolverError, match="worker"):
+        es.solve_eigenpairs(W, A, k, method="slicing", workers=2)
+
+
+def test_a_dying_worker_is_reported(bumpy, monkeypatch):
+    W, A, k, _, _ = bumpy
+    real = es._run_windows
+
+    def dies(job, S, X):
+        if job.index == 1:
+            import os
+
+            os._exit(9)
+        return real(job, S, X)
+
+    monkeypatch.setattr(es, "_run_windows", dies)
+    with pytest.raises(es.EigenSolverError, match="worker"):
+        es.solve_eigenpairs(W, A, k, method="slicing", workers=2)
+
+
+def test_default_workers():
+    assert es.default_workers(2000, 2601) == 1  # too small a mesh to fork for
+    assert es.default_workers(100_000, 100) == 1  # too few pairs
+    assert 1 <= es.default_workers(100_000, 2601) <= 4

@@ -945,17 +945,26 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         # The parent is worker 0; between its windows it relays the children's progress.
         parent_progress = S["progress"]
 
+        open_conns = dict(zip(range(1, workers), conns))
+
         def relay():
-            for r in conns:
-                while r.poll():
-                    kind, i, payload = r.recv()
-                    if kind == "progress":
-                        if parent_progress:
-                            parent_progress(i, payload)
-                    elif kind == "done":
-                        results[i] = payload
-                    else:
-                        raise EigenSolverError(f"slicing worker {i} failed: {payload}")
+            for i, r in list(open_conns.items()):
+                try:
+                    while r.poll():
+                        kind, _, payload = r.recv()
+                        if kind == "progress":
+                            if parent_progress:
+                                parent_progress(i, payload)
+                        elif kind == "done":
+                            results[i] = payload
+                        else:
+                            raise EigenSolverError(f"slicing worker {i} failed: {payload}")
+                except EOFError:  # the child has exited
+                    del open_conns[i]
+                    if i not in results:
+                        raise EigenSolverError(
+                            f"slicing worker {i} died (out of memory?); rerun with workers=1"
+                        ) from None
 
         def progress0(i, d):
             relay()
@@ -966,11 +975,7 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
         try:
             results[0] = _run_windows(jobs[0], S, X)
             while len(results) < workers:
-                ready = mp_.connection.wait(conns, timeout=1.0)
-                if not ready and not all(p.is_alive() for p in procs) and len(results) < workers:
-                    relay()
-                    if len(results) < workers:
-                        raise EigenSolverError("a slicing worker died; rerun with workers=1")
+                mp_.connection.wait(list(open_conns.values()), timeout=1.0)
                 relay()
         finally:
             for p in procs:
