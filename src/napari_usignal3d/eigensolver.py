@@ -756,9 +756,8 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
     cols = np.arange(offset, c1)
     Wc, m_full = S["Wc"], S["m"]
     lam_rq = np.zeros(k)
-    lam_rq[cols], _ = _rayleigh_residuals(Wc, m_full, X, cols)
     ranges = [(w["first"], min(w["first"] + w["pairs"], k)) for w in windows if "first" in w]
-    seam_max, _ = _seams(Wc, m_full, X, lam_rq, ranges)
+    seam_max, _ = _seams(Wc, m_full, X, lam_rq, ranges)  # before the quotients: one pass
     lam_rq[cols], res = _rayleigh_residuals(Wc, m_full, X, cols)
     t_check = time.perf_counter() - ts
     return {
