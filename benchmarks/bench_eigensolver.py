@@ -131,9 +131,11 @@ def run_case(name: str) -> dict:
     # array are counted in both figures, so the sum is an upper bound)
     out["peak_rss_children_GB"] = round(
         resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6, 2)
+    out["peak_rss_solve_GB"] = round(
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2)
     m = A.diagonal()
     out["orth_err"] = max(
-        float(np.abs(x[:, c : c + 512].T @ (m[:, None] * x) - np.eye(k)[c : c + 512]).max())
+        float(np.abs((m[:, None] * x[:, c : c + 512]).T @ x - np.eye(k)[c : c + 512]).max())
         for c in range(0, k, 512)
     )
     g = dgemm_gflops()
@@ -151,7 +153,7 @@ def run_case(name: str) -> dict:
         # perf-notes: eigsh needs ~39x the 441-pair time for 2601 pairs (20 s -> 778 s).
         out["speedup_2601_est"] = round(out[f"eigsh_{base_k}_s"] * 778 / 20 / out["wall_s"], 1)
     out["peak_rss_GB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2)
-    out["peak_rss_sum_GB"] = round(out["peak_rss_GB"] + out["peak_rss_children_GB"], 2)
+    out["peak_rss_sum_GB"] = round(out["peak_rss_solve_GB"] + out["peak_rss_children_GB"], 2)
     return out
 
 
