@@ -221,6 +221,7 @@ def compute_basis(
     progress: Callable[[int, int], None] | None = None,
     resolution_tolerance: float = DEFAULT_TOLERANCE,
     warn_resolution: bool = True,
+    workers: int | None = None,
 ) -> Basis:
     """Laplace-Beltrami eigenbasis ("cellular harmonics") of a closed surface.
 
@@ -252,6 +253,9 @@ def compute_basis(
         Relative eigenvalue error up to which a level counts as resolved (default 5 %).
     warn_resolution : bool
         Emit a ``UserWarning`` when ``max_level`` exceeds the resolved level.
+    workers : int or None
+        Processes for the spectrum-slicing eigensolver (``None``: one per core, at most 4,
+        for large enough problems; pass 1 where cells already run in parallel).
 
     Returns
     -------
@@ -312,7 +316,7 @@ def compute_basis(
 
     solver_info: dict = {}
     vals, vecs = solve_eigenpairs(
-        W, A, k, method=method, tol=tol, progress=_progress, info=solver_info
+        W, A, k, method=method, tol=tol, progress=_progress, info=solver_info, workers=workers
     )
     basis = Basis(
         vals,

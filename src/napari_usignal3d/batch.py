@@ -489,8 +489,12 @@ def _image_signals(task: CellTask, params: BatchParams):
     )
 
 
-def run_cell(task: CellTask, params: BatchParams | dict, output_dir: str | os.PathLike) -> dict:
+def run_cell(task: CellTask, params: BatchParams | dict, output_dir: str | os.PathLike,
+             solver_workers: int | None = 1) -> dict:
     """Analyse one cell task and write its folder; never raises for a bad input.
+
+    ``solver_workers`` is passed to the eigensolver: 1 (the default) where cells run in
+    parallel workers, ``None`` (every core) when cells run one after another.
 
     Returns
     -------
@@ -509,7 +513,7 @@ def run_cell(task: CellTask, params: BatchParams | dict, output_dir: str | os.Pa
         # one BLAS thread per task: the workers are the parallelism (perf-notes.md)
         with threadpool_limits(1), warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            _run_cell(task, params, output_dir, (t0, c0), caught)
+            _run_cell(task, params, output_dir, (t0, c0), caught, solver_workers)
     except (Exception, SystemExit) as exc:  # some readers sys.exit() on bad files
         return {
             **base,
@@ -523,7 +527,8 @@ def run_cell(task: CellTask, params: BatchParams | dict, output_dir: str | os.Pa
             "cpu_seconds": time.thread_time() - c0}
 
 
-def _run_cell(task, params: BatchParams, output_dir, clocks: tuple, caught: list) -> None:
+def _run_cell(task, params: BatchParams, output_dir, clocks: tuple, caught: list,
+              solver_workers: int | None = 1) -> None:
     import pandas as pd
 
     from .basis import compute_basis
@@ -551,7 +556,8 @@ def _run_cell(task, params: BatchParams, output_dir, clocks: tuple, caught: list
         },
     )
     basis = compute_basis(
-        mesh, params.max_level, params.laplacian, method=params.method, warn_resolution=False
+        mesh, params.max_level, params.laplacian, method=params.method, warn_resolution=False,
+        workers=solver_workers,
     )
     files = ["params.json"]
     summaries = {}
@@ -808,7 +814,8 @@ def _bar(total: int, enabled: bool):
 def _run_serial(todo, params, out, records, progress) -> None:
     with _bar(len(todo), progress) as bar:
         for t in todo:
-            records.append(run_cell(t, params, out))
+            # one cell at a time: its eigensolver may use every core
+            records.append(run_cell(t, params, out, solver_workers=None))
             bar.update(1)
 
 
