@@ -293,13 +293,14 @@ class _ShiftFactor:
 # -- block Lanczos for C = (W - sigma A)^{-1} A in the A inner product -----------------------------
 
 
-def _a_orthonormalise(Z: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``Z = Q R`` with ``Q^T diag(m) Q = I`` by Cholesky QR; a second pass only when ``Z`` is
-    ill-conditioned (CholQR2).  A rank-deficient ``Z`` (an invariant subspace was found) gets
-    its null directions regularised instead of failing."""
+def _a_orthonormalise(Z: np.ndarray, m: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """``Z = Q R`` with ``Q^T diag(m) Q = I`` (``m=None``: the identity) by Cholesky QR; a
+    second pass only when ``Z`` is ill-conditioned (CholQR2).  A rank-deficient ``Z`` (an
+    invariant subspace was found) gets its null directions regularised instead of failing."""
     R = np.eye(Z.shape[1])
     for _ in range(3):
-        G = Z.T @ (m[:, None] * Z)
+        G = Z.T @ Z if m is None else Z.T @ (m[:, None] * Z)
         G = 0.5 * (G + G.T)
         try:
             L = np.linalg.cholesky(G)
@@ -333,7 +334,10 @@ class _BlockLanczos:
     def __init__(self, fac: _ShiftFactor, m: np.ndarray, b: int, cap: int, rng, start=None,
                  partial: bool = True):
         n = len(m)
-        self.fac, self.m, self.b = fac, m, b
+        # Work with scaled vectors q~ = A^(1/2) q: A-inner products become plain dot products
+        # (no A-weighted temporaries in the inner loop); C~ = A^(1/2) (W - sigma A)^-1 A^(1/2).
+        self.fac, self.b = fac, b
+        self.s = np.sqrt(m)
         self.rng = rng
         self.cap = cap
         self.partial = partial
@@ -342,8 +346,9 @@ class _BlockLanczos:
         X = rng.standard_normal((n, b))
         if start is not None and start.shape[1]:
             s = start[:, : b // 2]
+            s = s * self.s[:, None]
             X[:, : s.shape[1]] = s / np.sqrt(np.mean(s * s, axis=0)) + 0.1 * X[:, : s.shape[1]]
-        X, _ = _a_orthonormalise(X, m)
+        X, _ = _a_orthonormalise(X)
         self.Q[:, :b] = X
         self.j = 0  # number of basis vectors whose image under C has been taken
         self.n_solves = 0
@@ -399,27 +404,28 @@ class _BlockLanczos:
         return (s + noise) @ Rinv
 
     def step(self) -> None:
-        b, j, m = self.b, self.j, self.m
+        b, j, sm = self.b, self.j, self.s[:, None]
         p = j // b
         reset_prev = False
         Qj = self.Q[:, j : j + b]
-        B = m[:, None] * Qj
+        B = sm * Qj
         Z = self.fac.solve(B)
         if self.n_solves == 0:
             self.backward_error = self.fac.backward_error(Z, B)
         self.n_solves += b
-        Aj = B.T @ Z
+        Z *= sm
+        Aj = Qj.T @ Z
         Aj = 0.5 * (Aj + Aj.T)
         Z -= Qj @ Aj
         if j:
             Z -= self.Q[:, j - b : j] @ self.T[j : j + b, j - b : j].T
         # second local pass (cheap: 2b columns) so the omega recurrence may start at eps
         Ql = self.Q[:, max(0, j - b) : j + b]
-        Z -= Ql @ (Ql.T @ (m[:, None] * Z))
+        Z -= Ql @ (Ql.T @ Z)
         Qa = self.Q[:, : j + b]
         if not self.partial:
-            Z -= Qa @ (Qa.T @ (m[:, None] * Z))
-        Z, R = _a_orthonormalise(Z, m)
+            Z -= Qa @ (Qa.T @ Z)
+        Z, R = _a_orthonormalise(Z)
         self._cnorm = max(self._cnorm, float(np.abs(Aj).max()), float(np.abs(R).max()))
         d = np.abs(np.diag(R))
         weak = d < 1e-6 * max(d.max(), 1e-300)
@@ -428,10 +434,10 @@ class _BlockLanczos:
             # amplified what little was left, older directions included.  Orthogonalise the
             # normalised block once more; directions that vanish are replaced by random ones
             # (their coupling in T is ~0, as it should be for an invariant subspace).
-            Z[:, weak] = self.rng.standard_normal((len(m), int(weak.sum())))
+            Z[:, weak] = self.rng.standard_normal((len(self.s), int(weak.sum())))
             for _ in range(2):
-                Z -= Qa @ (Qa.T @ (m[:, None] * Z))
-            Z, R2 = _a_orthonormalise(Z, m)
+                Z -= Qa @ (Qa.T @ Z)
+            Z, R2 = _a_orthonormalise(Z)
             R[weak, :] = 0.0
             R = R2 @ R
             om_new = None
@@ -443,11 +449,11 @@ class _BlockLanczos:
                 # blocks in one pass of 2b columns (Simon 1984), then renormalise both.
                 V = np.concatenate([Qj, Z], axis=1)
                 Qo = self.Q[:, :j]
-                V -= Qo @ (Qo.T @ (m[:, None] * V))
-                Qj[:, :], _ = _a_orthonormalise(V[:, :b], m)
+                V -= Qo @ (Qo.T @ V)
+                Qj[:, :], _ = _a_orthonormalise(V[:, :b])
                 Z = V[:, b:]
-                Z -= Qj @ (Qj.T @ (m[:, None] * Z))
-                Z, R2 = _a_orthonormalise(Z, m)
+                Z -= Qj @ (Qj.T @ Z)
+                Z, R2 = _a_orthonormalise(Z)
                 R = R2 @ R
                 self.n_reorth += 1
                 om_new = None
@@ -485,7 +491,10 @@ class _BlockLanczos:
         return th, Y, res
 
     def vectors(self, Y: np.ndarray) -> np.ndarray:
-        return self.Q[:, : self.j] @ Y
+        """Ritz vectors (A-orthonormal, unscaled) for coefficient columns ``Y``."""
+        X = self.Q[:, : self.j] @ Y
+        X /= self.s[:, None]
+        return X
 
 
 # -- spectrum slicing -----------------------------------------------------------------------------
