@@ -293,6 +293,15 @@ class _ShiftFactor:
 # -- block Lanczos for C = (W - sigma A)^{-1} A in the A inner product -----------------------------
 
 
+def _fmul(Q: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``Q @ C`` computed as ``(C^T Q^T)^T``: a Fortran-ordered result for a tall Fortran ``Q``.
+
+    Measured here (N = 40k, j = 250-480, 16 columns) ~1.4x faster than ``Q @ C``, and the
+    result is added to the Fortran-ordered Lanczos blocks without a transposing copy.
+    """
+    return (C.T @ Q.T).T
+
+
 def _a_orthonormalise(Z: np.ndarray, m: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
     """``Z = Q R`` with ``Q^T diag(m) Q = I`` (``m=None``: the identity) by Cholesky QR; a
@@ -309,7 +318,7 @@ def _a_orthonormalise(Z: np.ndarray, m: np.ndarray | None = None
             s = np.maximum(s, s.max() * 1e-28 + 1e-300)
             L = np.linalg.cholesky((U * s) @ U.T)
         Linv = sla.solve_triangular(L, np.eye(len(L)), lower=True, check_finite=False)
-        Z = Z @ Linv.T
+        Z = _fmul(Z, Linv.T)
         R = L.T @ R
         d = np.abs(np.diag(L))
         if d.min() > 1e-2 * d.max():  # well conditioned: one pass is exact to ~1e-12
@@ -332,7 +341,7 @@ class _BlockLanczos:
     """
 
     def __init__(self, fac: _ShiftFactor, m: np.ndarray, b: int, cap: int, rng, start=None,
-                 partial: bool = True):
+                 partial: bool = True, buffer: np.ndarray | None = None):
         n = len(m)
         # Work with scaled vectors q~ = A^(1/2) q: A-inner products become plain dot products
         # (no A-weighted temporaries in the inner loop); C~ = A^(1/2) (W - sigma A)^-1 A^(1/2).
@@ -341,7 +350,13 @@ class _BlockLanczos:
         self.rng = rng
         self.cap = cap
         self.partial = partial
-        self.Q = np.empty((n, cap + b), order="F")
+        # a buffer from the previous window: its pages are already mapped (first-touch page
+        # faults of a fresh 0.2-2 GB array cost ~5 % of the Lanczos time at 40k vertices)
+        if buffer is not None and buffer.shape[0] == n and buffer.shape[1] >= cap + b:
+            self.Q = buffer[:, : cap + b]
+        else:
+            self.Q = np.empty((n, cap + b), order="F")
+        self.buffer = self.Q if buffer is None or self.Q.base is not buffer else buffer
         self.T = np.zeros((cap + b, cap + b))
         X = rng.standard_normal((n, b))
         if start is not None and start.shape[1]:
@@ -374,6 +389,7 @@ class _BlockLanczos:
         T = np.zeros((cap + self.b, cap + self.b))
         T[: self.T.shape[0], : self.T.shape[1]] = self.T
         self.Q, self.T, self.cap = Q, T, cap
+        self.buffer = Q
         return True
 
     def _blocks(self, p: int):
@@ -416,15 +432,15 @@ class _BlockLanczos:
         Z *= sm
         Aj = Qj.T @ Z
         Aj = 0.5 * (Aj + Aj.T)
-        Z -= Qj @ Aj
+        Z -= _fmul(Qj, Aj)
         if j:
-            Z -= self.Q[:, j - b : j] @ self.T[j : j + b, j - b : j].T
+            Z -= _fmul(self.Q[:, j - b : j], self.T[j : j + b, j - b : j].T)
         # second local pass (cheap: 2b columns) so the omega recurrence may start at eps
         Ql = self.Q[:, max(0, j - b) : j + b]
-        Z -= Ql @ (Ql.T @ Z)
+        Z -= _fmul(Ql, Ql.T @ Z)
         Qa = self.Q[:, : j + b]
         if not self.partial:
-            Z -= Qa @ (Qa.T @ Z)
+            Z -= _fmul(Qa, Qa.T @ Z)
         Z, R = _a_orthonormalise(Z)
         self._cnorm = max(self._cnorm, float(np.abs(Aj).max()), float(np.abs(R).max()))
         d = np.abs(np.diag(R))
@@ -436,7 +452,7 @@ class _BlockLanczos:
             # (their coupling in T is ~0, as it should be for an invariant subspace).
             Z[:, weak] = self.rng.standard_normal((len(self.s), int(weak.sum())))
             for _ in range(2):
-                Z -= Qa @ (Qa.T @ Z)
+                Z -= _fmul(Qa, Qa.T @ Z)
             Z, R2 = _a_orthonormalise(Z)
             R[weak, :] = 0.0
             R = R2 @ R
@@ -447,12 +463,13 @@ class _BlockLanczos:
                 # Semi-orthogonality about to be lost: orthogonalise the new block and the
                 # current one (whose loss the recurrence carries forward) against all older
                 # blocks in one pass of 2b columns (Simon 1984), then renormalise both.
-                V = np.concatenate([Qj, Z], axis=1)
+                V = np.empty((Z.shape[0], 2 * b), order="F")
+                V[:, :b], V[:, b:] = Qj, Z
                 Qo = self.Q[:, :j]
-                V -= Qo @ (Qo.T @ V)
+                V -= _fmul(Qo, Qo.T @ V)
                 Qj[:, :], _ = _a_orthonormalise(V[:, :b])
                 Z = V[:, b:]
-                Z -= Qj @ (Qj.T @ Z)
+                Z -= _fmul(Qj, Qj.T @ Z)
                 Z, R2 = _a_orthonormalise(Z)
                 R = R2 @ R
                 self.n_reorth += 1
@@ -492,7 +509,7 @@ class _BlockLanczos:
 
     def vectors(self, Y: np.ndarray) -> np.ndarray:
         """Ritz vectors (A-orthonormal, unscaled) for coefficient columns ``Y``."""
-        X = self.Q[:, : self.j] @ Y
+        X = _fmul(self.Q[:, : self.j], Y)
         X /= self.s[:, None]
         return X
 
@@ -556,6 +573,7 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
     total_solves = total_reorth = total_steps = 0
     max_be = max_window_orth = 0.0
     start_block = None
+    qbuf = None  # Lanczos storage, reused from window to window
     rho_last = None
     t_begin = time.perf_counter()
 
@@ -583,7 +601,8 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
         sigma = fac.sigma
         t_fact += time.perf_counter() - ts
         ts = time.perf_counter()
-        lz = _BlockLanczos(fac, mp, b, cap, rng, start=start_block)
+        lz = _BlockLanczos(fac, mp, b, cap, rng, start=start_block, buffer=qbuf)
+        qbuf = None
         if lo is None:  # first window of an upper worker: any lower cut in a gap below sigma
             lower_need = 0.45 * min(want, k) * spacing
         else:
@@ -718,11 +737,15 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
                 # Ritz vectors, H V = G V diag(w) with V^T G V = I, makes them A-orthonormal
                 # eigenvector approximations again (an orthonormalisation alone would mix
                 # pairs at the 1e-8 level, a large relative residual for the smallest ones).
-                H = Xw.T @ (Wp @ Xw)
+                Xc = np.ascontiguousarray(Xw)  # sparse times dense wants C order
+                H = Xc.T @ (Wp @ Xc)
+                del Xc
                 wr, V = sla.eigh(0.5 * (H + H.T), 0.5 * (G + G.T), check_finite=False)
                 Xw = Xw @ V
                 lam[sel[:room]] = wr
-            X[:, first : first + room] = np.take(Xw, S["iperm"], axis=0)
+            Xw = np.asfortranarray(Xw)
+            for c in range(room):  # column by column: 2.5x faster than one fancy take
+                np.take(Xw[:, c], S["iperm"], out=X[:, first + c])
             _normalise_columns(X[:, first : first + room], S["m"])
         lam_all.extend(lam[sel].tolist())
         # Seed the next window with the best not yet kept Ritz vectors just above the cut.
@@ -771,6 +794,7 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
             windows.append({"sigma": fin.sigma, "inertia_only": True, "n_below": fin.n_below,
                             "worker": job.index})
             break
+        qbuf = lz.buffer
         del lz, fac, Y
         sigma_prev, lo = sigma, cut
         step = 0.9 * rho if np.isfinite(rho) else 0.5 * want * local
