@@ -507,10 +507,11 @@ class _BlockLanczos:
         res = np.linalg.norm(Bl @ Y[j - b : j, :], axis=0)
         return th, Y, res
 
-    def vectors(self, Y: np.ndarray) -> np.ndarray:
-        """Ritz vectors (A-orthonormal, unscaled) for coefficient columns ``Y``."""
+    def vectors(self, Y: np.ndarray, scaled: bool = False) -> np.ndarray:
+        """Ritz vectors (A-orthonormal; ``scaled``: times A^(1/2)) for coefficients ``Y``."""
         X = _fmul(self.Q[:, : self.j], Y)
-        X /= self.s[:, None]
+        if not scaled:
+            X /= self.s[:, None]
         return X
 
 
@@ -728,8 +729,11 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
         first = offset + len(lam_all)
         room = max(0, min(len(sel), k - first))
         if room:
-            Xw = lz.vectors(Y[:, sel[:room]])
-            G = Xw.T @ (mp[:, None] * Xw)
+            Xs = lz.vectors(Y[:, sel[:room]], scaled=True)  # A^(1/2) x, Fortran order
+            G = Xs.T @ Xs  # = X^T A X
+            Xw = Xs
+            Xw /= lz.s[:, None]
+            del Xs
             orth = float(np.abs(G - np.eye(room)).max())
             max_window_orth = max(max_window_orth, orth)
             if orth > 1e-12:
@@ -737,13 +741,15 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
                 # Ritz vectors, H V = G V diag(w) with V^T G V = I, makes them A-orthonormal
                 # eigenvector approximations again (an orthonormalisation alone would mix
                 # pairs at the 1e-8 level, a large relative residual for the smallest ones).
-                Xc = np.ascontiguousarray(Xw)  # sparse times dense wants C order
-                H = Xc.T @ (Wp @ Xc)
+                # In column chunks: at 100k vertices each full temporary is ~130 MB.
+                H = np.empty((room, room))
+                for c0 in range(0, room, 64):
+                    Xc = np.ascontiguousarray(Xw[:, c0 : c0 + 64])  # sparse @ dense: C order
+                    H[:, c0 : c0 + 64] = Xw.T @ (Wp @ Xc)
                 del Xc
                 wr, V = sla.eigh(0.5 * (H + H.T), 0.5 * (G + G.T), check_finite=False)
-                Xw = Xw @ V
+                Xw = _fmul(Xw, V)
                 lam[sel[:room]] = wr
-            Xw = np.asfortranarray(Xw)
             for c in range(room):  # column by column: 2.5x faster than one fancy take
                 np.take(Xw[:, c], S["iperm"], out=X[:, first + c])
             _normalise_columns(X[:, first : first + room], S["m"])
@@ -859,8 +865,8 @@ def _rayleigh_residuals(Wc, m: np.ndarray, X: np.ndarray, cols: np.ndarray):
     """Rayleigh quotients and residual norms ``||W x - lambda A x||`` of columns of ``X``
     (in chunks, so that no second N x k array is needed)."""
     lam, res = [], []
-    for c in range(0, len(cols), 256):
-        idx = cols[c : c + 256]
+    for c in range(0, len(cols), 128):
+        idx = cols[c : c + 128]
         Xc = X[:, idx] if not (len(idx) and idx[-1] - idx[0] == len(idx) - 1) else X[
             :, idx[0] : idx[-1] + 1]
         WX = Wc @ Xc
