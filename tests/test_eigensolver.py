@@ -273,3 +273,24 @@ def test_default_workers():
     assert es.default_workers(2000, 2601) == 1  # too small a mesh to fork for
     assert es.default_workers(100_000, 100) == 1  # too few pairs
     assert 1 <= es.default_workers(100_000, 2601) <= 4
+
+
+def test_workers_from_a_background_thread(bumpy):
+    """The napari widget solves in a worker thread while the GUI thread keeps running."""
+    import threading
+
+    W, A, k, ref_w, _ = bumpy
+    out = {}
+
+    def solve():
+        out["w"], _ = es.solve_eigenpairs(W, A, k, method="slicing", workers=2)
+
+    t = threading.Thread(target=solve)
+    t.start()
+    busy = np.random.default_rng(0).standard_normal((300, 300))
+    while t.is_alive():  # the "GUI" thread does BLAS work meanwhile
+        busy = busy @ busy.T
+        busy /= np.abs(busy).max()
+        t.join(timeout=0.01)
+    np.testing.assert_array_less(np.abs(out["w"][1:] - ref_w[1:]) / ref_w[1:], 1e-8)
+    assert es.last_info["workers"] == 2
