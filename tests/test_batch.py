@@ -147,11 +147,11 @@ def test_keyboard_interrupt_keeps_finished_cells(dataset, tmp_path, monkeypatch)
     real = mod.run_cell
     calls = []
 
-    def flaky(task, params, output_dir):
+    def flaky(task, params, output_dir, **kwargs):
         calls.append(task.key)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(task, params, output_dir)
+        return real(task, params, output_dir, **kwargs)
 
     monkeypatch.setattr(mod, "run_cell", flaky)
     with pytest.raises(KeyboardInterrupt):
