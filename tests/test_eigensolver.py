@@ -294,3 +294,35 @@ def test_workers_from_a_background_thread(bumpy):
         t.join(timeout=0.01)
     np.testing.assert_array_less(np.abs(out["w"][1:] - ref_w[1:]) / ref_w[1:], 1e-8)
     assert es.last_info["workers"] == 2
+
+
+def test_partial_reorthogonalisation_keeps_the_basis_semi_orthogonal():
+    """Only some block steps reorthogonalise, yet |Q^T A Q - I| stays near sqrt(eps)."""
+    W, A = _pencil(*_bumpy_sphere(4))
+    m = A.diagonal()
+    fac = es._ShiftFactor(W.tocsc(), m, 150.0)
+    rng = np.random.default_rng(1)
+    lz = es._BlockLanczos(fac, m, 8, 480, rng)
+    while not lz.full:
+        lz.step()
+    Q = lz.Q[:, : lz.j + lz.b]  # scaled basis: plain dot products
+    loss = np.abs(Q.T @ Q - np.eye(Q.shape[1])).max()
+    steps = lz.j // lz.b
+    assert 0 < lz.n_reorth < 0.8 * steps  # partial: not every step
+    assert loss < 1e-7
+    # without any reorthogonalisation (the estimate silenced) orthogonality is really lost,
+    # so the test above is not vacuous
+    lz_none = es._BlockLanczos(fac, m, 8, 480, np.random.default_rng(1))
+    lz_none._omega = lambda p, R: np.zeros((p, 8, 8))  # never triggers
+    while not lz_none.full:
+        lz_none.step()
+    Qn = lz_none.Q[:, : lz_none.j + lz_none.b]
+    assert np.abs(Qn.T @ Qn - np.eye(Qn.shape[1])).max() > 1e-4
+    # Ritz values of the semi-orthogonal basis match those with full reorthogonalisation
+    # at every step (partial=False)
+    lz_full = es._BlockLanczos(fac, m, 8, 480, np.random.default_rng(1), partial=False)
+    while not lz_full.full:
+        lz_full.step()
+    th_p = np.sort(lz.ritz()[0])[-40:]
+    th_f = np.sort(lz_full.ritz()[0])[-40:]
+    np.testing.assert_allclose(th_p, th_f, rtol=1e-9)
