@@ -352,11 +352,10 @@ class _BlockLanczos:
         self.partial = partial
         # a buffer from the previous window: its pages are already mapped (first-touch page
         # faults of a fresh 0.2-2 GB array cost ~5 % of the Lanczos time at 40k vertices)
-        if buffer is not None and buffer.shape[0] == n and buffer.shape[1] >= cap + b:
-            self.Q = buffer[:, : cap + b]
-        else:
-            self.Q = np.empty((n, cap + b), order="F")
-        self.buffer = self.Q if buffer is None or self.Q.base is not buffer else buffer
+        if buffer is None or buffer.shape[0] != n or buffer.shape[1] < cap + b:
+            buffer = np.empty((n, cap + b), order="F")
+        self.buffer = buffer
+        self.Q = buffer[:, : cap + b]
         self.T = np.zeros((cap + b, cap + b))
         X = rng.standard_normal((n, b))
         if start is not None and start.shape[1]:
@@ -575,7 +574,6 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
     max_be = max_window_orth = 0.0
     start_block = None
     qbuf = None  # Lanczos storage, reused from window to window
-    rho_last = None
     t_begin = time.perf_counter()
 
     def fetch_upper(block: bool):
@@ -770,7 +768,6 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
         )
         vec_per_pair = lz.j / max(2 * pairs_lower, 1)
         local = (cut - (lo if np.isfinite(lo) else cut - len(sel) * spacing)) / max(len(sel), 1)
-        rho_last = rho
         t_ritz += time.perf_counter() - ts
         report()
         if final:
@@ -811,7 +808,6 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
             sigma = cut + min(step, (k - offset - len(lam_all) + 6) * local)
         else:
             sigma = cut + step
-    del rho_last
     # Explicit checks of this worker's columns (in parallel with the other workers): Rayleigh
     # quotients, residuals, A-orthogonality at the seams between its windows.
     ts = time.perf_counter()
