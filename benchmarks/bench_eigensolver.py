@@ -143,13 +143,27 @@ def run_case(name: str) -> dict:
     out["x_floor"] = round(out["wall_s"] / out["floor_Nk2_s"], 1)
     if base_k:
         t = time.perf_counter()
-        wb, _ = es.solve_eigenpairs(W, A, base_k, method="eigsh", tol=1e-12)
+        wb, xb = es.solve_eigenpairs(W, A, base_k, method="eigsh", tol=1e-12)
         out[f"eigsh_{base_k}_s"] = round(time.perf_counter() - t, 2)
         t = time.perf_counter()
         ws, _ = es.solve_eigenpairs(W, A, base_k, method="slicing")
         out[f"slicing_{base_k}_s"] = round(time.perf_counter() - t, 2)
         out[f"speedup_{base_k}"] = round(out[f"eigsh_{base_k}_s"] / out[f"slicing_{base_k}_s"], 1)
         out["max_rel_eig_err_vs_eigsh"] = float(np.max(np.abs(w[1:base_k] - wb[1:]) / wb[1:]))
+        # per-level energy densities of a smooth random signal, both bases (issue: <= 1e-6)
+        m = A.diagonal()
+        rng = np.random.default_rng(0)
+        f_sig = np.tanh(v @ rng.normal(size=(3, 4))).sum(axis=1) + 0.1 * rng.normal(size=n)
+        lev = np.floor(np.sqrt(np.arange(base_k))).astype(int)
+
+        def level_density(lam, vec):
+            c = vec.T @ (m * f_sig)
+            e = np.bincount(lev, weights=lam * c * c)
+            return e / e.sum()
+
+        d_s = level_density(w[:base_k], x[:, :base_k])
+        d_e = level_density(wb, xb)
+        out["max_level_density_diff_vs_eigsh"] = float(np.abs(d_s - d_e).max())
         # perf-notes: eigsh needs ~39x the 441-pair time for 2601 pairs (20 s -> 778 s).
         out["speedup_2601_est"] = round(out[f"eigsh_{base_k}_s"] * 778 / 20 / out["wall_s"], 1)
     out["peak_rss_GB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2)
