@@ -13,8 +13,8 @@ Methods:
     reorthogonalisation* (Simon 1984, block form of Grimes, Lewis & Simon 1994): a block omega
     recurrence estimates the loss of orthogonality against every older block at O(j b^2) cost,
     and only when it would exceed ``sqrt(eps)`` are the current and the new block
-    orthogonalised against the whole basis in one pass (~30 % of the steps here, against
-    every step before: 1.5x faster at 10k vertices).  The basis stays semi-orthogonal, so the
+    orthogonalised against the whole basis in one pass (21-43 % of the block steps in
+    ``benchmarks/bench_eigensolver.py``).  The basis stays semi-orthogonal, so the
     block tridiagonal matrix is the projection of the operator to working precision; the kept
     Ritz vectors of each window get one Rayleigh-Ritz step (``H V = G V diag(w)``) that makes
     them ``A``-orthonormal to ~1e-15 again.  A window stops when every eigenvalue from the
@@ -34,8 +34,8 @@ Methods:
     (its first column) and sends ``(cut, count)`` to worker ``i - 1``, which ends exactly at
     that cut; its own count at the cut must match (else :class:`EigenSolverError`).  Each
     worker checks its own columns (Rayleigh quotients, residuals, seams); the parent checks
-    the seams between workers.  Two workers on the 2-core machine: 1.8-1.9x (10k-100k
-    vertices).
+    the seams between workers.  Two workers on the 2-core machine: 1.7x at 10k vertices /
+    2601 pairs (same process, 16.2 s -> 9.6 s).
 
     **No eigenvalue is missed or duplicated** -- Sylvester's law of inertia: ``W - sigma A``
     is congruent to ``D``, so the number of negative pivots of ``D`` is the number of
