@@ -625,14 +625,14 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
             th, Y, res = lz.ritz(radius)
             lam, conv, dist, rho = _classify(th, res, sigma, tol, radius)
             inside = lam[conv & (dist < rho)]
+            mean_gap = np.ptp(inside) / max(len(inside) - 1, 1) if len(inside) else 0.0
             covered = rho > 1.02 * lower_need + 1e-6 * spacing
             cut = gap = low_cut = None
             if covered and lo is None:
                 below = np.append(inside[inside < sigma], sigma - rho)
-                local = np.ptp(inside) / max(len(inside) - 1, 1)
                 for frac in (0.6, 0.3):
                     low_cut, _ = _choose_cut(below, sigma - rho, sigma - frac * rho,
-                                             max(0.5 * local, 1e-6 * abs(sigma)))
+                                             max(0.5 * mean_gap, 1e-6 * abs(sigma)))
                     if low_cut is not None:
                         break
                 covered = low_cut is not None
@@ -644,13 +644,12 @@ def _run_windows(job: _Job, S: dict, X: np.ndarray) -> dict:
                 # converged eigenvalue and it, so it closes a (lower bound of a) gap too.
                 lam_c = np.append(inside[inside > sigma], sigma + rho)
                 if np.isfinite(rho):
-                    local = np.ptp(inside) / max(len(inside) - 1, 1)
                     # Prefer a cut high up (less converged work thrown away); widen the search
                     # when no real gap is there (a sphere multiplet spans the range).
                     for frac in (0.8, 0.6, 0.3):
                         cut, gap = _choose_cut(
                             lam_c, sigma + frac * rho, sigma + rho,
-                            max(0.5 * local, 1e-6 * abs(sigma + rho)),
+                            max(0.5 * mean_gap, 1e-6 * abs(sigma + rho)),
                         )
                         if cut is not None:
                             break
@@ -863,8 +862,7 @@ def _rayleigh_residuals(Wc, m: np.ndarray, X: np.ndarray, cols: np.ndarray):
     lam, res = [], []
     for c in range(0, len(cols), 128):
         idx = cols[c : c + 128]
-        Xc = X[:, idx] if not (len(idx) and idx[-1] - idx[0] == len(idx) - 1) else X[
-            :, idx[0] : idx[-1] + 1]
+        Xc = X[:, idx]  # a copy either way: the sparse product wants C order
         WX = Wc @ Xc
         lc = np.einsum("ij,ij->j", Xc, WX)
         WX -= (m[:, None] * Xc) * lc
@@ -1062,7 +1060,6 @@ def _slicing(W, A, k: int, *, tol: float, progress, info: dict, block: int | Non
     ts = time.perf_counter()
     res = np.concatenate([r["res"] for r in runs])[:k]
     seam_max = max(r["seam_max"] for r in runs)
-    lam = lam.copy()
     for r0, r1 in zip(runs[:-1], runs[1:]):
         w0 = [w for w in r0["windows"] if "first" in w][-1]
         w1 = [w for w in r1["windows"] if "first" in w][0]
