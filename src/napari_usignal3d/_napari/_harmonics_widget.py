@@ -166,7 +166,7 @@ class HarmonicsWidget(PluginWidget):
         for t in ts:
             fr = L.layer_frame(surf, t, validate="none")
             if L.cached_basis(surf, fr, lap, L_max) is None:
-                todo.append(fr)
+                todo.append((fr, L.stored_basis(surf, fr, lap)))  # a lower level grows
         if not todo:
             self.refresh()
             self._set_status("basis from the layer cache")
@@ -175,13 +175,14 @@ class HarmonicsWidget(PluginWidget):
 
         def work(report):
             out = []
-            for j, fr in enumerate(todo):
+            for j, (fr, prev) in enumerate(todo):
                 text = f"basis L={L_max}" + ("" if fr.t is None else f" t={fr.t}")
                 b = compute_basis(
                     fr.mesh,
                     L_max,
                     lap,
                     cache=cache,
+                    reuse=prev,
                     progress=report.sub(j, len(todo), text),
                     warn_resolution=False,
                     **report.core_options(compute_basis),

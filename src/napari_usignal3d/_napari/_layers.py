@@ -293,13 +293,19 @@ def resolved_laplacian(layer, frame: Frame, laplacian: str) -> str | None:
     return "cotan" if (frame.hash, "cotan") in st["basis"] else None
 
 
+def stored_basis(layer, frame: Frame, laplacian: str):
+    """The basis of ``frame`` kept on the layer for ``laplacian`` (any level), or None: what a
+    higher max level grows from (``compute_basis(..., reuse=)``)."""
+    lap = resolved_laplacian(layer, frame, laplacian)
+    return None if lap is None else state(layer)["basis"].get((frame.hash, lap))
+
+
 def cached_basis(layer, frame: Frame, laplacian: str, max_level: int):
     """A cached basis of ``frame`` with at least ``max_level`` levels, truncated, or None.
 
     ``laplacian`` may be ``"auto"`` (see :func:`resolved_laplacian`).
     """
-    lap = resolved_laplacian(layer, frame, laplacian)
-    b = None if lap is None else state(layer)["basis"].get((frame.hash, lap))
+    b = stored_basis(layer, frame, laplacian)
     if b is None or b.max_level < max_level:
         return None
     return b if b.max_level == max_level else b.truncated(max_level)

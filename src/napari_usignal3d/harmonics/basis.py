@@ -9,6 +9,7 @@ the resolution guard's report and the solver's diagnostics), computed by an eige
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import warnings
 from collections.abc import Callable
@@ -21,6 +22,7 @@ import scipy.sparse as sp
 from napari_usignal3d import settings
 from napari_usignal3d._version import __version__
 from napari_usignal3d.atomic_files import atomic_path
+from napari_usignal3d.harmonics.eigen.errors import EigenSolverError, KnownPairsError
 from napari_usignal3d.harmonics.eigen.solver import CancelHook, solve_eigenpairs
 from napari_usignal3d.harmonics.laplacian import laplacian_matrices
 from napari_usignal3d.harmonics.resolution import (
@@ -168,7 +170,7 @@ class Basis:
 
         The last member, ``checksum``, is a BLAKE2b hash of every other member (name, dtype,
         shape and bytes); :meth:`load` checks it, so a cut, zeroed or bit-flipped file is
-        never used.
+        never used.  A grown basis also stores ``info["grown"]`` (member ``growth``).
         """
         path = Path(path)
         W = sp.csr_matrix(self.stiffness)
@@ -187,6 +189,8 @@ class Basis:
             "mean_sq_edge": np.asarray(self.resolution.mean_sq_edge_unit_area),
             "version": np.asarray(__version__),
         }
+        if self.info.get("grown"):  # how it was grown (levels, seam, checks): kept with it
+            members["growth"] = np.asarray(json.dumps(self.info["grown"], default=float))
         # written last: a file cut short loses it first
         members["checksum"] = np.asarray(_members_checksum(members))
         with atomic_path(path, overwrite=overwrite) as tmp:
@@ -257,6 +261,11 @@ class Basis:
         except (KeyError, ValueError, TypeError) as exc:
             raise ValueError(f"{path}: not a readable basis file ({exc})") from exc
         basis.info["verified"] = stored is not None
+        if "growth" in members:
+            try:
+                basis.info["grown"] = json.loads(str(members["growth"]))
+            except ValueError:
+                pass  # checksummed but unreadable: the basis itself is fine
         return basis
 
 
@@ -384,6 +393,7 @@ def compute_basis(
     tol: float = 1e-10,
     dtype=np.float64,
     cache: bool | str | os.PathLike | None = None,
+    reuse: Basis | None = None,
     progress: Callable[[int, int], None] | None = None,
     resolution_tolerance: float = DEFAULT_TOLERANCE,
     warn_resolution: bool = True,
@@ -421,9 +431,14 @@ def compute_basis(
     cache : bool, path or None
         ``True`` uses :func:`default_cache_dir`; a path uses that folder; the cache file name is
         keyed by a hash of vertices and faces.  A cached basis with at least ``max_level``
-        levels is loaded instead of recomputed, once its checksum is verified; a damaged,
-        unreadable or unverifiable entry is recomputed and replaced, with a
-        :class:`~napari_usignal3d.warning_types.CacheWarning`.
+        levels is loaded instead of recomputed, once its checksum is verified; one with fewer
+        levels is *grown*: only the eigenpairs above it are computed (see Notes), and the
+        grown basis replaces the entry.  A damaged, unreadable or unverifiable entry is
+        recomputed and replaced, with a :class:`~napari_usignal3d.warning_types.CacheWarning`.
+    reuse : Basis, optional
+        A basis of this mesh and Laplacian computed before (e.g. at a lower ``max_level``):
+        truncated when it has at least ``max_level`` levels, else grown like a cache entry
+        (the higher of it and a cache entry is used).
     progress : callable(levels_done, levels_total), optional
     resolution_tolerance : float
         Relative eigenvalue error up to which a level counts as resolved (default 5 %).
@@ -452,7 +467,8 @@ def compute_basis(
         If the mesh is open, non-manifold (with ``"cotan"``), has several components, or has
         too few vertices for ``max_level``.
     ValueError
-        For a negative or fractional ``max_level`` or a ``dtype`` other than float32/float64.
+        For a negative or fractional ``max_level``, a ``dtype`` other than float32/float64, or
+        a ``reuse`` basis of another mesh or Laplacian.
     EigenSolverError
         If the eigensolver fails (or one of its worker processes dies).
     SolveCancelled
@@ -462,6 +478,15 @@ def compute_basis(
     -----
     The surface is connected and closed, so ``lambda_0`` is exactly 0 and ``phi_0`` the
     constant 1: both are set so, not left as the solver's round-off.
+
+    Growing a basis of level ``L1`` to ``L2 > L1`` keeps its pairs below a cut in the widest
+    spectral gap near its top (a multiplet straddling its end is recomputed whole), checks
+    each kept pair against this mesh's pencil and proves the union complete by Sylvester
+    inertia counts, like every cut of the spectrum-slicing solver; the new eigenvectors are
+    checked (and if needed made) A-orthogonal to the kept ones.  The result equals a fresh
+    basis to round-off.  ``Basis.info["grown"]`` records it (the level grown from, its source,
+    the pairs kept and computed, the seam and its checks).  Meshes solved by the dense method
+    (up to 1500 vertices) are recomputed instead, which is as fast.
     """
     max_level, dtype = _checked_arguments(laplacian, max_level, dtype)
     mesh = as_mesh(mesh, validate="none").oriented()
@@ -481,15 +506,19 @@ def compute_basis(
     if msg and warn_resolution:
         warnings.warn(msg, ResolutionWarning, stacklevel=2)
 
-    cache_dir = None
-    if cache:
-        cache_dir = default_cache_dir() if cache is True else Path(cache)
-        b = _cached_basis(_cache_file(cache_dir, h, laplacian, dtype), h, max_level)
-        if b is not None:
-            if progress:
-                progress(max_level + 1, max_level + 1)
-            b.resolution = resolution
-            return b
+    cache_dir = None if not cache else default_cache_dir() if cache is True else Path(cache)
+    cache_file = None if cache_dir is None else _cache_file(cache_dir, h, laplacian, dtype)
+    prior, source = _prior_basis(reuse, cache_file, h, laplacian, max_level)
+    if prior is not None and prior.max_level >= max_level:
+        b = prior.truncated(max_level)
+        if source == _REUSE:
+            b.info["reused"] = True
+        else:
+            b.info["cached"] = source
+        if progress:
+            progress(max_level + 1, max_level + 1)
+        b.resolution = resolution
+        return b
 
     W, A = laplacian_matrices(mesh.vertices, mesh.faces, laplacian)
     if not np.all(A.diagonal() > 0):
@@ -499,37 +528,24 @@ def compute_basis(
         if progress:
             progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1)
 
-    solver_info: dict = {}
-    vals, vecs = solve_eigenpairs(
-        W,
-        A,
-        k,
-        method=method,
-        tol=tol,
-        progress=_progress,
-        info=solver_info,
-        workers=workers,
-        start_method=start_method,
-        cancel=cancel,
-    )
+    solve = dict(
+        method=method, tol=tol, progress=_progress, workers=workers,
+        start_method=start_method, cancel=cancel,
+    )  # fmt: skip
+    vals, vecs, solver_info, grown = _solve(W, A, k, solve, prior, source, dtype)
+    del prior  # a memory-mapped cache entry is let go before the entry is replaced
     vals = _exact_null_mode(np.asarray(vals, dtype=np.float64), vecs, A.diagonal())
     vecs = vecs.astype(dtype, copy=False)
+    info = {"method": method, "tol": tol, "solver": solver_info}
+    if grown is not None:
+        info["grown"] = grown
     basis = Basis(
-        vals,
-        vecs,
-        A,
-        W,
-        max_level,
-        laplacian,
-        float(mesh.area),
-        resolution,
-        h,
-        {"method": method, "tol": tol, "solver": solver_info},
-    )
-    if cache_dir is not None:
+        vals, vecs, A, W, max_level, laplacian, float(mesh.area), resolution, h, info
+    )  # fmt: skip
+    if cache_dir is not None and cache_file is not None:
         try:
             cache_dir.mkdir(parents=True, exist_ok=True)
-            basis.save(_cache_file(cache_dir, h, laplacian, dtype), overwrite=True)
+            basis.save(cache_file, overwrite=True)
         except OSError as exc:  # a read-only cache must not cost the result
             warnings.warn(
                 f"could not write the basis cache in {cache_dir}: {exc}", CacheWarning, stacklevel=2
@@ -537,10 +553,78 @@ def compute_basis(
     return basis
 
 
-def _cached_basis(f: Path, h: str, max_level: int) -> Basis | None:
-    """The verified cache entry ``f`` truncated to ``max_level``, or None (absent, too few
-    levels, or damaged: then a :class:`~napari_usignal3d.warning_types.CacheWarning` says it
-    is recomputed, and the new basis replaces it).  Never raises."""
+#: the source of a prior basis passed as ``reuse=`` (cache entries are named by their path)
+_REUSE = "reuse="
+
+
+def _prior_basis(
+    reuse: Basis | None, cache_file: Path | None, h: str, laplacian: str, max_level: int
+) -> tuple[Basis | None, str | None]:
+    """The basis computed before to truncate or grow, and where it came from (``_REUSE`` or
+    the cache file): ``reuse`` if it has the levels, else the one with more levels of it and
+    the verified cache entry.
+
+    Raises
+    ------
+    ValueError
+        When ``reuse`` is not a basis of this mesh with this Laplacian.
+    """
+    if reuse is not None:
+        if not isinstance(reuse, Basis):
+            raise ValueError(f"reuse must be a Basis, got {type(reuse).__name__}")
+        if reuse.mesh_hash != h:
+            raise ValueError("reuse= is a basis of another mesh (its mesh hash differs)")
+        if reuse.laplacian != laplacian:
+            raise ValueError(
+                f"reuse= is a basis of the {reuse.laplacian!r} Laplacian, not {laplacian!r}"
+            )
+        if reuse.max_level >= max_level:
+            return reuse, _REUSE
+    cached = None if cache_file is None else _cached_basis(cache_file, h)
+    if cached is not None and (reuse is None or cached.max_level > reuse.max_level):
+        return cached, str(cache_file)
+    return (reuse, _REUSE) if reuse is not None else (None, None)
+
+
+def _solve(
+    W, A, k: int, options: dict, prior: Basis | None, source: str | None, dtype
+) -> tuple[np.ndarray, np.ndarray, dict, dict | None]:
+    """The eigenpairs, grown from ``prior`` where it can be: eigenvalues, eigenvectors, the
+    solver's diagnostics and the growth record (None for a fresh solve).
+
+    A prior basis that cannot be grown (it does not fit this pencil, or a check of the join
+    fails) is set aside with a :class:`~napari_usignal3d.warning_types.CacheWarning` and all
+    pairs are computed afresh.
+    """
+    info: dict = {}
+    if prior is not None and np.dtype(prior.eigenvectors.dtype).itemsize >= dtype.itemsize:
+        known = (prior.eigenvalues, prior.eigenvectors)
+        try:
+            vals, vecs = solve_eigenpairs(W, A, k, info=info, known=known, **options)
+        except EigenSolverError as exc:
+            if not isinstance(exc, KnownPairsError) and exc.worker is not None:
+                raise  # a worker died: a fresh solve would fare no better
+            warnings.warn(
+                f"could not grow the basis of level {prior.max_level} ({exc}); computing"
+                " every level afresh",
+                CacheWarning,
+                stacklevel=3,
+            )
+        else:
+            ext = info.get("extension")
+            grown = None
+            if ext is not None:
+                grown = {"from_level": prior.max_level, "source": source, **ext}
+            return vals, vecs, info, grown
+    info = {}
+    vals, vecs = solve_eigenpairs(W, A, k, info=info, **options)
+    return vals, vecs, info, None
+
+
+def _cached_basis(f: Path, h: str) -> Basis | None:
+    """The verified cache entry ``f`` (any number of levels), or None (absent, or damaged:
+    then a :class:`~napari_usignal3d.warning_types.CacheWarning` says it is recomputed, and
+    the new basis replaces it).  Never raises."""
     if not f.exists():
         return None
     try:
@@ -551,13 +635,9 @@ def _cached_basis(f: Path, h: str, max_level: int) -> Basis | None:
         warnings.warn(
             f"ignoring a basis cache entry that cannot be trusted ({exc}); recomputing it",
             CacheWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
         return None
-    if b.max_level < max_level:
-        return None
-    b = b.truncated(max_level)
-    b.info["cached"] = str(f)
     return b
 
 

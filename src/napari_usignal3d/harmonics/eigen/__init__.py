@@ -13,11 +13,16 @@ built from one module per concern:
 :mod:`.workers`        worker processes (start methods, cancel), the inertia handshake
 :mod:`.shared`         named shared memory for workers that inherit nothing (spawn)
 :mod:`.checks`         inertia counts, residuals, orthogonality across cuts
+:mod:`.extension`      extending known pairs: the seam, its inertia count, the join
 :mod:`.vectors`        dense kernels on tall column blocks
 =====================  ======================================================================
 """
 
-from napari_usignal3d.harmonics.eigen.errors import EigenSolverError, SolveCancelled
+from napari_usignal3d.harmonics.eigen.errors import (
+    EigenSolverError,
+    KnownPairsError,
+    SolveCancelled,
+)
 from napari_usignal3d.harmonics.eigen.ordering import fill_reducing_order
 from napari_usignal3d.harmonics.eigen.solver import METHODS, solve_eigenpairs
 from napari_usignal3d.harmonics.eigen.workers import (
@@ -31,6 +36,7 @@ from napari_usignal3d.harmonics.eigen.workers import (
 __all__ = [
     "solve_eigenpairs",
     "EigenSolverError",
+    "KnownPairsError",
     "SolveCancelled",
     "METHODS",
     "START_METHODS",

@@ -1,11 +1,12 @@
-"""The eigensolver's own errors: a failed solve, a worker that died, a cancelled solve."""
+"""The eigensolver's own errors: a failed solve, a worker that died, known pairs that do not
+fit, a cancelled solve."""
 
 from __future__ import annotations
 
 import signal as _signal
 from collections.abc import Callable
 
-__all__ = ["EigenSolverError", "SolveCancelled", "check_cancel"]
+__all__ = ["EigenSolverError", "KnownPairsError", "SolveCancelled", "check_cancel"]
 
 
 class EigenSolverError(RuntimeError):
@@ -46,6 +47,12 @@ class EigenSolverError(RuntimeError):
         """Whether the worker was killed the way the out-of-memory killer does (``SIGKILL``)
         or failed with ``MemoryError``."""
         return self.signal_name == "SIGKILL" or "MemoryError" in str(self)
+
+
+class KnownPairsError(EigenSolverError):
+    """Eigenpairs known from an earlier solve cannot be extended: they do not fit this pencil
+    (another mesh, a damaged basis) or leave no spectral gap to cut in.  Solving for every
+    pair afresh is the remedy."""
 
 
 class SolveCancelled(Exception):

@@ -216,19 +216,24 @@ class Job:
     in the calling thread (``conn`` None) reports to ``progress`` instead and polls ``stop``
     (True: raise :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled`); worker
     processes are terminated by the parent instead.
+
+    ``lower_end`` (worker 0 only) is the ``(cut, count)`` where the pairs known before end
+    when a basis is extended (:mod:`.extension`): worker 0 starts at that cut, with that many
+    columns already filled, instead of at the bottom of the spectrum.
     """
 
     index: int
     sigma0: float  # first shift
     split_next: float  # where the next worker starts (inf for the last)
     seed: int
+    lower_end: tuple[float, int] | None = None
     conn: Connection | None = field(default=None, repr=False)
     progress: WorkerProgress | None = field(default=None, repr=False)
     stop: Callable[[], bool] | None = field(default=None, repr=False)
 
     @property
     def first(self) -> bool:
-        """This worker starts at the bottom of the spectrum."""
+        """This worker starts at the bottom of the spectrum (or at the given lower end)."""
         return self.index == 0
 
     @property

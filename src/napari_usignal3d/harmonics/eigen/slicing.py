@@ -37,37 +37,53 @@ import scipy.sparse as sp
 
 from napari_usignal3d.harmonics.eigen.checks import check_worker_seams, max_relative
 from napari_usignal3d.harmonics.eigen.errors import EigenSolverError, check_cancel
+from napari_usignal3d.harmonics.eigen.extension import (
+    KnownPairsError,
+    Seam,
+    check_known,
+    orthogonalise_to_known,
+    plan_seam,
+)
 from napari_usignal3d.harmonics.eigen.problem import Job, SlicingProblem, WorkerResult
 from napari_usignal3d.harmonics.eigen.workers import Team, resolve_start_method, run_workers
 
 __all__ = ["slice_spectrum"]
 
 
-def _jobs(problem: SlicingProblem, workers: int, seed: int) -> tuple[list[Job], float]:
+def _jobs(
+    problem: SlicingProblem, workers: int, seed: int, seam: Seam | None = None
+) -> tuple[list[Job], float]:
     """Split the spectrum between the workers; returns the jobs and the time of the counts.
 
     Split points by Weyl's law (``lambda_n ~ n spacing``): equal pair counts per worker.
     Worker i > 0 cuts ~0.3 windows below its first shift and the last one overshoots k by ~0.3
-    windows: the shifts aim that much higher for equal shares.
+    windows: the shifts aim that much higher for equal shares.  An extension (``seam``) splits
+    only what lies above the seam, and worker 0 starts at its cut.
     """
     k, want, spacing = problem.k, problem.window, problem.spacing
-    aim = [i * (k + 0.6 * want) / workers + 0.3 * want for i in range(workers)]
-    splits = [a * spacing for a in aim] + [np.inf]
+    base, k0 = (seam.cut, seam.count) if seam is not None else (0.0, 0)
+    aim = [k0 + i * (k - k0 + 0.6 * want) / workers + 0.3 * want for i in range(workers)]
+    splits = [base + (a - k0) * spacing for a in aim] + [np.inf]
     ts = time.perf_counter()
     for i in range(1, workers):
         # One inertia count corrects the estimate (discrete eigenvalues lie below Weyl's).
-        splits[i] *= aim[i] / max(problem.count_below(splits[i]), 1)
+        found = max(problem.count_below(splits[i]) - k0, 1)
+        splits[i] = base + (splits[i] - base) * (aim[i] - k0) / found
     t_split = time.perf_counter() - ts
-    first_shift = 0.45 * min(want, k + 8) * spacing
+    first_shift = base + 0.45 * min(want, k - k0 + 8) * spacing
+    lower = None if seam is None else (seam.cut, seam.count)
     jobs = [
         Job(i, splits[i] if i else first_shift, splits[i + 1], seed + 7919 * i)
         for i in range(workers)
     ]
+    jobs[0].lower_end = lower
     return jobs, t_split
 
 
-def _diagnostics(problem: SlicingProblem, runs: list[WorkerResult], t_split: float) -> dict:
-    """The per-worker statistics summed up."""
+def _diagnostics(
+    problem: SlicingProblem, runs: list[WorkerResult], t_split: float, computed: int
+) -> dict:
+    """The per-worker statistics summed up (``computed``: the pairs the windows computed)."""
     windows = [w for r in runs for w in r.windows]
     total_solves = sum(r.stats.solves for r in runs)
     return dict(
@@ -83,7 +99,7 @@ def _diagnostics(problem: SlicingProblem, runs: list[WorkerResult], t_split: flo
         reorthogonalised_against=sum(r.stats.reorth_blocks for r in runs),
         lanczos_blocks=sum(r.stats.steps for r in runs),
         max_window_orthogonality_before_rr=max(r.stats.max_window_orth for r in runs),
-        solves_per_pair=total_solves / max(problem.k, 1),
+        solves_per_pair=total_solves / max(computed, 1),
         t_factor_s=sum(r.stats.t_factor_s for r in runs) + t_split,
         t_lanczos_s=sum(r.stats.t_lanczos_s for r in runs),
         t_ritz_s=sum(r.stats.t_ritz_s for r in runs),
@@ -110,6 +126,7 @@ def slice_spectrum(
     start_method: str | None = None,
     stop: Callable[[], bool] | None = None,
     factorisation: str = "auto",
+    known: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest ``k`` eigenpairs of ``(W, A)`` (``A`` diagonal) by spectrum slicing.
 
@@ -141,6 +158,10 @@ def slice_spectrum(
     factorisation : {"auto", "pardiso", "superlu", "cholmod"}
         The sparse ``LDL^T`` backend (:mod:`.factorisation`; ``"auto"``: PARDISO where MKL
         is installed, else SuperLU).
+    known : (values, vectors), optional
+        The lowest ``k0 < k`` eigenpairs of this pencil, computed before (ascending values,
+        ``(N, k0)`` A-orthonormal vectors): only the pairs above them are computed
+        (:mod:`.extension`); ``info["extension"]`` describes the seam and its checks.
 
     Returns
     -------
@@ -158,14 +179,17 @@ def slice_spectrum(
     EigenSolverError
         When an inertia check fails, a window does not converge, a worker fails or a residual
         exceeds 1e-6.
+    KnownPairsError
+        (an :class:`EigenSolverError`) When the ``known`` pairs cannot be extended.
     SolveCancelled
         When ``stop`` returned True.
     """
     opts: dict[str, Any] = dict(
         tol=tol, progress=progress, block=block, window=window, ordering=ordering
     )
-    opts.update(seed=seed, stop=stop, factorisation=factorisation)
-    workers = max(1, min(int(workers), max(1, k // 150)))
+    opts.update(seed=seed, stop=stop, factorisation=factorisation, known=known)
+    new = k - (0 if known is None else len(known[0]))
+    workers = max(1, min(int(workers), max(1, new // 150)))
     if multiprocessing.current_process().daemon:  # a pool's worker may not start processes
         workers = 1
     if workers == 1:
@@ -191,6 +215,7 @@ def _slice(
     seed: int,
     stop: Callable[[], bool] | None,
     factorisation: str,
+    known: tuple[np.ndarray, np.ndarray] | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`slice_spectrum` once its worker processes (``team``, None for one) exist."""
     t_start = time.perf_counter()
@@ -202,7 +227,14 @@ def _slice(
     info["t_ordering_s"] = time.perf_counter() - t_start
     workers = 1 if team is None else team.n
     check_cancel(stop)
-    jobs, t_split = _jobs(problem, workers, seed)
+    seam, lam_known, res_known = None, np.zeros(0), np.zeros(0)
+    if known is not None:
+        ts = time.perf_counter()
+        seam = plan_seam(problem, known[0])
+        lam_known, res_known = check_known(problem, known[0], known[1], seam.count)
+        info["t_known_check_s"] = time.perf_counter() - ts
+    k0 = 0 if seam is None else seam.count
+    jobs, t_split = _jobs(problem, workers, seed, seam)
     info["t_setup_s"] = time.perf_counter() - t_start
     check_cancel(stop)
     on_progress = None
@@ -211,25 +243,67 @@ def _slice(
 
         def on_progress(i: int, d: int) -> None:
             done[i] = d
-            progress(min(sum(done), k), k)
+            progress(min(k0 + sum(done), k), k)
 
     runs, X = run_workers(problem, jobs, on_progress, team=team, stop=stop)
     if team is not None:
         info["t_workers_ready_s"] = team.t_ready
         info["cpu_workers_start_s"] = [team.cpu_start.get(i) for i in range(team.n)]
-    lam = np.asarray([v for r in runs for v in r.lam])[:k]
-    if len(lam) < k:
-        raise EigenSolverError(f"spectrum slicing found {len(lam)} of {k} eigenpairs")
+    lam = np.asarray([v for r in runs for v in r.lam])[: k - k0]
+    if len(lam) < k - k0:
+        raise EigenSolverError(f"spectrum slicing found {k0 + len(lam)} of {k} eigenpairs")
     # The workers checked their own columns; what is left are the seams between workers.
     ts = time.perf_counter()
-    res = np.concatenate([r.res for r in runs])[:k]
+    res = np.concatenate([res_known] + [r.res for r in runs])[:k]
+    lam = np.concatenate([lam_known, lam])
+    if seam is not None and known is not None:
+        info["extension"] = _join(problem, X, lam, res, known, seam)
     seam_max = check_worker_seams(problem, X, lam, res, runs)
     max_res = max_relative(lam, res, float(np.abs(lam).max()))
     info["t_check_s"] = time.perf_counter() - ts + max(r.t_check_s for r in runs)
-    info.update(_diagnostics(problem, runs, t_split))
+    info.update(_diagnostics(problem, runs, t_split, k - k0))
     info.update(max_relative_residual=max_res, max_seam_orthogonality=seam_max)
     if max_res > 1e-6:
         raise EigenSolverError(
             f"spectrum slicing produced residuals up to {max_res:.2g} (> 1e-6); use method='eigsh'"
         )
     return lam, X
+
+
+def _join(
+    problem: SlicingProblem,
+    X: np.ndarray,
+    lam: np.ndarray,
+    res: np.ndarray,
+    known: tuple[np.ndarray, np.ndarray],
+    seam: Seam,
+) -> dict:
+    """Put the kept known columns in front of the new ones and check the join; returns the
+    extension's diagnostics."""
+    k0 = seam.count
+    values, vectors = known
+    for c0 in range(0, k0, 256):  # in pieces: the known vectors may be a float32 memory map
+        X[:, c0 : min(k0, c0 + 256)] = vectors[:, c0 : min(k0, c0 + 256)]
+    orth, bound = orthogonalise_to_known(problem, X, lam, res, seam)
+    # the dropped known pairs were recomputed: the new eigenvalues must agree with them
+    old = np.asarray(values[k0:], dtype=np.float64)
+    new = lam[k0 : k0 + len(old)]
+    agree = float(np.max(np.abs(new - old) / np.abs(old))) if len(old) else 0.0
+    if agree > 1e-8:
+        raise KnownPairsError(
+            f"the recomputed eigenvalues above the seam differ from the known ones by {agree:.2g}"
+        )
+    return {
+        "reused_pairs": k0,
+        "computed_pairs": problem.k - k0,
+        "recomputed_known_pairs": seam.dropped,
+        "seam_cut": seam.cut,
+        "seam_gap": seam.gap,
+        "seam_inertia": k0,
+        "max_orthogonality_to_known": orth,
+        "orthogonality_bound_elsewhere": bound,
+        "recomputed_agreement": agree,
+        "known_max_relative_residual": max_relative(
+            lam[:k0], res[:k0], float(np.abs(lam[:k0]).max(initial=1.0))
+        ),
+    }

@@ -144,6 +144,7 @@ def solve_eigenpairs(
     start_method: str | None = None,
     cancel: CancelHook | None = None,
     factorisation: str | None = None,
+    known: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest ``k`` eigenpairs of the pencil ``(W, A)``.
 
@@ -196,6 +197,12 @@ def solve_eigenpairs(
         ``USIGNAL3D_FACTORISATION``, else ``"auto"``: MKL PARDISO where ``pypardiso`` is
         installed (``pip install "napari-usignal3d[fast]"``), else SuperLU.  The results agree
         to round-off whichever runs; ``info["factorisation"]`` says which did.
+    known : (values, vectors), optional
+        The lowest ``k0 < k`` eigenpairs of this pencil from an earlier solve (ascending
+        values, ``(N, k0)`` A-orthonormal vectors, e.g. a cached basis of fewer levels).
+        ``"slicing"`` then computes only the pairs above them and proves the union complete
+        by inertia (:mod:`.extension`; ``info["extension"]`` holds the seam and its checks);
+        the other methods ignore it (``info["extension"]`` is None).
 
     Returns
     -------
@@ -211,7 +218,8 @@ def solve_eigenpairs(
     EigenSolverError
         When the solver does not converge, a check of the result fails or a worker process
         fails or dies (its ``worker``, ``exitcode`` and ``signal`` attributes say which and
-        how).
+        how).  :class:`~napari_usignal3d.harmonics.eigen.KnownPairsError`, a subclass, when
+        the ``known`` pairs do not fit this pencil (solve without them).
     SolveCancelled
         When ``cancel`` was set.
 
@@ -227,10 +235,14 @@ def solve_eigenpairs(
        42(165), 115-142 (1984). doi:10.1090/S0025-5718-1984-0725988-X
     """
     k, method = _checked_arguments(W, A, k, method)
+    if known is not None and (method != "slicing" or not 0 < len(known[0]) < k):
+        known = None  # nothing to extend: a fresh solve
+    k_new = k - (0 if known is None else len(known[0]))
     start_method = resolve_start_method(start_method)
     stop = _stop_hook(cancel)
     n = W.shape[0]
     diag: dict = {"method": method, "n": n, "k": k, "workers": 1, "start_method": None}
+    diag["extension"] = None
     t0 = time.perf_counter()
     check_cancel(stop)
     with threadpool_limits(threads):
@@ -249,7 +261,7 @@ def solve_eigenpairs(
                     window=None,
                     ordering=settings.eigensolver_ordering(),
                     seed=0,
-                    workers=default_workers(n, k) if workers is None else workers,
+                    workers=default_workers(n, k_new) if workers is None else workers,
                     start_method=start_method,
                     stop=stop,
                     factorisation=(
@@ -257,6 +269,7 @@ def solve_eigenpairs(
                         if factorisation is None
                         else factorisation
                     ),
+                    known=known,
                 )
             else:
                 w, x = _eigsh(W, A, k, tol=tol, sigma=sigma, progress=progress)

@@ -111,6 +111,11 @@ class Window:
         Passed to :class:`~napari_usignal3d.harmonics.eigen.lanczos.BlockLanczos`.
     check_stop : callable, optional
         Called before every Lanczos step; raises to abandon the window (a cancel).
+    tail : int, optional
+        The last window of the last worker: the pairs still wanted above ``lo``.  Its shift
+        lies in the middle of them; it converges until that many pairs and a gap above them
+        have, and cuts in that gap instead of high up in its converged range (no pairs beyond
+        the ``k``-th are computed for nothing).
 
     The life cycle (driven by :class:`WindowSequence`): :meth:`converge`, then, only after an
     inertia mismatch, :meth:`extend_below`; :meth:`count` for the inertia check; :meth:`keep`;
@@ -130,8 +135,10 @@ class Window:
         start: np.ndarray | None = None,
         buffer: np.ndarray | None = None,
         check_stop: Callable[[], None] | None = None,
+        tail: int | None = None,
     ):
         P = self.problem = problem
+        self.tail = tail if lo is not None and upper is None else None
         self.check_stop = check_stop
         ts = time.perf_counter()
         self.fac = P.factorise(sigma)
@@ -151,6 +158,8 @@ class Window:
             self.lower_need = sigma - (lo if np.isfinite(lo) else 0.0)
         self.final = self.upper_cut - sigma < 1.5 * self.lower_need + 4 * P.spacing
         self.upper_need = (self.upper_cut - sigma) if self.final else 0.0
+        if self.tail is not None:  # centred on the pairs wanted: as far above as below
+            self.upper_need = self.lower_need
         self.radius = 1.7 * max(self.lower_need, self.upper_need) + 4 * P.spacing
         # First Ritz check where the previous windows suggest convergence; later ones where the
         # growth of the convergence radius per Lanczos vector predicts it (each check costs a
@@ -260,8 +269,22 @@ class Window:
             # sigma + rho bounds the converged region: nothing lies between the top
             # converged eigenvalue and it, so it closes a (lower bound of a) gap too.
             lam_c = np.append(inside[inside > sigma], sigma + rho)
-            self._cut, self.gap = self._upper_cut(lam_c, mean_gap)
+            if self.tail is not None:
+                self._cut, self.gap = self._tail_cut(inside, mean_gap)
+            else:
+                self._cut, self.gap = self._upper_cut(lam_c, mean_gap)
         return covered, lam_c
+
+    def _tail_cut(self, inside: np.ndarray, mean_gap: float) -> tuple[float | None, float]:
+        """A cut in a converged gap above the :attr:`tail`-th pair above ``lo`` (None until
+        that pair and a gap above it have converged)."""
+        top = self.sigma + self.rho
+        above = np.sort(inside[inside >= self.lo])
+        tail = _known(self.tail, "the pairs the last window wants")
+        if len(above) < tail:
+            return None, 0.0
+        vals = np.append(above, top)
+        return choose_cut(vals, above[tail - 1], top, max(0.5 * mean_gap, 1e-6 * abs(top)))
 
     def _plan_next_check(self, covered: bool) -> None:
         """Next Ritz check where the radius, extrapolated per Lanczos vector, reaches its
@@ -417,13 +440,17 @@ class WindowSequence:
         self.rng = np.random.default_rng(job.seed)
         self.lam: list[float] = []  # this worker's kept eigenvalues
         self.windows: list[dict] = []
-        self._offset = 0 if job.first else None  # global index of this worker's first pair
-        self.cut = -np.inf if job.first else None  # the previous cut (None: to be chosen)
+        # global index of this worker's first pair and the previous cut (None: to be chosen);
+        # an extension's worker 0 starts where the pairs known before end
+        start = job.lower_end if job.first and job.lower_end is not None else (-np.inf, 0)
+        self._offset = int(start[1]) if job.first else None
+        self.cut = float(start[0]) if job.first else None
         self.upper: tuple[float, int] | None = None  # (cut, count) of the worker above
         self.sigma_prev: float | None = None
         self.vec_per_pair = 2.0  # Lanczos vectors per pair in [lo, sigma], learnt
         self.start_block: np.ndarray | None = None
         self.buffer: np.ndarray | None = None  # Lanczos storage, reused from window to window
+        self.tail: int | None = None  # pairs the last window of the last worker wants
         self.stats = WorkerStats()
 
     @property
@@ -452,6 +479,7 @@ class WindowSequence:
             start=self.start_block,
             buffer=self.buffer,
             check_stop=self.job.check_stop if self.job.stop is not None else None,
+            tail=self.tail,
         )
         self.buffer = None
         self.stats.t_factor_s += win.t_factor
@@ -570,8 +598,12 @@ class WindowSequence:
         if self.upper is not None and self.upper[0] - cut < 1.8 * step:
             return 0.5 * (cut + self.upper[0])  # the last window spans [cut, upper cut)
         if self.job.last:
-            # Near the end aim just above the k-th eigenvalue (local spacing estimate).
-            return cut + min(step, (P.k - self.n_kept + 6) * local)
+            # Near the end (local spacing estimate): one window centred on what is left, cut
+            # just above the k-th pair.
+            rest = P.k - self.n_kept
+            if (rest + 6) * local < 1.8 * step:
+                self.tail = rest
+                return cut + 0.5 * (rest + 6) * local
         return cut + step
 
     def run(self) -> WorkerResult:
