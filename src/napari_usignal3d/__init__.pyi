@@ -7,6 +7,7 @@ from ._version import __version__
 from .atomic_files import OutputExistsError
 from .harmonics.basis import Basis, compute_basis, default_cache_dir, level_of_index, n_pairs
 from .harmonics.laplacian import cotan_stiffness, laplacian_matrices, lumped_mass, robust_matrices
+from .harmonics.memory import MemoryLimitError, estimate_basis_memory
 from .harmonics.resolution import ResolutionReport, estimate_resolution
 from .harmonics.spectra import (
     Spectrum,
@@ -99,6 +100,7 @@ __all__ = [
     "read_results",
     "Basis",
     "Mesh",
+    "MemoryLimitError",
     "MeshError",
     "MeshReadError",
     "MeshReport",
@@ -112,6 +114,7 @@ __all__ = [
     "cotan_stiffness",
     "default_cache_dir",
     "ellipsoid",
+    "estimate_basis_memory",
     "estimate_resolution",
     "icosphere",
     "laplacian_matrices",

@@ -109,7 +109,11 @@ def _add_spectrum(sub) -> None:
     p.add_argument("--signal", help="name of the per-vertex field (default: the only one)")
     p.add_argument("--max-level", type=int, default=30)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
-    p.add_argument("--cache", help="folder for cached bases (default: no cache)")
+    p.add_argument(
+        "--cache",
+        help="folder for cached bases; a cached basis of a lower --max-level grows"
+        " (default: no cache)",
+    )
     p.add_argument(
         "--workers",
         type=_positive_int,
@@ -267,7 +271,11 @@ def _add_batch(sub) -> None:
         help="CSV with columns file, condition[, cell][, time]"
         " (default: conditions from folder names)",
     )
-    p.add_argument("--cache", help="folder for cached bases shared by the cells (default: none)")
+    p.add_argument(
+        "--cache",
+        help="folder for cached bases shared by the cells; one of a lower --max-level grows"
+        " (default: none)",
+    )
     p.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786)")
     p.add_argument(
         "--workers",
@@ -655,6 +663,9 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"us\.repair_mesh\((?:[^()]|\([^()]*\))*\)", _REPAIR),
     (r"us\.largest_component\(mesh\)", _REPAIR),
     (r"mesh\.flipped\(\)", _REPAIR),
+    (r"us\.decimate_mesh", "a coarser mesh"),
+    (r"\bmemory_limit_gb= or ", ""),
+    (r"\bworkers=(\d+)", r"--workers \1"),
     (r"\bmax_level=(\d+)", r"--max-level \1"),
     (r"\bmax_level\b", "--max-level"),
 ]

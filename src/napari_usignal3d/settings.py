@@ -14,6 +14,9 @@
                             when ``pypardiso`` is installed, else SuperLU), ``pardiso``,
                             ``superlu`` or ``cholmod`` (``kvxopt``)
 ``USIGNAL3D_CACHE``         folder of cached bases (``compute_basis(..., cache=True)``)
+``USIGNAL3D_MEMORY_LIMIT_GB`` the memory a basis computation may need (gigabytes, a number > 0;
+                            ``off``: no check); unset: the memory available, see
+                            :func:`napari_usignal3d.harmonics.memory.memory_limit`
 ``XDG_CACHE_HOME``          the user cache folder (``~/.cache``) when ``USIGNAL3D_CACHE`` is unset
 ==========================  ======================================================================
 
@@ -32,6 +35,7 @@ __all__ = [
     "eigensolver_ordering",
     "eigensolver_factorisation",
     "cache_dir",
+    "memory_limit_gb",
     "START_METHODS",
 ]
 
@@ -97,3 +101,29 @@ def cache_dir() -> Path:
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "napari-usignal3d"
+
+
+def memory_limit_gb() -> float | None:
+    """``USIGNAL3D_MEMORY_LIMIT_GB`` as a number of gigabytes (``off``, ``none`` or ``inf``:
+    ``math.inf``, no check), or ``None`` if unset (then the memory available is the limit).
+
+    Raises
+    ------
+    ValueError
+        When the variable is set to anything but a positive number or ``off``.
+    """
+    env = os.environ.get("USIGNAL3D_MEMORY_LIMIT_GB", "").strip().lower()
+    if not env:
+        return None
+    if env in ("off", "none", "inf"):
+        return float("inf")
+    try:
+        value = float(env)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise ValueError(
+            f"USIGNAL3D_MEMORY_LIMIT_GB must be a positive number of gigabytes or 'off',"
+            f" got {env!r}"
+        )
+    return value

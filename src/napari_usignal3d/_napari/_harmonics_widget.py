@@ -21,6 +21,7 @@ from napari_usignal3d._napari._base import (
 from napari_usignal3d._napari._canvas import ThemedCanvas, panel_axes
 from napari_usignal3d._napari._tasks import COLLECTOR, CaughtWarning, notify_warnings
 from napari_usignal3d.harmonics.basis import compute_basis, level_of_index
+from napari_usignal3d.harmonics.memory import MemoryLimitError
 from napari_usignal3d.harmonics.spectra import spectrum as compute_spectrum
 from napari_usignal3d.stats.plots import (
     plot_eigenvalues,
@@ -48,6 +49,15 @@ RESOLUTION_NAMES = {
     'laplacian="auto"': "Laplacian 'auto'",
     'laplacian="robust"': "Laplacian 'robust'",
     "us.repair_mesh": "a repaired mesh",
+}
+# ... and those of the memory check (MemoryLimitError)
+MEMORY_NAMES = {
+    **RESOLUTION_NAMES,
+    "us.decimate_mesh, or target_vertices= for images": "a coarser surface ('decimate to' in"
+    " the 'Cell surface from image' dock)",
+    "workers=1": "USIGNAL3D_WORKERS=1 before starting napari",
+    "memory_limit_gb= or USIGNAL3D_MEMORY_LIMIT_GB": "USIGNAL3D_MEMORY_LIMIT_GB before"
+    " starting napari",
 }
 
 
@@ -177,16 +187,19 @@ class HarmonicsWidget(PluginWidget):
             out = []
             for j, (fr, prev) in enumerate(todo):
                 text = f"basis L={L_max}" + ("" if fr.t is None else f" t={fr.t}")
-                b = compute_basis(
-                    fr.mesh,
-                    L_max,
-                    lap,
-                    cache=cache,
-                    reuse=prev,
-                    progress=report.sub(j, len(todo), text),
-                    warn_resolution=False,
-                    **report.core_options(compute_basis),
-                )
+                try:
+                    b = compute_basis(
+                        fr.mesh,
+                        L_max,
+                        lap,
+                        cache=cache,
+                        reuse=prev,
+                        progress=report.sub(j, len(todo), text),
+                        warn_resolution=False,
+                        **report.core_options(compute_basis),
+                    )
+                except MemoryLimitError as exc:  # refused before the solve: in the dock's words
+                    raise ValueError(gui_wording(str(exc), MEMORY_NAMES)) from None
                 out.append((fr, b))
             return out
 

@@ -25,6 +25,11 @@ from napari_usignal3d.atomic_files import atomic_path
 from napari_usignal3d.harmonics.eigen.errors import EigenSolverError, KnownPairsError
 from napari_usignal3d.harmonics.eigen.solver import CancelHook, solve_eigenpairs
 from napari_usignal3d.harmonics.laplacian import laplacian_matrices
+from napari_usignal3d.harmonics.memory import (
+    MemoryLimitError,
+    check_memory,
+    estimate_basis_memory,
+)
 from napari_usignal3d.harmonics.resolution import (
     DEFAULT_TOLERANCE,
     ResolutionReport,
@@ -47,6 +52,7 @@ __all__ = [
     "level_of_index",
     "default_cache_dir",
     "LAPLACIANS",
+    "MemoryLimitError",
 ]
 
 LAPLACIANS = ("cotan", "robust", "auto")
@@ -400,6 +406,7 @@ def compute_basis(
     workers: int | None = None,
     start_method: str | None = None,
     cancel: CancelHook | None = None,
+    memory_limit_gb: float | None = None,
 ) -> Basis:
     """Laplace-Beltrami eigenbasis ("cellular harmonics") of a closed surface.
 
@@ -456,6 +463,13 @@ def compute_basis(
         Cancel hook: once set, the solve stops (worker processes are terminated within
         ~50 ms, their shared memory freed) and
         :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled` is raised.
+    memory_limit_gb : float, optional
+        The memory (GB) the computation may need: its peak is estimated first
+        (:func:`~napari_usignal3d.harmonics.memory.estimate_basis_memory`: eigenvectors
+        ``8 N (L+1)^2`` bytes, the eigensolver's Lanczos blocks and factorisations per worker)
+        and a computation above the limit is refused before anything is allocated.  ``None``:
+        ``USIGNAL3D_MEMORY_LIMIT_GB``, else the memory available now; ``math.inf``: no check.
+        ``Basis.info["memory"]`` records the estimate and the limit.
 
     Returns
     -------
@@ -469,6 +483,9 @@ def compute_basis(
     ValueError
         For a negative or fractional ``max_level``, a ``dtype`` other than float32/float64, or
         a ``reuse`` basis of another mesh or Laplacian.
+    MemoryLimitError
+        (a ValueError) When the estimated peak memory exceeds the limit; the message gives the
+        estimate and what to lower (``max_level``, the vertices, ``workers``).
     EigenSolverError
         If the eigensolver fails (or one of its worker processes dies).
     SolveCancelled
@@ -489,10 +506,15 @@ def compute_basis(
     (up to 1500 vertices) are recomputed instead, which is as fast.
     """
     max_level, dtype = _checked_arguments(laplacian, max_level, dtype)
-    mesh = as_mesh(mesh, validate="none").oriented()
-    laplacian = _check_for_basis(mesh, laplacian)
+    mesh = as_mesh(mesh, validate="none")
     k = n_pairs(max_level)
     n = mesh.n_vertices
+    memory = dict(limit=memory_limit_gb, dtype=dtype, method=method, workers=workers)
+    memory["start_method"] = start_method
+    if not cache and not (isinstance(reuse, Basis) and reuse.max_level >= max_level) and k < n:
+        _check_memory(n, max_level, reuse, **memory)  # refused at once: before the mesh checks
+    mesh = mesh.oriented()
+    laplacian = _check_for_basis(mesh, laplacian)
     resolution = estimate_resolution(mesh.vertices, mesh.faces, max_level, resolution_tolerance)
     if k >= n:
         lmax = int(np.floor(np.sqrt(n - 1))) - 1
@@ -520,6 +542,7 @@ def compute_basis(
         b.resolution = resolution
         return b
 
+    mem_info = _check_memory(n, max_level, prior, **memory)
     W, A = laplacian_matrices(mesh.vertices, mesh.faces, laplacian)
     if not np.all(A.diagonal() > 0):
         raise MeshError("some vertices have zero area (unused or degenerate); run us.repair_mesh")
@@ -536,7 +559,7 @@ def compute_basis(
     del prior  # a memory-mapped cache entry is let go before the entry is replaced
     vals = _exact_null_mode(np.asarray(vals, dtype=np.float64), vecs, A.diagonal())
     vecs = vecs.astype(dtype, copy=False)
-    info = {"method": method, "tol": tol, "solver": solver_info}
+    info = {"method": method, "tol": tol, "solver": solver_info, "memory": mem_info}
     if grown is not None:
         info["grown"] = grown
     basis = Basis(
@@ -555,6 +578,17 @@ def compute_basis(
 
 #: the source of a prior basis passed as ``reuse=`` (cache entries are named by their path)
 _REUSE = "reuse="
+
+
+def _check_memory(n: int, max_level: int, prior, *, limit, dtype, **opts) -> dict:
+    """The memory estimate of the solve (grown from ``prior`` where it can be) checked against
+    the limit; raises :class:`MemoryLimitError` above it."""
+    known = 0
+    if isinstance(prior, Basis) and prior.eigenvectors.dtype.itemsize >= dtype.itemsize:
+        known = prior.n_eigenpairs
+    est = estimate_basis_memory(n, max_level, dtype=dtype, known_pairs=known, **opts)
+    opts.pop("method")
+    return check_memory(est, limit, dtype=dtype, **opts)
 
 
 def _prior_basis(

@@ -47,7 +47,7 @@ from napari_usignal3d.harmonics.eigen.extension import (
 from napari_usignal3d.harmonics.eigen.problem import Job, SlicingProblem, WorkerResult
 from napari_usignal3d.harmonics.eigen.workers import Team, resolve_start_method, run_workers
 
-__all__ = ["slice_spectrum"]
+__all__ = ["slice_spectrum", "effective_workers"]
 
 
 def _jobs(
@@ -108,6 +108,14 @@ def _diagnostics(
         max_solve_backward_error=max(r.stats.max_be for r in runs),
         inertia="Sylvester count of the LDL^T negative pivots at every shift",
     )
+
+
+def effective_workers(workers: int, new_pairs: int) -> int:
+    """The worker processes that run for ``new_pairs`` pairs: at most one per 150, and one
+    inside a daemonic process (a ``multiprocessing`` pool's worker may not start any)."""
+    if multiprocessing.current_process().daemon:
+        return 1
+    return max(1, min(int(workers), max(1, new_pairs // 150)))
 
 
 def slice_spectrum(
@@ -188,10 +196,7 @@ def slice_spectrum(
         tol=tol, progress=progress, block=block, window=window, ordering=ordering
     )
     opts.update(seed=seed, stop=stop, factorisation=factorisation, known=known)
-    new = k - (0 if known is None else len(known[0]))
-    workers = max(1, min(int(workers), max(1, new // 150)))
-    if multiprocessing.current_process().daemon:  # a pool's worker may not start processes
-        workers = 1
+    workers = effective_workers(workers, k - (0 if known is None else len(known[0])))
     if workers == 1:
         info["start_method"] = None
         return _slice(W, A, k, info, None, **opts)

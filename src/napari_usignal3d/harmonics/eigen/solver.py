@@ -68,8 +68,10 @@ def _finish(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sort ascending, A-normalise with the sign convention (unless done), clip at 0."""
     order = np.argsort(w, kind="stable")
-    if not np.array_equal(order, np.arange(len(w))):
-        w, x = w[order], x[:, order]
+    moved = np.flatnonzero(order != np.arange(len(w)))
+    if len(moved):  # only the columns out of order move: no second N x k array
+        w = w[order]
+        x[:, moved] = x[:, order[moved]]
     if not normalised:  # ARPACK normalises to ~1e-12; make it exact
         normalise_columns(x, A.diagonal() if sp.issparse(A) else np.diag(A))
     w = np.where(w < 0, 0.0, w)  # round-off below zero for the constant mode
