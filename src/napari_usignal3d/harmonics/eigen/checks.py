@@ -71,16 +71,24 @@ def rayleigh_residuals(
     Wc: sp.spmatrix, m: np.ndarray, X: np.ndarray, cols: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rayleigh quotients and residual norms ``||W x - lambda A x||`` of columns of ``X``
-    (in chunks, so that no second N x k array is needed)."""
+    (in pieces of 32 columns, so that no second N x k array is needed and each piece's
+    temporaries stay in cache: this pass is memory bound)."""
     lam, res = [], []
-    for c in range(0, len(cols), 128):
-        idx = cols[c : c + 128]
-        Xc = X[:, idx]  # a copy either way: the sparse product wants C order
-        WX = Wc @ Xc
+    mcol = m[:, None]
+    cols = np.asarray(cols)
+    for c in range(0, len(cols), 32):
+        idx = cols[c : c + 32]
+        if idx[-1] - idx[0] == len(idx) - 1:  # a run of columns: a plain slice
+            Xc = np.array(X[:, idx[0] : idx[-1] + 1], order="C")  # a copy, C order
+        else:
+            Xc = np.ascontiguousarray(X[:, idx])  # fancy indexing copies already
+        WX = Wc @ Xc  # sparse @ dense: C order
         lc = np.einsum("ij,ij->j", Xc, WX)
-        WX -= (m[:, None] * Xc) * lc
+        Xc *= mcol  # A x lambda, in place of the copy
+        Xc *= lc
+        WX -= Xc
         lam.append(lc)
-        res.append(np.linalg.norm(WX, axis=0))
+        res.append(np.sqrt(np.einsum("ij,ij->j", WX, WX)))
     if not lam:
         return np.zeros(0), np.zeros(0)
     return np.concatenate(lam), np.concatenate(res)

@@ -47,7 +47,7 @@ from napari_usignal3d.harmonics.eigen.extension import (
 from napari_usignal3d.harmonics.eigen.problem import Job, SlicingProblem, WorkerResult
 from napari_usignal3d.harmonics.eigen.workers import Team, resolve_start_method, run_workers
 
-__all__ = ["slice_spectrum", "effective_workers"]
+__all__ = ["slice_spectrum", "effective_workers", "extension_window"]
 
 
 def _jobs(
@@ -116,6 +116,16 @@ def effective_workers(workers: int, new_pairs: int) -> int:
     if multiprocessing.current_process().daemon:
         return 1
     return max(1, min(int(workers), max(1, new_pairs // 150)))
+
+
+def extension_window(new_pairs: int, workers: int) -> int:
+    """Target pairs per window of an extension: each worker's share of the new pairs split
+    into equal windows near the default 160 (no short, inefficient last window: a window
+    costs ~180 Lanczos vectors plus ~2 per pair), aimed 20 % high: a window keeps ~90 % of
+    its target, and the last one must reach the end."""
+    share = new_pairs / max(workers, 1)
+    n_windows = max(1, round(share / 160))
+    return int(min(224, max(128, 1.2 * share / n_windows)))
 
 
 def slice_spectrum(
@@ -224,13 +234,15 @@ def _slice(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`slice_spectrum` once its worker processes (``team``, None for one) exist."""
     t_start = time.perf_counter()
+    workers = 1 if team is None else team.n
+    if known is not None and window is None:
+        window = extension_window(k - len(known[0]), workers)
     problem = SlicingProblem.from_pencil(
         W, A, k, tol=tol, block=block, window=window, ordering=ordering, factorisation=factorisation
     )
     info["ordering"] = problem.ordering
     info["factorisation"] = problem.factorisation
     info["t_ordering_s"] = time.perf_counter() - t_start
-    workers = 1 if team is None else team.n
     check_cancel(stop)
     seam, lam_known, res_known = None, np.zeros(0), np.zeros(0)
     if known is not None:
