@@ -61,7 +61,7 @@ def _compare(grown, fresh, u) -> dict:
     }
 
 
-def run(case: str, lo: int, hi: int, workers: int, rounds: int) -> dict:
+def run(case: str, lo: int, hi: int, workers: int | None, rounds: int) -> dict:
     from bench_eigensolver import make_mesh
 
     import napari_usignal3d as us
@@ -100,7 +100,8 @@ def run(case: str, lo: int, hi: int, workers: int, rounds: int) -> dict:
             out["grown"]["max_orthogonality_to_known"] = grown.info["grown"][
                 "max_orthogonality_to_known"
             ]
-            out["workers_used"] = fresh.info["solver"]["workers"]
+            used = (fresh.info["solver"]["workers"], grown.info["solver"]["workers"])
+            out["workers_used"] = used
         out["n"] = mesh.n_vertices
         out["times"] = best
     return out
@@ -111,15 +112,19 @@ def main() -> None:
     p.add_argument("--case", default="cell20k")
     p.add_argument("--from", dest="lo", type=int, default=20)
     p.add_argument("--to", dest="hi", type=int, default=30)
-    p.add_argument("--workers", type=int, nargs="*", default=[1, 2])
+    p.add_argument(
+        "--workers", nargs="*", default=["default", "1", "2"], help="'default': workers=None"
+    )
     p.add_argument("--rounds", type=int, default=2)
     args = p.parse_args()
     warnings.simplefilter("ignore")
     print(f"{args.case}: level {args.lo} -> {args.hi}, best of {args.rounds} rounds")
-    for w in args.workers:
+    for w_arg in args.workers:
+        w = None if w_arg == "default" else int(w_arg)
         r = run(args.case, args.lo, args.hi, w, args.rounds)
         t = r["times"]
-        print(f"\nworkers={w} (used {r['workers_used']}), {r['n']} vertices, {r['grown']}")
+        used = "fresh {}, grown {}".format(*r["workers_used"])
+        print(f"\nworkers={w} (used: {used}), {r['n']} vertices, {r['grown']}")
         print(f"{'':>22} {'wall s':>8} {'cpu s':>8} {'wall/fresh':>11} {'cpu/fresh':>10}")
         for key, label, ref in (
             ("fresh", f"fresh L={args.hi}", "fresh"),

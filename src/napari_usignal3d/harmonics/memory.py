@@ -95,13 +95,12 @@ class MemoryEstimate:
         }
 
 
-def _slicing_workers(n: int, new_pairs: int, workers: int | None) -> int:
+def _slicing_workers(n: int, k: int, new_pairs: int, workers: int | None) -> int:
+    """The worker processes :func:`~napari_usignal3d.harmonics.eigen.solve_eigenpairs` runs."""
     from napari_usignal3d.harmonics.eigen.slicing import effective_workers
     from napari_usignal3d.harmonics.eigen.workers import default_workers
 
-    return effective_workers(
-        default_workers(n, new_pairs) if workers is None else workers, new_pairs
-    )
+    return effective_workers(default_workers(n, k) if workers is None else workers, new_pairs)
 
 
 def estimate_basis_memory(
@@ -149,7 +148,7 @@ def estimate_basis_memory(
     elif method == "eigsh":  # ARPACK: ncv vectors and its workspace; SuperLU without ordering
         w, solver = 1, {"lanczos": 2 * 8 * n * max(2 * k + 1, k + 32), "factorisations": 2 * fill}
     else:
-        w = _slicing_workers(n, new, workers)
+        w = _slicing_workers(n, k, new, workers)
         spawned = w > 1 and _start_method(start_method) != "fork"
         solver = {
             "lanczos": w * 8 * n * min(_LANCZOS_VECTORS, n),

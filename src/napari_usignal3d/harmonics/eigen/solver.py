@@ -239,7 +239,6 @@ def solve_eigenpairs(
     k, method = _checked_arguments(W, A, k, method)
     if known is not None and (method != "slicing" or not 0 < len(known[0]) < k):
         known = None  # nothing to extend: a fresh solve
-    k_new = k - (0 if known is None else len(known[0]))
     start_method = resolve_start_method(start_method)
     stop = _stop_hook(cancel)
     n = W.shape[0]
@@ -263,7 +262,8 @@ def solve_eigenpairs(
                     window=None,
                     ordering=settings.eigensolver_ordering(),
                     seed=0,
-                    workers=default_workers(n, k_new) if workers is None else workers,
+                    # sized by the whole pencil; effective_workers caps it by the new pairs
+                    workers=default_workers(n, k) if workers is None else workers,
                     start_method=start_method,
                     stop=stop,
                     factorisation=(
