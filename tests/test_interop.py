@@ -123,9 +123,12 @@ def test_saved_files_declare_their_axis_order_and_load_honours_it(cell, tmp_path
             p = us.save_mesh(tmp_path / f"m{int(binary)}{ext}", m, binary=binary)
             assert file_axis_order(p) == "xyz", p
     p = tmp_path / "m1.ply"
-    with pytest.warns(us.AxisOrderWarning, match="declares"):
+    np.testing.assert_array_equal(us.load_mesh(p).vertices, m.vertices)  # the declared order
+    # an explicit order wins, with a warning that the file declares another
+    with pytest.warns(us.AxisOrderWarning, match="declares"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", us.MeshRepairWarning)  # read mirrored: faces inward
         back = us.load_mesh(p, axis_order="zyx")
-    np.testing.assert_array_equal(back.vertices, m.vertices)  # never read in the wrong order
+    np.testing.assert_array_equal(back.vertices, m.vertices[:, ::-1])
     # a napari dump: (z, y, x) in the columns, no marker
     dump = tmp_path / "dump.ply"
     _meshio_write(dump, m.vertices, m.faces, {"u": u})

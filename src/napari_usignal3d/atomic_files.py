@@ -4,6 +4,7 @@ checksums with which finished outputs are verified before they are trusted."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -17,6 +18,7 @@ import numpy as np
 __all__ = [
     "atomic_path",
     "OutputExistsError",
+    "OutputWriteError",
     "json_default",
     "write_json",
     "file_checksum",
@@ -30,6 +32,47 @@ CHECKSUM_BYTES = 16
 
 class OutputExistsError(FileExistsError):
     """An output file exists and ``overwrite`` was not given."""
+
+
+class OutputWriteError(OSError):
+    """An output could not be written (full disk, read-only folder); the message names the
+    destination, never the temporary file it was written through.  ``errno`` is the OS's."""
+
+    def __init__(self, code: int | None, message: str):
+        super().__init__(message)
+        self.errno = code
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+_FULL = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+_DENIED = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+def _write_error(exc: OSError, path: Path, tmp: Path | None) -> OutputWriteError | None:
+    """The error to raise instead of ``exc`` (an OSError while writing ``path`` through a
+    temporary file beside it), or None when ``exc`` is not about that (let it through)."""
+    name = None if exc.filename is None else Path(exc.filename)
+    temporary = name is not None and (name == tmp or _PART_NAME.match(name.name) is not None)
+    ours = name is None or temporary or name == path or name in path.parents
+    if exc.errno in _FULL:
+        what = "the disk quota is exceeded" if exc.errno != errno.ENOSPC else "the disk is full"
+        return OutputWriteError(
+            exc.errno,
+            f"{path}: {what} (no space left on the device of {path.parent}) while writing it;"
+            " nothing was replaced; free some space or write to another disk",
+        )
+    if exc.errno in _DENIED and ours:
+        why = "the file system is read-only" if exc.errno == errno.EROFS else "permission denied"
+        return OutputWriteError(
+            exc.errno,
+            f"{path}: cannot write it: {why} in the folder {path.parent}; write to another"
+            " folder, or make this one writable",
+        )
+    if temporary:  # any other failure of the temporary file: say which output it was for
+        return OutputWriteError(exc.errno, f"{path}: cannot write it ({exc.strerror or exc})")
+    return None
 
 
 @contextlib.contextmanager
@@ -50,10 +93,16 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator
             f"{path} already exists; pass overwrite=True (--overwrite on the command line)"
             " to replace it"
         )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent
-    )
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent
+        )
+    except OSError as exc:
+        err = _write_error(exc, path, None)
+        if err is None:
+            raise
+        raise err from exc
     os.close(fd)
     tmp_path = Path(tmp)
     # mkstemp creates 0600; give the output the permissions a plain open() would (umask).
@@ -63,6 +112,11 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:  # a full disk, a folder made read-only meanwhile: name the output
+        err = _write_error(exc, path, tmp_path)
+        if err is None:
+            raise
+        raise err from exc
     finally:
         if tmp_path.exists():
             tmp_path.unlink()

@@ -10,7 +10,9 @@ the scripting API (``overwrite=True``) that the library's messages use.
 from __future__ import annotations
 
 import argparse
+import errno
 import functools
+import os
 import re
 import sys
 import warnings
@@ -136,6 +138,35 @@ def _whole_number(minimum: int, meaning: str = "") -> Callable[[str], int]:
 
 _positive_int = _whole_number(1)
 _cluster_size = _whole_number(0, " (or 0: one per core)")
+
+
+def _positive_seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0 < x < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return x
+
+
+def _check_paths(args) -> None:
+    """Refuse an output or cache path that is a loop of symbolic links (it cannot be written
+    or resolved: Python raises a bare ``RuntimeError`` deep in ``pathlib``)."""
+    for flag in ("output", "cache"):
+        value = getattr(args, flag, None)
+        if not value:
+            continue
+        try:
+            os.stat(value)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise CLIError(
+                    f"{value}: a loop of symbolic links (a link that points, maybe through"
+                    f" others, back to itself); remove it or give another path to"
+                    f" {'-o' if flag == 'output' else '--cache'}"
+                ) from None
 
 
 def _output_path(output: str, inputs, suffixes: tuple[str, ...], overwrite: bool) -> Path:
@@ -276,7 +307,7 @@ def _add_batch(sub) -> None:
     )
     p.add_argument(
         "--cell-timeout",
-        type=float,
+        type=_positive_seconds,
         metavar="SECONDS",
         help="stop a cell that runs longer and record it in errors.json (default: no limit)",
     )
@@ -589,6 +620,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("default")
         warnings.showwarning = functools.partial(_show_warning, command=args.command)
         try:
+            _check_paths(args)
             return int(run(args) or 0)
         except KeyboardInterrupt:
             msg = "usignal3d: interrupted; finished outputs are kept, re-run to resume"
@@ -670,6 +702,11 @@ def cli_wording(message: str, command: str) -> str:
         text = text.replace(LOWER_ADVICE, _MEMORY_FLAGS.get(command, _MEMORY_FLAGS["batch"]))
     for pattern, repl in _CLI_WORDS:
         text = re.sub(pattern, repl, text)
+    # two pieces of API advice can become one command: "(usignal3d repair ... or usignal3d
+    # repair ...)", "flip the faces (usignal3d repair ...) or run usignal3d repair ..."
+    rep = re.escape(_REPAIR)
+    text = re.sub(rf"\({rep}\) or run {rep}", f"with {_REPAIR}", text)
+    text = re.sub(rf"{rep} or {rep}", _REPAIR, text)
     return text
 
 

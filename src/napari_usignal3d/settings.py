@@ -15,6 +15,10 @@
                             ``superlu`` or ``cholmod`` (``kvxopt``)
 ``USIGNAL3D_CACHE``         folder of cached bases (``compute_basis(..., cache=True)``)
 ``XDG_CACHE_HOME``          the user cache folder (``~/.cache``) when ``USIGNAL3D_CACHE`` is unset
+``USIGNAL3D_MAX_INPUT_GB``  the most memory (GB) an input file may declare -- a TIFF's pixels, a
+                            VTU's points and cells -- checked before it is read, so that a small
+                            file declaring a huge image (a decompression bomb) is refused; unset:
+                            a quarter of this machine's memory, see :func:`max_input_bytes`
 ==========================  ======================================================================
 
 Each function reads its variable when called, so a change (e.g. ``monkeypatch.setenv`` in a
@@ -32,11 +36,16 @@ __all__ = [
     "eigensolver_ordering",
     "eigensolver_factorisation",
     "cache_dir",
+    "max_input_bytes",
+    "too_large_input",
+    "MAX_INPUT_ENV",
     "START_METHODS",
 ]
 
 #: the values of ``USIGNAL3D_START_METHOD`` (those of :mod:`multiprocessing`)
 START_METHODS = ("fork", "forkserver", "spawn")
+#: the variable of :func:`max_input_bytes`
+MAX_INPUT_ENV = "USIGNAL3D_MAX_INPUT_GB"
 
 
 def eigensolver_workers() -> int | None:
@@ -97,3 +106,55 @@ def cache_dir() -> Path:
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "napari-usignal3d"
+
+
+def _physical_memory() -> int | None:
+    """Bytes of physical memory of this machine (None where the platform does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):  # Windows has no sysconf
+        return None
+
+
+def max_input_bytes() -> int:
+    """``USIGNAL3D_MAX_INPUT_GB`` in bytes: the most memory an input file may declare.
+
+    Readers compare the size a file declares (a TIFF's shape times its pixel size, a VTU's
+    point and cell counts) with it before reading: a few kB of compressed (or missing) data can
+    declare gigabytes of zeros.  Unset: a quarter of this machine's physical memory (the
+    analysis holds several float copies of an image), at least 1 GB; 16 GB where the platform
+    does not tell its memory.
+
+    Raises
+    ------
+    ValueError
+        When the variable is set but is not a positive number.
+    """
+    env = os.environ.get(MAX_INPUT_ENV, "").strip()
+    if env:
+        try:
+            gb = float(env)
+        except ValueError:
+            gb = float("nan")
+        if not gb > 0 or gb == float("inf"):
+            raise ValueError(f"{MAX_INPUT_ENV} must be a positive number of gigabytes, got {env!r}")
+        return int(gb * 1e9)
+    mem = _physical_memory()
+    return max(10**9, mem // 4) if mem else 16 * 10**9
+
+
+def too_large_input(what: str, need: int, limit: int) -> str:
+    """The message for an input that declares ``need`` bytes, over the ``limit`` of
+    :func:`max_input_bytes`: what it declares and how to allow it."""
+    gb = -(-need // 10**8) / 10  # rounded up to 0.1 GB
+    source = (
+        f"set by {MAX_INPUT_ENV}"
+        if os.environ.get(MAX_INPUT_ENV, "").strip()
+        else "a quarter of this machine's memory"
+    )
+    return (
+        f"{what} declares {need / 1e9:.2f} GB, more than the {limit / 1e9:.2f} GB one input may"
+        f" take ({source}), so it is not read (a small file that declares that much is damaged"
+        f" or a decompression bomb); if the data is real and the machine has the memory, raise"
+        f" the limit with the environment variable {MAX_INPUT_ENV}, e.g. {MAX_INPUT_ENV}={gb:g}"
+    )

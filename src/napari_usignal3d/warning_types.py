@@ -17,6 +17,7 @@ __all__ = [
     "USignal3DWarning",
     "ResolutionWarning",
     "ConstantSignalWarning",
+    "SignalRangeWarning",
     "BorderContactWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
@@ -53,6 +54,13 @@ class ConstantSignalWarning(USignal3DWarning):
     code = "constant_signal"
 
 
+class SignalRangeWarning(USignal3DWarning):
+    """A signal's amplitude is at the edge of float64: its energies read ``inf`` or 0, or its
+    values are subnormal (the densities stay exact)."""
+
+    code = "signal_range"
+
+
 class BorderContactWarning(USignal3DWarning):
     """The segmented cell touches the image border: the surface there is the border's."""
 
@@ -84,7 +92,7 @@ class RobustLaplacianWarning(USignal3DWarning):
 
 
 class AxisOrderWarning(USignal3DWarning):
-    """A mesh file declares another axis order than the one asked for; its own is used."""
+    """A mesh file declares another axis order than the one asked for (which is used)."""
 
     code = "axis_order"
 
@@ -135,6 +143,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     USignal3DWarning,
     ResolutionWarning,
     ConstantSignalWarning,
+    SignalRangeWarning,
     BorderContactWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from napari_usignal3d.harmonics.basis import Basis, check_level, level_of_index, n_pairs
-from napari_usignal3d.warning_types import ConstantSignalWarning
+from napari_usignal3d.warning_types import ConstantSignalWarning, SignalRangeWarning
 
 __all__ = [
     "Spectrum",
@@ -102,6 +102,11 @@ class Spectrum:
         likewise for the other statistics)
     resolved_level : int or None
         Highest level the mesh resolves (from the basis' resolution report).
+    energy_range : {"ok", "overflow", "underflow"}
+        Whether the energies fit float64: ``"overflow"`` when some exceed it (they read
+        ``inf``), ``"underflow"`` when they fall below its normal range (they read 0 or carry
+        fewer digits).  The densities, peak, median and FWHM are computed on the rescaled
+        signal and exact in every case.
     """
 
     coefficients: np.ndarray
@@ -117,6 +122,7 @@ class Spectrum:
     resolved_level: int | None = None
     name: str | None = None
     metadata: dict = field(default_factory=dict)
+    energy_range: str = "ok"
 
     @property
     def levels(self) -> np.ndarray:
@@ -245,6 +251,86 @@ def _density(x: np.ndarray) -> np.ndarray:
     return x / tot if tot > 0 else np.zeros_like(x)
 
 
+#: smallest positive normal float64: energies below it lose digits (subnormal) or read 0
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+def _energy_range(scaled: np.ndarray, exponent: int) -> str:
+    """``"overflow"``, ``"underflow"`` or ``"ok"`` for energies ``scaled * 2**exponent``.
+
+    Underflow counts for the energies that matter (those within float64's precision of the
+    largest), not for round-off-sized ones.
+    """
+    top = float(scaled.max()) if scaled.size else 0.0
+    if not top > 0:
+        return "ok"
+    low = float(scaled[scaled >= top * np.finfo(np.float64).eps].min())
+    with np.errstate(over="ignore", under="ignore"):
+        if not np.isfinite(np.ldexp(top, exponent)):
+            return "overflow"
+        return "underflow" if np.ldexp(low, exponent) < _TINY else "ok"
+
+
+def _scale_exponent(x: np.ndarray) -> int:
+    """``e`` with ``max |x| * 2**-e`` in [0.5, 1) (0 for zeros): a rescaling that is exact."""
+    top = float(np.abs(x).max()) if x.size else 0.0
+    return int(np.frexp(top)[1]) if top > 0 else 0
+
+
+def _spectrum_scaled(
+    scaled: np.ndarray,
+    eigenvalues: np.ndarray,
+    max_level: int,
+    exponent: int,
+    *,
+    resolved_level: int | None,
+    name: str | None,
+) -> Spectrum:
+    """Spectrum of the coefficients ``scaled * 2**exponent``.
+
+    The squares are taken of the rescaled coefficients (``|scaled| < 1``), so amplitudes near
+    the ends of float64 (1e160, 1e-170) neither overflow nor underflow there: the densities are
+    scale invariant and come from the rescaled energies; the energies are scaled back after.
+    """
+    e = scaled * scaled * eigenvalues
+    mean, s, mx = _level_stats(e, max_level)
+    energy_range = _energy_range(e, 2 * exponent)
+    with np.errstate(over="ignore", under="ignore"):
+        return Spectrum(
+            coefficients=np.ldexp(scaled, exponent),
+            eigenvalues=eigenvalues,
+            index_energy=np.ldexp(e, 2 * exponent),
+            level_energy=np.ldexp(mean, 2 * exponent),
+            level_energy_sum=np.ldexp(s, 2 * exponent),
+            level_energy_max=np.ldexp(mx, 2 * exponent),
+            density=_density(mean),
+            density_sum=_density(s),
+            density_max=_density(mx),
+            max_level=int(max_level),
+            resolved_level=resolved_level,
+            name=name,
+            energy_range=energy_range,
+        )
+
+
+def _warn_energy_range(spec: Spectrum, stacklevel: int) -> None:
+    if spec.energy_range == "ok":
+        return
+    what = (
+        "exceed the float64 range and read inf"
+        if spec.energy_range == "overflow"
+        else "fall below the float64 range and read 0 or carry fewer digits"
+    )
+    warnings.warn(
+        f"the signal{'' if spec.name is None else f' {spec.name!r}'} has extreme amplitudes:"
+        f" its energies (level_energy, total_energy, auc) {what}; the density, peak, median and"
+        " FWHM are exact; rescale the signal (e.g. divide it by its mean) to bring its"
+        " energies into range",
+        SignalRangeWarning,
+        stacklevel=stacklevel + 1,
+    )
+
+
 def spectrum_from_coefficients(
     coefficients: np.ndarray,
     eigenvalues: np.ndarray,
@@ -253,7 +339,12 @@ def spectrum_from_coefficients(
     resolved_level: int | None = None,
     name: str | None = None,
 ) -> Spectrum:
-    """Spectrum from eigenprojection coefficients and eigenvalues (no mesh needed)."""
+    """Spectrum from eigenprojection coefficients and eigenvalues (no mesh needed).
+
+    The energies of coefficients near the ends of float64 are reported as ``inf`` or 0 with
+    :attr:`Spectrum.energy_range` saying so (and a
+    :class:`~napari_usignal3d.warning_types.SignalRangeWarning`); the densities stay exact.
+    """
     c = np.asarray(coefficients, float)
     lam = np.asarray(eigenvalues, float)
     if max_level is None:
@@ -262,22 +353,12 @@ def spectrum_from_coefficients(
     if len(c) < k or len(lam) < k:
         raise ValueError(f"level {max_level} needs {k} coefficients, got {len(c)}")
     c, lam = c[:k], lam[:k]
-    e = c * c * lam
-    mean, s, mx = _level_stats(e, max_level)
-    return Spectrum(
-        coefficients=c,
-        eigenvalues=lam,
-        index_energy=e,
-        level_energy=mean,
-        level_energy_sum=s,
-        level_energy_max=mx,
-        density=_density(mean),
-        density_sum=_density(s),
-        density_max=_density(mx),
-        max_level=int(max_level),
-        resolved_level=resolved_level,
-        name=name,
+    exponent = _scale_exponent(c) if np.isfinite(c).all() else 0
+    spec = _spectrum_scaled(
+        np.ldexp(c, -exponent), lam, max_level, exponent, resolved_level=resolved_level, name=name
     )
+    _warn_energy_range(spec, stacklevel=2)
+    return spec
 
 
 def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
@@ -312,11 +393,17 @@ def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
     names = name if isinstance(name, (list, tuple)) else [name] * len(a2)
     if len(names) != len(a2):
         raise ValueError(f"{len(names)} names for {len(a2)} signals; give one name per signal")
-    coeffs = _coefficients(basis, a2, n_pairs(L))
+    # Each signal is rescaled by a power of two (exact) to max |u| in [0.5, 1) before it is
+    # projected and squared: amplitudes of 1e160 or 1e-170 would otherwise overflow to inf or
+    # underflow to 0 in the energies and give an all-zero density.
+    exponents = [_scale_exponent(row) for row in a2]
+    _warn_subnormal(a2, names)
+    scaled = np.stack([np.ldexp(row, -e) for row, e in zip(a2, exponents, strict=True)])
+    coeffs = _coefficients(basis, scaled, n_pairs(L))
     out = []
     for r in range(len(a2)):
-        row = a2[r]
-        constant = np.ptp(row) <= 1e-12 * max(np.abs(row).max(), 1e-300)
+        row = scaled[r]
+        constant = np.ptp(row) <= 1e-12 * np.abs(row).max()
         c = coeffs[r]
         if constant:
             warnings.warn(
@@ -327,10 +414,11 @@ def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
             )
             c = np.zeros_like(c)
             c[0] = coeffs[r][0]
-        spec = spectrum_from_coefficients(
+        spec = _spectrum_scaled(
             c,
-            basis.eigenvalues,
+            basis.eigenvalues[: n_pairs(L)],
             L,
+            exponents[r],
             resolved_level=min(basis.resolution.resolved_level, L),
             name=names[r],
         )
@@ -346,8 +434,26 @@ def spectrum(basis: Basis, u, *, max_level: int | None = None, name=None):
                 "density_max",
             ):
                 getattr(spec, attr)[:] = 0.0
+            spec.energy_range = "ok"
+        _warn_energy_range(spec, stacklevel=2)
         out.append(spec)
     return out[0] if np.ndim(u) == 1 else out
+
+
+def _warn_subnormal(a2: np.ndarray, names) -> None:
+    """Warn about signals whose values are subnormal (below 2.2e-308): they carry fewer digits,
+    and the spectrum of such a signal is only as precise as they are."""
+    for row, name in zip(a2, names, strict=True):
+        mag = np.abs(row)
+        if ((mag > 0) & (mag < _TINY)).any():
+            warnings.warn(
+                f"the signal{'' if name is None else f' {name!r}'} has values below"
+                f" {_TINY:.3g} (subnormal float64): they carry fewer than 16 digits and the"
+                " spectrum is only as precise as they are; multiply the signal by a constant"
+                " (e.g. divide it by its mean) before it is stored",
+                SignalRangeWarning,
+                stacklevel=3,
+            )
 
 
 def _level_range_indices(basis: Basis, levels) -> slice:

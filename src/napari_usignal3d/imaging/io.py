@@ -279,15 +279,18 @@ def read_image(
     if not path.exists():
         raise ValueError(f"{path}: no such file")
     from napari_usignal3d.imaging.tiff_checks import (
+        InputTooLargeError,
         TruncatedFileError,
         capture_tifffile_warnings,
         check_tiff_complete,
+        check_tiff_size,
     )
 
     try:
         with capture_tifffile_warnings() as log, tifffile.TiffFile(path) as tif:
             check_tiff_complete(tif, path, log)  # a cut-off file must not read as a smaller one
             series = tif.series[0]
+            check_tiff_size(series, path)  # before a pixel is decoded: no decompression bomb
             data = series.asarray()
             file_axes = series.axes
             names: list[str] = []
@@ -299,7 +302,7 @@ def read_image(
             if all(v is None for v in file_vox) and tif.is_imagej:
                 file_vox = _imagej_voxel_size(tif)
                 source = "imagej"
-    except TruncatedFileError:
+    except (TruncatedFileError, InputTooLargeError):
         raise
     except (tifffile.TiffFileError, OSError, ValueError, EOFError, ET.ParseError) as exc:
         raise ValueError(f"{path}: not a readable TIFF file ({exc})") from exc

@@ -3,7 +3,9 @@
 A TIFF cut short by an interrupted copy is often still "readable": tifffile drops the pages it
 cannot reach (a 30-slice stack comes back as one 2D plane) or reads past the end.  The checks
 here compare what the file promises (page chain, strip offsets, ImageJ/OME plane counts) with
-its size, and raise an error that names the file.
+its size, and raise an error that names the file.  A TIFF can also promise far more than it
+holds: a few kB of compressed (or absent) strips that decode to gigabytes of zeros;
+:func:`check_tiff_size` refuses an image larger than the input limit before any pixel is read.
 """
 
 from __future__ import annotations
@@ -19,11 +21,22 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import tifffile
 
-__all__ = ["TruncatedFileError", "check_tiff_complete", "capture_tifffile_warnings"]
+__all__ = [
+    "TruncatedFileError",
+    "InputTooLargeError",
+    "check_tiff_complete",
+    "check_tiff_size",
+    "capture_tifffile_warnings",
+]
 
 
 class TruncatedFileError(ValueError):
     """A file ends before the data it describes (interrupted copy or write)."""
+
+
+class InputTooLargeError(ValueError):
+    """A file declares more data than one input may take
+    (:func:`napari_usignal3d.settings.max_input_bytes`); it was not read."""
 
 
 @contextlib.contextmanager
@@ -120,3 +133,16 @@ def check_tiff_complete(
             f"{what}: its metadata promise {expected} planes but only {planes} can be read"
             f" ({n_pages} pages)"
         )
+
+
+def check_tiff_size(series: tifffile.TiffPageSeries, path: str | os.PathLike) -> None:
+    """Raise :class:`InputTooLargeError` when the series declares more bytes than one input
+    may take (:func:`napari_usignal3d.settings.max_input_bytes`); reads no pixel."""
+    from napari_usignal3d import settings
+
+    limit = settings.max_input_bytes()
+    need = int(series.size) * series.dtype.itemsize
+    if need > limit:
+        shape = " x ".join(str(n) for n in series.shape)
+        what = f"{path}: the image ({shape} {series.dtype}, axes {series.axes})"
+        raise InputTooLargeError(settings.too_large_input(what, need, limit))

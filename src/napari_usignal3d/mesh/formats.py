@@ -1,10 +1,13 @@
-"""PLY and OFF files, read and written here rather than by meshio.
+"""PLY, OFF and OBJ files, read (PLY and OFF also written) here rather than by meshio.
 
-Both formats are simple enough to parse in full, and meshio's readers loop forever on a file cut
-off in its header.  These readers check every count against the bytes the file holds, so a
-truncated or malformed file gives one clear error; they keep the header comments (where
-:mod:`napari_usignal3d.mesh.io` stores its axis-order marker and the original field names),
-and split polygons into triangles.  Coordinates are returned as the file's columns, unconverted.
+The three formats are simple enough to parse in full, and meshio's readers loop forever on a
+file cut off in its header, truncate fractional face indices and refuse OBJ's relative
+(negative) indices.  These readers check every count against the bytes the file holds, so a
+truncated or malformed file gives one clear error (with its line where there are lines); they
+keep the header comments (where :mod:`napari_usignal3d.mesh.io` stores its axis-order marker
+and the original field names), and split polygons into triangles.  Coordinates are returned as
+the file's columns, unconverted.  For the formats meshio reads (STL, VTU), :func:`check_stl`
+and :func:`check_vtu` refuse what it would misread or report without a reason.
 
 References
 ----------
@@ -12,6 +15,11 @@ References
    Repository; http://paulbourke.net/dataformats/ply/
 .. [2] "OFF: Object File Format", Geomview manual, section 4.2.4;
    http://www.geomview.org/docs/html/OFF.html
+.. [3] "Object Files (.obj)", Advanced Visualizer manual, Wavefront Technologies, appendix B1
+   (vertex data and referencing: positive and negative indices);
+   http://paulbourke.net/dataformats/obj/
+.. [4] "The STL format", 3D Systems (1989): the 80-byte header, the uint32 triangle count and
+   50 bytes per triangle of binary files; http://paulbourke.net/dataformats/stl/
 """
 
 from __future__ import annotations
@@ -23,7 +31,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RawMesh", "FormatError", "read_ply", "write_ply", "read_off", "write_off"]
+__all__ = [
+    "RawMesh",
+    "FormatError",
+    "read_ply",
+    "write_ply",
+    "read_off",
+    "write_off",
+    "read_obj",
+    "check_stl",
+    "check_vtu",
+]
 
 MAX_HEADER_BYTES = 1 << 20  # a PLY header is a few hundred bytes; anything bigger is not one
 
@@ -163,27 +181,66 @@ def _ply_property(tok: list[str], line: str) -> _Property:
     raise FormatError(f"bad PLY property line {line.strip()!r}")
 
 
-def _read_ascii_elements(text: bytes, elements: list[_Element]) -> dict[str, dict]:
+def _read_ascii_elements(text: bytes, elements: list[_Element], line0: int) -> dict[str, dict]:
+    """The elements of an ASCII body (``line0``: the file's line number of its first line)."""
     try:
         vals = np.array(text.split(), dtype=np.float64)
     except ValueError:
         raise FormatError("the PLY data holds something that is not a number") from None
     pos, out = 0, {}
-    for el in elements:
-        lists = [i for i, p in enumerate(el.properties) if p.count_dtype]
-        cols: dict[str, object] = {}
-        if not lists:
-            k = len(el.properties)
-            block = vals[pos : pos + el.count * k]
-            if len(block) < el.count * k:
-                raise FormatError(f"the file is truncated in element {el.name!r}")
-            block = block.reshape(el.count, k)
-            cols = {p.name: block[:, i] for i, p in enumerate(el.properties)}
-            pos += el.count * k
-        else:
-            cols, pos = _ascii_rows(vals, pos, el)
-        out[el.name] = cols
+    try:
+        for el in elements:
+            lists = [i for i, p in enumerate(el.properties) if p.count_dtype]
+            cols: dict[str, object] = {}
+            if not lists:
+                k = len(el.properties)
+                block = vals[pos : pos + el.count * k]
+                if len(block) < el.count * k:
+                    raise FormatError(f"the file is truncated in element {el.name!r}")
+                block = block.reshape(el.count, k)
+                names = [p.name for p in el.properties]
+                ints = [i for i, p in enumerate(el.properties) if _integer(p.dtype)]
+                _check_whole(block, ints, pos, el, names)
+                cols = {p.name: block[:, i] for i, p in enumerate(el.properties)}
+                pos += el.count * k
+            else:
+                cols, pos = _ascii_rows(vals, pos, el)
+            out[el.name] = cols
+    except _Fraction as exc:
+        raise FormatError(
+            f"line {line0 + _line_of_token(text, exc.token) - 1}: {vals[exc.token]:g} is not a"
+            f" whole number, but {exc.what} is an integer (a face index or a count cannot be"
+            " fractional)"
+        ) from None
     return out
+
+
+class _Fraction(Exception):
+    """An integer property holds a fraction: token number ``token`` of the body."""
+
+    def __init__(self, token: int, what: str):
+        self.token, self.what = token, what
+
+
+def _integer(dtype: str) -> bool:
+    return dtype[0] in "iu"
+
+
+def _whole(x):
+    """True where ``x`` is a finite whole number."""
+    return np.isfinite(x) & (x == np.floor(x))
+
+
+def _check_whole(block: np.ndarray, cols: list[int], pos: int, el: _Element, names) -> None:
+    """Raise :class:`_Fraction` when a column ``cols`` of the ``(rows, k)`` token block
+    (starting at token ``pos``) holds a fraction; ``names[c]`` names column ``c``."""
+    if not cols:
+        return
+    bad = np.argwhere(~_whole(block[:, cols]))
+    if len(bad):
+        r, c = (int(x) for x in bad[0])
+        what = f"property {names[cols[c]]!r} of element {el.name!r}"
+        raise _Fraction(pos + r * block.shape[1] + cols[c], what)
 
 
 def _ascii_rows(vals: np.ndarray, pos: int, el: _Element) -> tuple[dict, int]:
@@ -201,10 +258,15 @@ def _ascii_rows(vals: np.ndarray, pos: int, el: _Element) -> tuple[dict, int]:
         if len(block) == el.count * row:
             block = block.reshape(el.count, row)
             if np.all(block[:, j] == k):
-                cols = {}
+                cols, names, ints = {}, [""] * row, [j]  # the count column is an integer
                 for i, p in enumerate(props):
-                    c = i if i < j else i + k
-                    cols[p.name] = block[:, j + 1 : j + 1 + k] if i == j else block[:, c]
+                    span = range(j, j + 1 + k) if i == j else [i if i < j else i + k]
+                    for c in span:
+                        names[c] = p.name
+                    if _integer(p.dtype):
+                        ints += [c for c in span if c != j]
+                    cols[p.name] = block[:, j + 1 : j + 1 + k] if i == j else block[:, span[0]]
+                _check_whole(block, sorted(ints), pos, el, names)
                 return cols, pos + el.count * row
     rows: dict[str, list] = {p.name: [] for p in props}
     n = len(vals)
@@ -212,16 +274,35 @@ def _ascii_rows(vals: np.ndarray, pos: int, el: _Element) -> tuple[dict, int]:
         for p in props:
             if pos >= n:
                 raise FormatError(f"the file is truncated in element {el.name!r}")
+            what = f"property {p.name!r} of element {el.name!r}"
             if p.count_dtype:
-                m = int(vals[pos])
+                m = vals[pos]
+                if not _whole(m):
+                    raise _Fraction(pos, f"the count of {what}")
+                m = int(m)
                 if m < 0 or pos + 1 + m > n:
                     raise FormatError(f"the file is truncated in element {el.name!r}")
-                rows[p.name].append(vals[pos + 1 : pos + 1 + m])
+                items = vals[pos + 1 : pos + 1 + m]
+                if _integer(p.dtype) and not _whole(items).all():
+                    raise _Fraction(pos + 1 + int(np.argmin(_whole(items))), what)
+                rows[p.name].append(items)
                 pos += 1 + m
             else:
+                if _integer(p.dtype) and not _whole(vals[pos]):
+                    raise _Fraction(pos, what)
                 rows[p.name].append(vals[pos])
                 pos += 1
     return rows, pos
+
+
+def _line_of_token(text: bytes, t: int) -> int:
+    """1-based line (within ``text``) of the whitespace-separated token number ``t``."""
+    seen = 0
+    for i, line in enumerate(text.split(b"\n"), start=1):
+        seen += len(line.split())
+        if seen > t:
+            return i
+    return i
 
 
 def _read_binary_elements(data: bytes, elements: list[_Element], order: str) -> dict[str, dict]:
@@ -324,7 +405,7 @@ def read_ply(path: str | os.PathLike) -> RawMesh:
     order = _FORMATS[fmt]
     body = raw[start:]
     if order is None:
-        data = _read_ascii_elements(body, elements)
+        data = _read_ascii_elements(body, elements, raw[:start].count(b"\n") + 1)
     else:
         data = _read_binary_elements(body, elements, order)
     by_name = {el.name: el for el in elements}
@@ -467,3 +548,118 @@ def write_off(
         fh.write(f"{len(pts)} {len(f)} 0\n")
         np.savetxt(fh, pts, fmt="%.17g")
         np.savetxt(fh, np.column_stack([np.full(len(f), 3), f]), fmt="%d")
+
+
+# -- OBJ ------------------------------------------------------------------------------------
+def _obj_index(tok: str, n_vertices: int, line_no: int) -> int:
+    """The 0-based vertex of a face corner ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn``: positive
+    indices count from 1, negative ones back from the latest vertex (-1 is the last one)."""
+    try:
+        i = int(tok.split("/", 1)[0])
+    except ValueError:
+        raise FormatError(f"line {line_no}: face corner {tok!r} is not a vertex index") from None
+    if i == 0:
+        raise FormatError(f"line {line_no}: face index 0 (OBJ indices start at 1)")
+    if i < 0 and n_vertices + i < 0:
+        raise FormatError(
+            f"line {line_no}: relative face index {i} points before the first vertex"
+            f" ({n_vertices} vertices precede this line)"
+        )
+    return i - 1 if i > 0 else n_vertices + i
+
+
+def read_obj(path: str | os.PathLike) -> RawMesh:
+    """Read a Wavefront OBJ file: its vertices (``v``) and faces (``f``); the rest is skipped.
+
+    Face corners may be ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn``, with positive (1-based) or
+    negative (relative: -1 is the latest vertex) indices, as the format defines [3]_.  Vertex
+    colours after the coordinates are ignored; OBJ has no other per-vertex scalars.
+
+    Raises
+    ------
+    FormatError
+        For a malformed vertex or face, naming its line.
+    """
+    text = Path(path).read_bytes().decode("utf-8", errors="replace")
+    points: list[tuple[float, float, float]] = []
+    polys: list[list[int]] = []
+    comments: list[str] = []
+    for no, line in enumerate(text.splitlines(), start=1):
+        body, hash_, comment = line.partition("#")
+        if hash_:
+            comments.append(comment.strip())
+        tok = body.split()
+        if not tok:
+            continue
+        if tok[0] == "v":
+            try:
+                x, y, z = (float(t) for t in tok[1:4])
+            except ValueError:
+                raise FormatError(
+                    f"line {no}: a vertex needs 3 numeric coordinates, got {' '.join(tok[1:])!r}"
+                ) from None
+            points.append((x, y, z))
+        elif tok[0] == "f":
+            if len(tok) < 4:
+                raise FormatError(f"line {no}: a face needs at least 3 corners, got {len(tok) - 1}")
+            polys.append([_obj_index(t, len(points), no) for t in tok[1:]])
+    faces, n_poly = _fan([np.asarray(p, dtype=np.int64) for p in polys])
+    return RawMesh(np.asarray(points, dtype=np.float64).reshape(-1, 3), faces, {}, comments, n_poly)
+
+
+# -- what meshio reads: checks first ----------------------------------------------------------
+def _is_text(raw: bytes) -> bool:
+    return all(32 <= b < 127 or b in (9, 10, 13) for b in raw)
+
+
+def check_stl(path: str | os.PathLike) -> None:
+    """Refuse a binary STL whose size does not match its triangle count (a cut file).
+
+    meshio reads such a file as ASCII, which fails with a ``UnicodeDecodeError`` or reads
+    nothing.  A file is binary unless it starts with ``solid`` and its first kilobyte is text.
+
+    Raises
+    ------
+    FormatError
+    """
+    size = os.path.getsize(path)
+    with open(path, "rb") as fh:
+        head = fh.read(1024)
+    if head.startswith(b"solid") and _is_text(head):
+        return
+    if size < 84:
+        raise FormatError(f"the binary STL is cut off: {size} bytes, less than its 84-byte header")
+    n = int(np.frombuffer(head[80:84], "<u4")[0])
+    if 84 + 50 * n != size:
+        raise FormatError(
+            f"the binary STL is truncated or corrupt: its header announces {n} triangles"
+            f" ({84 + 50 * n} bytes) but the file has {size} bytes; copy or export it again"
+        )
+
+
+def check_vtu(path: str | os.PathLike, max_bytes: int) -> None:
+    """Refuse a VTU file with a DTD, or one whose declared size exceeds ``max_bytes``.
+
+    VTK's XML files have no document type declaration; one here could only define entities
+    (an expansion bomb), and meshio's reader reports it as an empty ``ReadError``.  The point
+    and cell counts of the ``<Piece>`` elements are checked before any (possibly compressed)
+    data is decoded.
+
+    Raises
+    ------
+    FormatError
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    if re.search(rb"<!(DOCTYPE|ENTITY)", head):
+        raise FormatError(
+            "it declares a DTD (<!DOCTYPE ...>), which VTU files written by VTK, ParaView or"
+            " meshio never have and this reader does not expand; remove the declaration"
+        )
+    points = sum(int(n) for n in re.findall(rb'NumberOfPoints="(\d+)"', head))
+    cells = sum(int(n) for n in re.findall(rb'NumberOfCells="(\d+)"', head))
+    need = points * 3 * 8 + cells * (3 * 8 + 8 + 1)  # coordinates, triangles, offsets, types
+    if need > max_bytes:
+        from napari_usignal3d.settings import too_large_input
+
+        raise FormatError(too_large_input(f"it ({points} points, {cells} cells)", need, max_bytes))

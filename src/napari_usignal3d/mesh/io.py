@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from napari_usignal3d import settings
 from napari_usignal3d.atomic_files import atomic_path
 from napari_usignal3d.mesh import formats
 from napari_usignal3d.mesh.container import Mesh, MeshError
@@ -49,7 +50,9 @@ READ_EXTENSIONS = MESH_EXTENSIONS + (USHAPE3D_EXTENSION,)
 AXIS_ORDERS = ("xyz", "zyx")
 
 _MARKER = "napari-usignal3d axis_order={}"
-_MARKER_RE = re.compile(rb"napari-usignal3d axis_order=(xyz|zyx)")
+#: the whole marker line as :func:`save_mesh` writes it; a comment that merely contains the
+#: words (another tool's note, a copied header) declares nothing
+_MARKERS = {_MARKER.format(order): order for order in AXIS_ORDERS}
 _NAMES_KEY = "napari-usignal3d field_names "
 # VTK legacy: "axis_order 1 3 vtktypeuint8" then the three letters, raw (binary) or as codes
 _VTK_FIELD = "FIELD FieldData 1\naxis_order 1 3 vtktypeuint8\n"
@@ -70,13 +73,15 @@ def _meshio():
 
 # -- axis-order markers -----------------------------------------------------------------------
 def _marker_in(path: Path, ext: str, comments: list[str] | None) -> str | None:
-    """The axis order a file written by :func:`save_mesh` declares, or None."""
+    """The axis order a file written by :func:`save_mesh` declares, or None.
+
+    Only the exact line this module writes counts: a PLY/OFF/OBJ comment that is the marker,
+    the first line of an ASCII STL or the 80-byte header of a binary one, or the VTK/VTU
+    field data entry.
+    """
     if comments is not None:
-        for c in comments:
-            m = _MARKER_RE.search(c.encode("latin-1", "replace"))
-            if m:
-                return m.group(1).decode()
-        return None
+        found = {_MARKERS[c.strip()] for c in comments if c.strip() in _MARKERS}
+        return found.pop() if len(found) == 1 else None
     with open(path, "rb") as fh:
         head = fh.read(8192)
     if ext == ".vtk":
@@ -90,11 +95,13 @@ def _marker_in(path: Path, ext: str, comments: list[str] | None) -> str | None:
             return None
         return "xyz" if m.group(1).startswith(b"120") else "zyx"
     if ext == ".stl":
-        head = head[:80] if not head.startswith(b"solid") else head.split(b"\n", 1)[0]
-    elif ext == ".obj":
-        head = b"\n".join(ln for ln in head.split(b"\n")[:20] if ln.startswith(b"#"))
-    m = _MARKER_RE.search(head)
-    return m.group(1).decode() if m else None
+        if head.startswith(b"solid"):  # ASCII: "solid <marker>"
+            return _MARKERS.get(head.split(b"\n", 1)[0][len(b"solid") :].decode("latin-1").strip())
+        return _MARKERS.get(head[:80].decode("latin-1").strip())  # binary: the 80-byte header
+    if ext == ".obj":  # a "# <marker>" line among the leading comments
+        lines = [ln.strip() for ln in head.decode("latin-1").splitlines()[:20]]
+        return _marker_in(path, ext, [ln[1:] for ln in lines if ln.startswith("#")])
+    return None
 
 
 def file_axis_order(path: str | os.PathLike) -> str | None:
@@ -223,21 +230,40 @@ def _read_meshio(path: Path, ext: str) -> formats.RawMesh:
     return formats.RawMesh(points[:, :3], faces, data, [], n_poly)
 
 
+def _original_names(fields: dict[str, np.ndarray], comments: list[str]) -> dict:
+    """The PLY fields under the names :func:`save_mesh` recorded in its field-name comment.
+
+    A map that would give two fields one name (or a field the name of another) is not this
+    module's and is ignored: every field keeps its name in the file, none is lost.
+    """
+    for c in comments:
+        if not c.startswith(_NAMES_KEY):
+            continue
+        try:
+            names = json.loads(c[len(_NAMES_KEY) :])
+        except ValueError:
+            continue
+        if not isinstance(names, dict) or not all(isinstance(v, str) for v in names.values()):
+            continue
+        renamed = [names.get(k, k) for k in fields]
+        if len(set(renamed)) == len(renamed):
+            return dict(zip(renamed, fields.values(), strict=True))
+    return fields
+
+
 def _read_raw(path: Path, ext: str) -> tuple[formats.RawMesh, str | None]:
     """The file's arrays and its declared axis order (None: undeclared)."""
     if ext == ".ply":
         raw = formats.read_ply(path)
-        for c in raw.comments:
-            if c.startswith(_NAMES_KEY):
-                try:
-                    names = json.loads(c[len(_NAMES_KEY) :])
-                except ValueError:
-                    continue
-                raw.point_data = {names.get(k, k): a for k, a in raw.point_data.items()}
+        raw.point_data = _original_names(raw.point_data, raw.comments)
         return raw, _marker_in(path, ext, raw.comments)
-    if ext == ".off":
-        raw = formats.read_off(path)
+    if ext in (".off", ".obj"):
+        raw = formats.read_off(path) if ext == ".off" else formats.read_obj(path)
         return raw, _marker_in(path, ext, raw.comments)
+    if ext == ".stl":
+        formats.check_stl(path)  # meshio reads a cut binary file as (undecodable) text
+    elif ext == ".vtu":
+        formats.check_vtu(path, settings.max_input_bytes())
     return _read_meshio(path, ext), _marker_in(path, ext, None)
 
 
@@ -261,8 +287,8 @@ def load_mesh(
     axis_order : {"xyz", "zyx"}, optional
         The order of the file's coordinate columns.  Default: what the file declares (files
         written by :func:`save_mesh` do), else ``"xyz"``.  ``"zyx"`` reads files whose
-        columns hold napari order (dumps of napari Surface data); a file that declares its
-        order is read in that order, with a warning when it differs from this argument.
+        columns hold napari order (dumps of napari Surface data).  An order given here always
+        wins, with a warning when the file declares another.
     voxel_size_um : float or (dz, dy, dx), optional
         ``.mat`` surfaces only (required there): the pixel size of the isotropic image the
         surface was made from.  An ``intensity_<c>_<t>.mat`` beside the file gives the field
@@ -318,12 +344,20 @@ def _load_file(path: Path, ext: str, axis_order: str | None):
     except (Exception, SystemExit) as exc:  # meshio raises many types; sys.exit() on some
         if isinstance(exc, formats.FormatError):
             raise MeshReadError(f"{path}: cannot read mesh file: {exc}") from exc
-        raise MeshReadError(f"{path}: cannot read mesh file ({type(exc).__name__}: {exc})") from exc
-    order = declared or axis_order or "xyz"
+        if isinstance(exc, UnicodeDecodeError):
+            raise MeshReadError(
+                f"{path}: cannot read mesh file: it holds bytes that are not text where the"
+                f" {ext} format has text (a cut or corrupt file, or another format under this"
+                " extension)"
+            ) from exc
+        why = str(exc).strip() or f"the {ext} reader found it malformed and gave no reason"
+        raise MeshReadError(f"{path}: cannot read mesh file ({type(exc).__name__}: {why})") from exc
+    order = axis_order or declared or "xyz"
     if declared and axis_order and axis_order != declared:
         warnings.warn(
             f"{path}: the file declares (written by napari-usignal3d) that its columns are"
-            f" {tuple(declared)}; read in that order, not as {tuple(axis_order)}",
+            f" {tuple(declared)}; read as {tuple(axis_order)} as axis_order asks (leave it"
+            " unset to read the file as it declares)",
             AxisOrderWarning,
             stacklevel=3,
         )

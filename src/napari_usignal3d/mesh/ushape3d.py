@@ -136,10 +136,30 @@ def _struct(variables: dict, name: str, what: str) -> dict:
     return s
 
 
+def _numbers(value, what: str) -> np.ndarray:
+    """``value`` as a float array; a struct, cell array, string or other non-number is a
+    :class:`_ReadError` naming ``what`` (not numpy's ``TypeError`` or ``ValueError``)."""
+    kind = (
+        "a struct"
+        if isinstance(value, dict)
+        else "text"
+        if isinstance(value, (str, bytes)) or np.asarray(value).dtype.kind in "USa"
+        else "a cell array"
+        if np.asarray(value).dtype == object
+        else None
+    )
+    if kind is None:
+        try:
+            return np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            kind = f"not numbers ({type(value).__name__})"
+    raise _ReadError(f"{what} must be a numeric array, but it is {kind}")
+
+
 def _surface_arrays(variables: dict) -> tuple[np.ndarray, np.ndarray]:
     s = _struct(variables, "surface", "a u-shape3D surface_<c>_<t>.mat holds one")
-    v = np.asarray(s.get("vertices", np.zeros((0, 3))), dtype=np.float64)
-    f = np.asarray(s.get("faces", np.zeros((0, 3))), dtype=np.float64)
+    v = _numbers(s.get("vertices", np.zeros((0, 3))), "surface.vertices")
+    f = _numbers(s.get("faces", np.zeros((0, 3))), "surface.faces")
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
         raise _ReadError(f"surface.vertices must be an (N, 3) array, got shape {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
@@ -161,15 +181,22 @@ def _intensity(path: Path, vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
     except _ReadError as exc:
         raise _ReadError(f"{path}: {exc}") from None
     if isinstance(variables.get("vertexIntensities"), dict):
-        mean = np.asarray(variables["vertexIntensities"].get("mean", []), dtype=float).ravel()
+        mean = variables["vertexIntensities"].get("mean", [])
+        try:
+            mean = _numbers(mean, "vertexIntensities.mean").ravel()
+        except _ReadError as exc:
+            raise _ReadError(f"{path}: {exc}") from None
         if mean.shape != (len(vertices),):
             raise _ReadError(
                 f"{path}: vertexIntensities.mean has {mean.size} values for"
                 f" {len(vertices)} vertices: it belongs to another surface"
             )
         return mean
-    s = _struct(variables, "faceIntensities", "or vertexIntensities: u-signal3D intensities")
-    mean = np.asarray(s.get("mean", []), dtype=float).ravel()
+    try:
+        s = _struct(variables, "faceIntensities", "or vertexIntensities: u-signal3D intensities")
+        mean = _numbers(s.get("mean", []), "faceIntensities.mean").ravel()
+    except _ReadError as exc:
+        raise _ReadError(f"{path}: {exc}") from None
     if mean.shape != (len(faces),):
         raise _ReadError(
             f"{path}: faceIntensities.mean has {mean.size} values for {len(faces)} faces:"

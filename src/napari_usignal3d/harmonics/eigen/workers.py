@@ -39,6 +39,7 @@ the parent's sentinel, and on Linux the kernel also kills it (``PR_SET_PDEATHSIG
 
 from __future__ import annotations
 
+import ctypes
 import mmap
 import multiprocessing
 import multiprocessing.connection
@@ -203,6 +204,28 @@ def _ignore_interrupts() -> None:  # pragma: no cover - runs in a worker process
         pass
 
 
+def _sequential_mkl() -> None:  # pragma: no cover - runs in a worker process
+    """Workers run one thread each: MKL's sequential layer (read when MKL is first called)
+    loads no OpenMP runtime.  Intel's (and LLVM's) registers every process that uses it in
+    ``/dev/shm/__KMP_REGISTERED_LIB_<pid>_<uid>`` and removes the file only at a normal exit,
+    which a worker never makes (``os._exit``; a kill)."""
+    os.environ["MKL_THREADING_LAYER"] = "SEQUENTIAL"
+
+
+def _end_openmp() -> None:  # pragma: no cover - runs in a worker process
+    """Unregister an OpenMP runtime this worker uses, before ``os._exit``: a forked worker
+    inherits its parent's MKL, which may already run on Intel's OpenMP.
+    ``omp_pause_resource_all(omp_pause_hard)`` ends the runtime as a normal exit would."""
+    for name in ("libiomp5.so", "libomp.so"):
+        try:  # RTLD_NOLOAD: only a library this process has loaded already
+            lib = ctypes.CDLL(name, mode=os.RTLD_NOLOAD)
+            pause = lib.omp_pause_resource_all
+        except (OSError, AttributeError):
+            continue
+        pause.argtypes, pause.restype = [ctypes.c_int], ctypes.c_int
+        pause(2)  # omp_pause_hard
+
+
 def _open(problem_ref, out_ref) -> tuple[SlicingProblem, np.ndarray, list]:
     """The problem and the output array in a worker: inherited (fork) or mapped by name.
     Returns them and the mapped blocks, to be closed once the views are gone."""
@@ -257,6 +280,7 @@ def _worker_main(conn: Connection, first: tuple | None, tie: bool) -> None:  # p
     :func:`_die_with_parent`."""
     _die_with_parent(tie)
     _ignore_interrupts()
+    _sequential_mkl()
     with threadpool_limits(1):
         if first is not None:
             _serve(conn, *first)
@@ -273,6 +297,7 @@ def _worker_main(conn: Connection, first: tuple | None, tie: bool) -> None:  # p
                 if not _serve(conn, job, problem_ref, out_ref, cpu_mark):
                     break
                 cpu_mark = time.process_time()
+    _end_openmp()
     os._exit(0)  # no interpreter teardown: the parent owns every shared resource
 
 
