@@ -186,7 +186,8 @@ def test_an_error_a_worker_reports_is_not_a_death(pencil, monkeypatch):
         raise MemoryError("simulated")
 
     monkeypatch.setattr(ew, "run_windows", fails)
-    with pytest.raises(es.EigenSolverError, match="worker 0 failed: MemoryError") as e:
+    # every worker fails; whichever reports first is named
+    with pytest.raises(es.EigenSolverError, match="worker [01] failed: MemoryError") as e:
         es.solve_eigenpairs(W, A, K, method="slicing", workers=2, start_method="fork")
     assert e.value.worker is None and e.value.exitcode is None  # it reported, it did not die
     assert e.value.likely_out_of_memory
@@ -450,7 +451,10 @@ def test_an_unguarded_script_is_not_rerun_in_the_workers(tmp_path, method):
 
 
 _INTERRUPT_SCRIPT = """
-import multiprocessing as mp, os, sys
+import multiprocessing as mp, os, signal, sys
+# a test run under nohup or started with & by a script inherits an ignored SIGINT, and Python
+# then installs no KeyboardInterrupt handler: restore it, or Ctrl-C would never arrive
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from napari_usignal3d.harmonics import eigen as es
 from napari_usignal3d.harmonics.eigen import shared
 from napari_usignal3d.harmonics.laplacian import cotan_stiffness, lumped_mass
@@ -477,6 +481,31 @@ except KeyboardInterrupt:
 """
 
 
+def _line_within(p: subprocess.Popen, seconds: float) -> str:
+    """The next line ``p`` prints, or an assertion error after ``seconds`` (never a hang)."""
+    import selectors
+
+    with selectors.DefaultSelector() as sel:
+        sel.register(p.stdout, selectors.EVENT_READ)
+        assert sel.select(timeout=seconds), f"no output within {seconds} s"
+    return p.stdout.readline()
+
+
+def _end_all(p: subprocess.Popen, pids: list[int]) -> None:
+    """Kill ``p`` and the workers it started (``pids``), whatever state the test left them in."""
+    if p.poll() is None:
+        p.kill()
+    p.wait(timeout=30)
+    for q in pids:
+        if not _ended(q):
+            try:
+                os.kill(q, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    if p.stdout:
+        p.stdout.close()
+
+
 @linux_only
 def test_ctrl_c_stops_the_workers_and_frees_shared_memory():
     p = subprocess.Popen(
@@ -484,18 +513,19 @@ def test_ctrl_c_stops_the_workers_and_frees_shared_memory():
         stdout=subprocess.PIPE,
         text=True,
     )
+    pids: list[int] = []
     try:
-        pids = [int(x) for x in p.stdout.readline().split()]
+        pids = [int(x) for x in _line_within(p, 120).split()]
         os.kill(p.pid, signal.SIGINT)
-        out = p.stdout.read()
-        assert p.wait(timeout=30) == 0
+        out, _ = p.communicate(timeout=60)
+        assert p.returncode == 0
+        ended = [_ended(q) for q in pids]  # before the clean-up below kills what is left
     finally:
-        p.kill()
-        p.stdout.close()
+        _end_all(p, pids)
     words = out.split()
     assert words[0] == "interrupted" and len(words) >= 3  # the blocks of at least one solve
     assert not _left_in_dev_shm(words[1:])
-    assert len(pids) == 2 and all(_ended(q) for q in pids)
+    assert len(pids) == 2 and all(ended)
 
 
 def test_a_worker_that_never_starts_is_an_error_not_a_hang(pencil, monkeypatch):

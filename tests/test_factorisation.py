@@ -3,6 +3,11 @@ cheaper partial reorthogonalisation: same inertia, same eigenpairs, whichever ru
 
 from __future__ import annotations
 
+import os
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -126,6 +131,67 @@ def test_pardiso_in_spawned_workers(bumpy):
     )
     assert info["workers"] == 2 and info["factorisation"] == "pardiso"
     np.testing.assert_array_less(np.abs(w[1:] - ref_w[1:]) / ref_w[1:], 1e-10)
+
+
+def _kmp_registrations(pids) -> list[str]:
+    """Intel OpenMP's registration files of these processes (``/dev/shm``, removed at a normal
+    exit of the runtime, left behind by a process that ends without it)."""
+    shm = Path("/dev/shm")
+    names = os.listdir(shm) if shm.is_dir() else []
+    return [n for n in names for p in pids if n.startswith(f"__KMP_REGISTERED_LIB_{p}_")]
+
+
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso (MKL) not installed")
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/dev/shm")
+@pytest.mark.parametrize("method", ["fork", "spawn"])
+@pytest.mark.timeout(240)
+def test_pardiso_workers_leave_no_openmp_registrations(monkeypatch, method):
+    """A worker runs MKL sequentially (spawn: no OpenMP runtime at all) or ends the runtime it
+    inherited (fork) before it exits: no ``__KMP_REGISTERED_LIB_<pid>`` file outlives it."""
+    from napari_usignal3d.harmonics.eigen import workers as ew
+
+    W, A = _pencil(3)
+    pids: list[int] = []
+    real = ew._Worker.__init__
+
+    def spy(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        pids.append(self.proc.pid)
+
+    monkeypatch.setattr(ew._Worker, "__init__", spy)
+    ew.close_worker_pools()
+    try:
+        for _ in range(2):  # spawn: the second solve reuses the pooled workers
+            info: dict = {}
+            es.solve_eigenpairs(
+                W,
+                A,
+                300,
+                method="slicing",
+                workers=2,
+                start_method=method,
+                info=info,
+                factorisation="pardiso",
+            )
+            assert info["workers"] == 2 and info["factorisation"] == "pardiso"
+            if method == "spawn":  # alive in the pool: they never registered
+                assert not _kmp_registrations(pids)
+    finally:
+        ew.close_worker_pools()  # kills idle spawned workers: no exit handler runs
+    assert len(pids) >= 2
+    deadline = time.monotonic() + 10
+    while any(os.path.exists(f"/proc/{p}") and _alive(p) for p in pids):
+        assert time.monotonic() < deadline, "the workers did not end"
+        time.sleep(0.05)
+    assert not _kmp_registrations(pids)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
 
 
 def test_the_setting_chooses_the_backend(bumpy, monkeypatch):

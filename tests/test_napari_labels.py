@@ -22,6 +22,7 @@ pytest.importorskip("pytestqt")
 
 import napari_usignal3d as us  # noqa: E402
 from _image_helpers import six_nuclei
+from _timing_helpers import wait_until
 from napari_usignal3d._napari import _layers as L
 from napari_usignal3d._napari._labels_run import ALL
 from napari_usignal3d._napari._results_widget import (
@@ -68,20 +69,28 @@ def surface_dock(viewer, img, lab, **form):
 
 
 def wait_layers(qtbot, widget, n, timeout=60_000):
-    """Until the task ended and its ``n`` label surfaces are all in the viewer and the table."""
+    """Until the task ended and its ``n`` label surfaces are all in the viewer and the table.
+
+    The layers are added by the main thread, a few per turn of the event loop (napari spends
+    ~0.1-0.3 s on each), so their limits count the main thread's time without its waits for a
+    CPU (:func:`_timing_helpers.wait_until`): a loaded machine stretches the wall time, not
+    the work.
+    """
     qtbot.waitUntil(lambda: not widget.task.running, timeout=timeout)
     assert widget.task.last_error is None, widget.task.last_error
-    qtbot.waitUntil(
+    wait_until(
+        qtbot,
         lambda: (
             len(widget.label_layers) == n
             and all(x in widget.viewer.layers for x in widget.label_layers)
         ),
-        timeout=10_000,
+        10.0,
+        f"{n} label layers",
     )
     # the all-labels run opens the table and fills it
-    qtbot.waitUntil(lambda: results_table(widget.viewer) is not None, timeout=5_000)
+    wait_until(qtbot, lambda: results_table(widget.viewer) is not None, 5.0, "the table")
     table = results_table(widget.viewer)
-    qtbot.waitUntil(lambda: table.n_rows >= n, timeout=5_000)
+    wait_until(qtbot, lambda: table.n_rows >= n, 5.0, f"{n} table rows")
     return table
 
 
@@ -345,6 +354,7 @@ def test_all_labels_refuses_what_does_not_apply(make_napari_viewer, small_field,
 
 
 # -- the 36 real nuclei ---------------------------------------------------------------------
+@pytest.mark.timeout(600)  # ~25 s alone; 210 s at a load of 12 on 2 cores
 def test_real_platynereis_nuclei_through_the_widget(make_napari_viewer, qtbot):
     import tifffile
 
@@ -359,7 +369,9 @@ def test_real_platynereis_nuclei_through_the_widget(make_napari_viewer, qtbot):
     s = surface_dock(v, img, lab, max_level=4)
     s.label.value = ALL
     s.run_button.click()
-    table = wait_layers(qtbot, s, 36, timeout=240_000)  # ~25 s alone, more when shared
+    # the labels are analysed in a child process: a wall-time guard against a hang, large
+    # enough for a loaded machine; the layers then count the main thread's own time
+    table = wait_layers(qtbot, s, 36, timeout=540_000)
     ids = np.unique(labels[labels > 0])
     assert table.n_rows == 36 and sorted(table.shown["label"]) == ids.tolist()
     assert "skipped" not in table.shown or table.shown["skipped"].isna().all()
@@ -391,7 +403,7 @@ def test_all_labels_keeps_the_event_loop_free(make_napari_viewer, qtbot, monkeyp
     s = surface_dock(v, img, lab, max_level=4)
     s.label.value = ALL
     meter = StallMeter(v, monkeypatch)
-    qtbot.wait(200)
+    meter.settle(qtbot)  # the 3D scene has drawn before the press
     # A full garbage collection scans the whole heap of the test process (every earlier test's
     # viewers: 0.3-0.45 s here, 0.2 s in a fresh napari session); it is not the plugin's work,
     # so the heap so far is frozen and a collection sees only what this run allocates.
@@ -401,7 +413,7 @@ def test_all_labels_keeps_the_event_loop_free(make_napari_viewer, qtbot, monkeyp
         meter.reset()
         s.run()
         wait_layers(qtbot, s, 6)
-        qtbot.wait(150)
+        meter.settle(qtbot)  # every frame the new layers cause
     finally:
         gc.unfreeze()
     worst, own, computing, after = meter.gaps(s.task.last_done_at)

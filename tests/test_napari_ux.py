@@ -24,6 +24,7 @@ pytest.importorskip("napari")
 pytest.importorskip("pytestqt")
 
 import napari_usignal3d as us  # noqa: E402
+from _timing_helpers import Sampler, unloaded  # noqa: E402
 from napari_usignal3d._napari import _harmonics_widget as W
 from napari_usignal3d._napari import _layers as L
 from napari_usignal3d._napari._base import SHOWN
@@ -673,15 +674,18 @@ class StallMeter:
     A frame of the 3D scene (both sample volumes, llvmpipe) costs 0.2-2 s on the shared
     2-core machine whatever the plugin does; the meter records the main window's repaints
     that drew the canvas, so a test can tell the plugin's own stalls from napari's frames,
-    and count the frames the plugin causes (none while the core computes).
+    and count the frames the plugin causes (none while the core computes).  Gaps and frames
+    are measured less what the machine's load added (:func:`_timing_helpers.unloaded`: the
+    threads' waits for a CPU while other processes ran are not the plugin's stall).
     """
 
     def __init__(self, viewer, monkeypatch):
         import napari._qt.qt_main_window as qmw
         from qtpy.QtCore import QTimer
 
-        self.ticks: list[float] = []
-        self.frames: list[tuple[float, float]] = []
+        self.sample = Sampler()  # made here, on the main thread it measures
+        self.ticks: list = []
+        self.frames: list[tuple] = []  # (sample at the start, sample at the end)
         canvas = viewer.window._qt_viewer.canvas._scene_canvas
         self._drawn = False
         canvas.events.draw.connect(self._on_draw)
@@ -689,35 +693,51 @@ class StallMeter:
 
         def timed(win, event):
             self._drawn = False
-            t0 = time.perf_counter()
+            s0 = self.sample()
             out = real(win, event)
             if self._drawn:
-                self.frames.append((t0, time.perf_counter()))
+                self.frames.append((s0, self.sample()))
             return out
 
         monkeypatch.setattr(qmw._QtMainWindow, "event", timed)
         self.timer = QTimer()
-        self.timer.timeout.connect(lambda: self.ticks.append(time.perf_counter()))
+        self.timer.timeout.connect(lambda: self.ticks.append(self.sample()))
         self.timer.start(10)
 
     def _on_draw(self, event=None):
         self._drawn = True
 
+    def settle(self, qtbot, quiet: float = 0.3, limit: float = 120.0) -> None:
+        """Process events until the canvas has drawn nothing for ``quiet`` s: a frame napari
+        owes from before (the first frame of the 3D scene takes seconds on a loaded machine, a
+        docked widget relayouts the window) is drawn now, not counted in the next
+        measurement; after a run, the frames its result causes have all been drawn."""
+        start = last = self.sample()
+        seen, quiet_for = len(self.frames), 0.0
+        while quiet_for < quiet:
+            assert unloaded(start, last) < limit, f"the canvas kept drawing for {limit:g} s"
+            qtbot.wait(20)
+            now = self.sample()
+            quiet_for = 0.0 if len(self.frames) != seen else quiet_for + unloaded(last, now)
+            seen, last = len(self.frames), now
+
     def reset(self):
         self.ticks.clear()
         self.frames.clear()
-        self.t0 = time.perf_counter()
+        self.start = self.sample()
 
     def gaps(self, split: float) -> tuple[float, float, int, int]:
         """Since reset: (longest gap, longest gap less the frames drawn in it, frames drawn
-        before ``split`` (while the task computed), frames drawn after)."""
-        t = np.array([self.t0, *self.ticks, time.perf_counter()])
+        before ``split`` (a ``perf_counter`` time: while the task computed), frames drawn
+        after)."""
+        t = [self.start, *self.ticks, self.sample()]
         worst = own = 0.0
         for a, b in zip(t[:-1], t[1:]):
-            drawn = sum(min(b, f1) - max(a, f0) for f0, f1 in self.frames if f1 > a and f0 < b)
-            worst = max(worst, b - a)
-            own = max(own, b - a - drawn)
-        early = sum(1 for f0, _ in self.frames if f0 < split)
+            gap = unloaded(a, b)
+            drawn = sum(unloaded(f0, f1) for f0, f1 in self.frames if a.wall <= f0.wall < b.wall)
+            worst = max(worst, gap)
+            own = max(own, gap - drawn)
+        early = sum(1 for f0, _ in self.frames if f0.wall < split)
         return worst, own, early, len(self.frames) - early
 
     def frame_time(self, viewer, qtbot) -> float:
@@ -728,8 +748,8 @@ class StallMeter:
             qtbot.wait(20)
             self.reset()
             canvas.update()
-            qtbot.wait(5)
-            out += [f1 - f0 for f0, f1 in self.frames]
+            qtbot.waitUntil(lambda: bool(self.frames), timeout=60_000)  # late when loaded
+            out += [unloaded(f0, f1) for f0, f1 in self.frames]
         return float(np.median(out)) if out else 0.0
 
 
@@ -745,10 +765,9 @@ def test_event_loop_stalls_with_sample_data_in_3d(make_napari_viewer, qtbot, mon
     v.open_sample(PLUGIN, "blebby_cell_image")  # 60 x 128 x 128, two volumes
     v.dims.ndisplay = 3
     meter = StallMeter(v, monkeypatch)
-    qtbot.wait(200)
 
     def run(w, wait_ms=60_000):
-        qtbot.wait(100)  # docking settles before the press
+        meter.settle(qtbot)  # the scene and the docking have drawn before the press
         # a full garbage collection of the earlier tests' heap is not the plugin's stall
         gc.collect()
         gc.freeze()
@@ -756,7 +775,7 @@ def test_event_loop_stalls_with_sample_data_in_3d(make_napari_viewer, qtbot, mon
             meter.reset()
             w.run()
             qtbot.waitUntil(lambda: not w.task.running, timeout=wait_ms)
-            qtbot.wait(150)  # the frames the result causes
+            meter.settle(qtbot)  # every frame the result causes
         finally:
             gc.unfreeze()
         assert w.task.last_error is None, (w.title, w.task.last_error)
