@@ -55,9 +55,18 @@ def test_torus_has_genus_one():
     z, y, x = grid_um(shape, vox)
     rho = np.sqrt((y - 4.0) ** 2 + (x - 4.0) ** 2)
     img = ((rho - 2.5) ** 2 + (z - 3.0) ** 2 <= 1.0).astype(np.float32)
-    mesh, _ = us.surface_from_image(img, voxel_size_um=vox)
-    assert mesh.report.ok and mesh.genus == 1
+    # the hole (3 um across) is wider than the default closing: it stays, with a warning
+    with pytest.warns(us.TopologyWarning, match="genus 1.*max_closing_um=1"):
+        res = us.surface_from_image(img, voxel_size_um=vox)
+    mesh = res.mesh
+    assert mesh.report.ok and mesh.genus == 1 == res.quality["genus"]
+    assert res.info["mesh"]["topology"]["closing_radius_um"] is None
     assert mesh.volume == pytest.approx(2 * np.pi**2 * 2.5 * 1.0, rel=0.05)
+    with pytest.warns(us.TopologyWarning, match="topology='keep'"):
+        assert us.surface_from_image(img, voxel_size_um=vox, topology="keep").mesh.genus == 1
+    # a closing wide enough fills it: genus 0, the volume added recorded
+    closed = us.surface_from_image(img, voxel_size_um=vox, max_closing_um=3.0)
+    assert closed.mesh.genus == 0 and closed.quality["volume_change_fraction"] > 0.05
 
 
 def test_smoothing_preserves_volume_and_removes_the_staircase():

@@ -57,6 +57,7 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -147,6 +148,7 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]

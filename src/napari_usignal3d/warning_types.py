@@ -18,6 +18,7 @@ __all__ = [
     "ResolutionWarning",
     "ConstantSignalWarning",
     "BorderContactWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
     "MeshDefectWarning",
@@ -57,6 +58,12 @@ class BorderContactWarning(USignal3DWarning):
     """The segmented cell touches the image border: the surface there is the border's."""
 
     code = "border"
+
+
+class TopologyWarning(USignal3DWarning):
+    """A surface from an image has handles (genus > 0) that were not closed."""
+
+    code = "topology"
 
 
 class UnreachedVerticesWarning(USignal3DWarning):
@@ -136,6 +143,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     ResolutionWarning,
     ConstantSignalWarning,
     BorderContactWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,
     MeshDefectWarning,

@@ -21,6 +21,7 @@ import numpy as np
 
 from napari_usignal3d.imaging.deconvolution import RL_ITERATIONS, WIENER_W
 from napari_usignal3d.imaging.segmentation import SEGMENTATION_MODES
+from napari_usignal3d.imaging.surface_topology import MAX_CLOSING_UM, TOPOLOGY_MODES
 from napari_usignal3d.mesh.remeshing import SMOOTHING_ITERATIONS
 
 __all__ = [
@@ -290,6 +291,16 @@ class MeshingParams(_Params):
     target_vertices : int, optional
         Decimate to about this many vertices (None: keep the marching-cubes resolution).
     decimation : {"qslim", "shortest_edge"}
+    topology : {"close", "keep"}
+        ``"close"`` (default): handles of the segmented surface are removed by the smallest
+        closing of the mask up to ``max_closing_um``; ``"keep"``: the mask's own tunnels stay.
+        Either way a surface that still has handles warns (``TopologyWarning``).
+    max_closing_um : float
+        Largest closing radius in micrometres (default 1: tunnels up to ~2 um across).
+    fill_cavities : bool
+        Enclosed cavities belong to the cell (default).  False keeps them out of the returned
+        mask (e.g. a nucleolus segmented as background), so that intensities are not sampled
+        there; the surface is the outer one either way.
     """
 
     _keyword_names: ClassVar[dict[str, str]] = {
@@ -301,12 +312,22 @@ class MeshingParams(_Params):
     smoothing_step_um2: float | None = None
     target_vertices: int | None = None
     decimation: str = "qslim"
+    topology: str = "close"
+    max_closing_um: float = MAX_CLOSING_UM
+    fill_cavities: bool = True
 
     def __post_init__(self) -> None:
         if self.decimation not in DECIMATION_METHODS:
             raise ValueError(
                 f"decimation must be 'qslim' or 'shortest_edge', got {self.decimation!r}"
             )
+        if self.topology not in TOPOLOGY_MODES:
+            raise ValueError(f"topology must be 'close' or 'keep', got {self.topology!r}")
+        r = self.max_closing_um
+        if isinstance(r, bool) or not (isinstance(r, (int, float, np.number)) and 0 <= r < np.inf):
+            raise ValueError(f"max_closing_um must be a length >= 0 in micrometres, got {r!r}")
+        if not isinstance(self.fill_cavities, (bool, np.bool_)):
+            raise ValueError(f"fill_cavities must be True or False, got {self.fill_cavities!r}")
 
     def mesh_options(self) -> dict:
         """Keyword arguments of :func:`~napari_usignal3d.imaging.surface.mesh_from_segmentation`."""

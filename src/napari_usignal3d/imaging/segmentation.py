@@ -13,7 +13,10 @@ doi:10.1038/s41592-019-0539-z):
 - ``"threshold"``: like ``"otsu"`` with a user threshold in the units of the input image.
 - ``"mask"``: a user-supplied binary or label image (e.g. a napari Labels layer).
 
-Every mode fills holes and keeps the largest connected component.
+Every mode keeps the largest connected component and fills its enclosed cavities (their
+voxel count is recorded as ``info["cavity_voxels"]``).  A binary mask (``"mask"`` without
+``mask_sigma_px``) keeps its largest 18-connected component, the connectivity its marching-cubes
+surface has (see :mod:`napari_usignal3d.imaging.surface_topology`).
 """
 
 from __future__ import annotations
@@ -66,6 +69,9 @@ class Segmentation:
     n_components : int
         Connected components before keeping the largest.
     info : dict
+        ``cavity_voxels`` (filled), ``binary`` (a 0/1 mask drawn as it is), thresholds.
+    cavities : (bbox) bool array, optional
+        The enclosed cavities that were filled, on ``bbox``.
     """
 
     mask: np.ndarray
@@ -77,6 +83,7 @@ class Segmentation:
     touches_border: list[str] = field(default_factory=list)
     n_components: int = 1
     info: dict = field(default_factory=dict)
+    cavities: np.ndarray | None = None
 
     @property
     def offset(self) -> np.ndarray:
@@ -121,12 +128,15 @@ def otsu_threshold(image: np.ndarray, *, nbins: int = 256) -> float:
     return float(centres[first])
 
 
-def largest_mask_component(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """Largest 26-connected component of a binary voxel mask, and the number of components.
+def largest_mask_component(mask: np.ndarray, connectivity: int = 3) -> tuple[np.ndarray, int]:
+    """Largest connected component of a binary voxel mask, and the number of components.
 
+    ``connectivity`` 3: voxels sharing a face, an edge or a corner are connected (26
+    neighbours); 2: a face or an edge (18); 1: a face (6).
     (For the largest connected part of a mesh see :func:`napari_usignal3d.largest_component`.)
     """
-    lab, n = ndi.label(mask, structure=_FULL)
+    structure = ndi.generate_binary_structure(3, int(connectivity))
+    lab, n = ndi.label(mask, structure=structure)
     if n == 0:
         return np.zeros(mask.shape, dtype=bool), 0
     if n == 1:
@@ -174,10 +184,19 @@ def _ball_erode(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarr
 
 
 def _cell_and_surface(
-    binary: np.ndarray, surface: np.ndarray, level: float, margin: int
+    binary: np.ndarray,
+    surface: np.ndarray | None,
+    level: float,
+    margin: int,
+    info: dict,
+    connectivity: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, tuple, int]:
-    """Largest component, holes filled, and the surface image restricted to it (cropped)."""
-    comp, n = largest_mask_component(binary)
+    """Largest component, cavities filled, and the surface image restricted to it (cropped).
+
+    ``surface=None``: the surface image is the filled component itself (0/1).  Records
+    ``cavity_voxels`` in ``info`` and returns the filled cavities under ``info["_cavities"]``.
+    """
+    comp, n = largest_mask_component(binary, connectivity)
     if n == 0:
         raise ValueError(
             "no voxel is inside the cell at this threshold: the segmentation is empty; lower"
@@ -186,16 +205,22 @@ def _cell_and_surface(
     box = _bbox(comp, margin)
     c = comp[box]
     filled = fill_holes(c)
-    s = np.array(surface[box], dtype=np.float32, copy=True)
-    hi = np.float32(max(float(s.max()), level) + 1.0)
-    lo = np.float32(min(float(s.min()), level) - 1.0)
-    # Other objects and cavities must not produce surfaces: below the level away from the
-    # cell (keep a one-voxel ring of true values for sub-voxel accuracy), above it in holes.
-    ring = ndi.binary_dilation(filled, structure=_FULL)
-    s[~ring] = lo
-    s[filled & ~c] = hi
+    cavities = filled & ~c
+    if surface is None:
+        s = filled.astype(np.float32)
+    else:
+        s = np.array(surface[box], dtype=np.float32, copy=True)
+        hi = np.float32(max(float(s.max()), level) + 1.0)
+        lo = np.float32(min(float(s.min()), level) - 1.0)
+        # Other objects and cavities must not produce surfaces: below the level away from the
+        # cell (keep a one-voxel ring of true values for sub-voxel accuracy), above it in holes.
+        ring = ndi.binary_dilation(filled, structure=_FULL)
+        s[~ring] = lo
+        s[cavities] = hi
     mask = np.zeros(binary.shape, dtype=bool)
     mask[box] = filled
+    info["cavity_voxels"] = int(cavities.sum())
+    info["_cavities"] = cavities if info["cavity_voxels"] else None
     return mask, s, box, n
 
 
@@ -274,7 +299,7 @@ def segment(
             else:
                 thr = _user_level(a, img, threshold, intensity_range, gamma)
             level = thr  # the surface is the iso-surface at the threshold
-            cell, s, box, n = _cell_and_surface(img > thr, img, level, margin=2)
+            cell, s, box, n = _cell_and_surface(img > thr, img, level, 2, info)
     touches = _border_faces(cell)
     if touches:
         warnings.warn(
@@ -286,7 +311,8 @@ def segment(
         )
     info["cell_voxels"] = int(cell.sum())
     info["cell_volume_um3"] = float(info["cell_voxels"] * np.prod(vox))
-    return Segmentation(cell, s, float(level), box, float(thr), mode, touches, n, info)
+    cavities = info.pop("_cavities", None)
+    return Segmentation(cell, s, float(level), box, float(thr), mode, touches, n, info, cavities)
 
 
 def _from_mask(shape, mask, label, sigma_px: float, vox: np.ndarray, info: dict):
@@ -306,12 +332,14 @@ def _from_mask(shape, mask, label, sigma_px: float, vox: np.ndarray, info: dict)
         binary = m > 0 if m.dtype != bool else m
         if not binary.any():
             raise ValueError("the mask is empty: no voxel is > 0")
-    surf = binary.astype(np.float32)
-    if sigma_px:
-        surf = gaussian_smooth(surf, sigma_px, voxel_size_um=vox)
     info["label"] = label
     level = 0.5
-    cell, s, box, n = _cell_and_surface(binary, surf, level, margin=2 + int(3 * sigma_px))
+    if sigma_px:
+        surf = gaussian_smooth(binary.astype(np.float32), sigma_px, voxel_size_um=vox)
+        cell, s, box, n = _cell_and_surface(binary, surf, level, 2 + int(3 * sigma_px), info)
+    else:  # drawn as it is: 18-connected, as its marching-cubes surface
+        info["binary"] = True
+        cell, s, box, n = _cell_and_surface(binary, None, level, 2, info, connectivity=2)
     return cell, s, box, n, level, level
 
 
@@ -376,5 +404,5 @@ def _two_level(img: np.ndarray, vox: np.ndarray, info: dict):
     np.clip(combined, 0, None, out=combined)
     level = TWO_LEVEL_SURFACE
     info.update(otsu=otsu, inside_threshold=t_in, std=std)
-    mask, s, box2, n = _cell_and_surface(combined > level, combined, level, margin=2)
+    mask, s, box2, n = _cell_and_surface(combined > level, combined, level, 2, info)
     return mask, s, box2, n, otsu, level

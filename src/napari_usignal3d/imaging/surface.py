@@ -26,12 +26,22 @@ from napari_usignal3d.imaging.params import (
     MeshingParams,
     SegmentationParams,
     check_sanity_limits,
+    recorded_value,
     surface_parameters,
 )
 from napari_usignal3d.imaging.preprocess import check_stack
 from napari_usignal3d.imaging.segmentation import Segmentation
+from napari_usignal3d.imaging.surface_topology import (
+    BINARY_LEVEL_RANGE,
+    MAX_CLOSING_UM,
+    TOPOLOGY_MODES,
+    border_padded,
+    binary_mask_level,
+    close_handles,
+    replace_surface,
+)
 from napari_usignal3d.mesh.container import Mesh, MeshError
-from napari_usignal3d.mesh.geometry import face_areas, signed_volume
+from napari_usignal3d.mesh.geometry import face_areas, signed_volume, sphericity
 from napari_usignal3d.mesh.remeshing import (
     SMOOTHING_ITERATIONS,
     clean_mesh,
@@ -44,13 +54,15 @@ from napari_usignal3d.mesh.topology import (
     remove_unused_vertices,
     unique_edges,
 )
-from napari_usignal3d.warning_types import VertexCountWarning
+from napari_usignal3d.warning_types import TopologyWarning, VertexCountWarning
 
 __all__ = [
     "SurfaceResult",
     "marching_cubes_mesh",
     "mesh_from_segmentation",
     "surface_from_image",
+    "surface_quality",
+    "QUALITY_COLUMNS",
 ]
 
 
@@ -64,8 +76,8 @@ def marching_cubes_mesh(
     """Closed iso-surface of ``surface_image`` at ``level`` in micrometres (z, y, x).
 
     The image is padded with a value below ``level`` so that a cell touching the border still
-    gives a closed surface; the largest component is kept, faces point outward and no face is
-    degenerate.
+    gives a closed surface, half a voxel beyond the border voxels; the largest component is
+    kept, faces point outward and no face is degenerate.
 
     Parameters
     ----------
@@ -98,8 +110,8 @@ def marching_cubes_mesh(
     if np.any(a == np.float32(lvl)):
         vals = np.abs(a[a != np.float32(lvl)] - lvl)
         lvl += 1e-3 * float(vals.min()) if vals.size else 1e-6
-    pad = np.float32(min(float(a.min()), lvl) - 1.0)
-    ap = np.pad(a, 1, constant_values=pad)
+    # closed along the image border half a voxel out, as between two voxels
+    ap = border_padded(a, lvl)
     v, f, _, _ = marching_cubes(ap, lvl, spacing=tuple(vox), allow_degenerate=False)
     v = v.astype(np.float64) + (np.asarray(offset_index, dtype=np.float64) - 1.0) * vox
     f = f.astype(np.int64)
@@ -120,8 +132,14 @@ def _validated(mesh: Mesh, info: dict) -> Mesh:
     problems = "; ".join(mesh.report.problems)
     fixed, log = repair_mesh(mesh, close_holes=False)
     if not log.ok:
+        pinched = (
+            " (a handle thinner than the smoothing pinches: use topology='close' or fewer"
+            " mesh_smoothing_iterations)"
+            if info.get("topology", {}).get("genus")
+            else ""
+        )
         raise MeshError(
-            f"the surface is not a closed manifold and could not be repaired ({problems})."
+            f"the surface is not a closed manifold and could not be repaired ({problems}){pinched}."
             " Smooth the image (smoothing_sigma_px=1) or the mask (mask_sigma_px=1) and retry"
         )
     info["repairs"] = list(log.actions)
@@ -136,13 +154,22 @@ def mesh_from_segmentation(
     smoothing_step_um2: float | None = None,
     target_vertices: int | None = None,
     decimation: str = "qslim",
+    topology: str = "close",
+    max_closing_um: float = MAX_CLOSING_UM,
+    fill_cavities: bool = True,
     max_genus: int | None = SANITY_LIMITS["max_genus"],
     max_area_ratio: float | None = SANITY_LIMITS["max_area_ratio"],
-) -> tuple[Mesh, dict]:
-    """Marching cubes, clean-up, smoothing and optional decimation of a :class:`Segmentation`.
+    origin_index: npt.ArrayLike = (0, 0, 0),
+) -> tuple[Mesh, Segmentation, dict]:
+    """Marching cubes, topology, clean-up, smoothing and decimation of a :class:`Segmentation`.
 
-    ``max_genus`` and ``max_area_ratio`` are sanity limits checked on the marching-cubes
-    surface before the expensive smoothing (see :func:`surface_from_image`).
+    A binary mask is drawn at the level that encloses its voxel volume and resolves the
+    marching-cubes ambiguities alike (:func:`~.surface_topology.binary_mask_level`); handles are
+    closed (``topology="close"``, :func:`~.surface_topology.close_handles`) unless
+    ``topology="keep"``.  ``max_genus`` and ``max_area_ratio`` are sanity limits checked on
+    the first marching-cubes surface, before the closing and the expensive smoothing (see
+    :func:`surface_from_image`).  ``origin_index`` is the index in a larger image of the
+    segmentation's voxel 0 (a cut-out): the vertices are placed in that image.
 
     Raises
     ------
@@ -150,25 +177,57 @@ def mesh_from_segmentation(
         When the surface breaks a sanity limit: the message gives what was found and the
         option that relaxes the limit.
 
+    Warns
+    -----
+    TopologyWarning
+        When the final surface has handles (genus > 0).
+
     Returns
     -------
     mesh : Mesh
         Passes strict validation (closed, connected, outward, edge- and vertex-manifold).
+    segmentation : Segmentation
+        ``segmentation`` with the closing's plugs in its mask (and, for
+        ``fill_cavities=False``, its cavities out of it again).
     info : dict
         ``n_vertices_marching_cubes``, ``n_components``, ``genus``, ``volume_change``
-        (relative change of the enclosed volume by smoothing), ``level``.
+        (relative change of the enclosed volume by smoothing), ``level``, ``topology`` (what
+        the topology step found and did, see :func:`surface_quality`).
     """
     vox = check_voxel_size(voxel_size_um)
+    _check_topology_options(topology, max_closing_um)
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    v, f, info = marching_cubes_mesh(
-        segmentation.surface_image, segmentation.level, vox, offset_index=segmentation.offset
+    seg = segmentation
+    binary = bool(seg.info.get("binary"))
+    level = BINARY_LEVEL_RANGE[1] if binary else seg.level
+    origin = np.asarray(origin_index, dtype=np.int64)
+    v, f, info = marching_cubes_mesh(seg.surface_image, level, vox, offset_index=seg.offset + origin)
+    cell_um3 = float(seg.mask.sum() * np.prod(vox))
+    info.update(_check_surface_limits(v, f, cell_um3, max_genus, max_area_ratio))
+    n_before = int(seg.mask.sum()) - int(seg.info.get("cavity_voxels", 0))
+    seg, (v, f, info), topo = _closed_handles(
+        seg, (v, f, info), vox, origin, topology, max_closing_um
     )
+    if binary:  # the level that encloses the mask's voxel volume, if it keeps the topology
+        lvl = binary_mask_level(seg.surface_image, float(seg.mask.sum()))
+        v2, f2, info2 = marching_cubes_mesh(
+            seg.surface_image, lvl, vox, offset_index=seg.offset + origin
+        )
+        if _euler_genus(v2, f2) == topo["genus"]:
+            v, f, info = v2, f2, {**info, **info2}
     seconds["marching_cubes"] = time.perf_counter() - t
+    topo.update(
+        mode=topology,
+        cavity_voxels=int(seg.info.get("cavity_voxels", 0)),
+        fill_cavities=bool(fill_cavities),
+        volume_change_fraction=(int(seg.mask.sum()) - n_before) / max(n_before, 1),
+    )
+    info["topology"] = topo
+    if not fill_cavities and seg.cavities is not None:
+        seg = _without_cavities(seg)
     info["n_vertices_marching_cubes"] = len(v)
     vol_mc = signed_volume(v, f)
-    cell_um3 = float(segmentation.mask.sum() * np.prod(vox))
-    info.update(_check_surface_limits(v, f, cell_um3, max_genus, max_area_ratio))
     if info["n_components"] > 1:
         info["note_components"] = (
             f"marching cubes found {info['n_components']} pieces; kept the largest"
@@ -182,17 +241,7 @@ def mesh_from_segmentation(
     seconds["smoothing"] = time.perf_counter() - t
     info["volume_change"] = float(signed_volume(mesh.vertices, mesh.faces) / vol_mc - 1.0)
     t = time.perf_counter()
-    if target_vertices is not None:
-        if target_vertices < mesh.n_vertices:
-            mesh = decimate_mesh(mesh, int(target_vertices), method=decimation)
-        else:
-            warnings.warn(
-                f"target_vertices={target_vertices} is above the {mesh.n_vertices} vertices"
-                " marching cubes gave; use refine_mesh(mesh, target_vertices=...) to add"
-                " vertices",
-                VertexCountWarning,
-                stacklevel=2,
-            )
+    mesh = _decimated(mesh, target_vertices, decimation)
     seconds["decimation"] = time.perf_counter() - t
     t = time.perf_counter()
     final = _validated(mesh, info)
@@ -200,7 +249,131 @@ def mesh_from_segmentation(
     info["seconds"] = seconds
     info["genus"] = final.genus
     info["n_vertices"] = final.n_vertices
-    return final, info
+    if final.genus:
+        _warn_topology(final.genus, topology, max_closing_um)
+    return final, seg, info
+
+
+def _check_topology_options(topology, max_closing_um) -> None:
+    if topology not in TOPOLOGY_MODES:
+        raise ValueError(f"topology must be one of {TOPOLOGY_MODES}, got {topology!r}")
+    if not (isinstance(max_closing_um, (int, float, np.number)) and 0 <= max_closing_um < np.inf):
+        raise ValueError(
+            f"max_closing_um must be a length >= 0 in micrometres, got {max_closing_um!r}"
+        )
+
+
+def _closed_handles(seg: Segmentation, mc: tuple, vox, origin, topology: str, max_closing_um):
+    """The segmentation and marching cubes after closing the handles (``topology="close"``)."""
+    v, f, info = mc
+    genus = info["genus_marching_cubes"]
+    record = {"genus_before": int(genus), "genus": int(genus), "closing_radius_um": None,
+              "closing_voxels": 0, "n_plugs": 0}  # fmt: skip
+    if not genus or topology == "keep":
+        return seg, mc, record
+    level = info["level"]
+
+    def genus_of(img: np.ndarray) -> int:
+        gv, gf, _ = marching_cubes_mesh(img, level, vox)
+        return _euler_genus(gv, gf)
+
+    box = seg.bbox
+    s, m, record = close_handles(
+        seg.surface_image, seg.mask[box], level, vox, genus,
+        max_closing_um=max_closing_um, genus_of=genus_of,
+    )  # fmt: skip
+    if not record["n_plugs"]:
+        return seg, mc, record
+    seg = replace_surface(seg, s, m)
+    v, f, info2 = marching_cubes_mesh(s, level, vox, offset_index=seg.offset + origin)
+    return seg, (v, f, {**info, **info2}), record
+
+
+def _without_cavities(seg: Segmentation) -> Segmentation:
+    """``fill_cavities=False``: the segmentation's mask with its enclosed cavities left out."""
+    import dataclasses
+
+    assert seg.cavities is not None
+    mask = seg.mask.copy()
+    mask[seg.bbox] &= ~seg.cavities
+    return dataclasses.replace(seg, mask=mask)
+
+
+def _warn_topology(genus: int, topology: str, max_closing_um: float) -> None:
+    if topology == "keep":
+        why = (
+            "topology='keep' keeps the mask's handles; if they are segmentation artefacts,"
+            " use topology='close' (the default)"
+        )
+    else:
+        why = (
+            f"they are wider than the closing allowed (max_closing_um={max_closing_um:g});"
+            " raise max_closing_um= to close them, or pass topology='keep' if the cell really"
+            " has them"
+        )
+    warnings.warn(
+        f"the surface has genus {genus} ({genus} handle(s)), not the sphere topology of a"
+        f" cell without holes: {why}. Its spectrum is that of a surface with handles, and"
+        " map_signal needs genus 0",
+        TopologyWarning,
+        stacklevel=4,
+    )
+
+
+def _decimated(mesh: Mesh, target_vertices: int | None, decimation: str) -> Mesh:
+    if target_vertices is None:
+        return mesh
+    if target_vertices < mesh.n_vertices:
+        return decimate_mesh(mesh, int(target_vertices), method=decimation)
+    warnings.warn(
+        f"target_vertices={target_vertices} is above the {mesh.n_vertices} vertices"
+        " marching cubes gave; use refine_mesh(mesh, target_vertices=...) to add"
+        " vertices",
+        VertexCountWarning,
+        stacklevel=3,
+    )
+    return mesh
+
+
+#: The quality columns of every table that reports a surface (:func:`surface_quality`).
+QUALITY_COLUMNS = ("genus", "n_components_removed", "sphericity", "volume_change_fraction")
+
+
+def surface_quality(mesh: Mesh, surface_info: dict) -> dict:
+    """How trustworthy a surface from an image is: the quality columns of every results table.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    surface_info : dict
+        :attr:`SurfaceResult.info` (or a table row's record of it): ``n_mask_components`` and
+        ``mesh`` (with ``n_components`` and ``topology``).  Without them (a mesh read from a
+        file) the columns that need them are None.
+
+    Returns
+    -------
+    dict
+        ``genus`` (handles of the final surface; 0 for a cell without holes),
+        ``n_components_removed`` (pieces left out to keep one surface: other connected pieces
+        of the mask plus separate pieces of its marching-cubes surface), ``sphericity``
+        (``pi^(1/3) (6 V)^(2/3) / A``: 1 for a sphere, less for any other shape) and
+        ``volume_change_fraction`` (the voxels the topology step added, filled cavities and
+        closing plugs, over the voxels of the object as segmented).
+    """
+    minfo = surface_info.get("mesh") or {}
+    topo = minfo.get("topology") or {}
+    removed = None
+    if "n_mask_components" in surface_info or "n_components" in minfo:
+        removed = max(int(surface_info.get("n_mask_components", 1)) - 1, 0) + max(
+            int(minfo.get("n_components", 1)) - 1, 0
+        )
+    change = topo.get("volume_change_fraction")
+    return {
+        "genus": None if mesh.genus is None else int(mesh.genus),
+        "n_components_removed": removed,
+        "sphericity": sphericity(mesh.vertices, mesh.faces),
+        "volume_change_fraction": None if change is None else float(change),
+    }
 
 
 def _euler_genus(v: np.ndarray, f: np.ndarray) -> int:
@@ -347,12 +520,21 @@ class SurfaceResult:
         The cell on the input grid.
     info : dict
         What happened: thresholds, genus, component counts, border contact, volume change,
-        repairs, per-stage seconds.
+        repairs, per-stage seconds (``seconds``), the topology step (``mesh["topology"]``),
+        and where the surface came from: ``voxel_size_um``, ``mode``, ``label``,
+        ``mask_given`` (a mask was passed, not the image taken as one) and ``parameters``
+        (every field of the three parameter objects and the sanity limits, JSON-ready).
     """
 
     mesh: Mesh
     mask: np.ndarray
     info: dict = field(default_factory=dict)
+
+    @property
+    def quality(self) -> dict:
+        """``genus``, ``n_components_removed``, ``sphericity``, ``volume_change_fraction``
+        (:func:`surface_quality`): the quality columns of the results tables."""
+        return surface_quality(self.mesh, self.info)
 
     def __iter__(self) -> Iterator:
         return iter((self.mesh, self.mask))
@@ -457,8 +639,8 @@ def surface_from_image(
         ``isotropic``, ``smoothing_sigma_px``, ``gamma`` (:class:`SegmentationParams`);
         ``psf``, ``psf_voxel_size_um``, ``wiener_w``, ``rl_iterations``, ``apodization``
         (:class:`DeconvolutionParams`); ``mesh_smoothing_iterations``,
-        ``mesh_smoothing_step_um2``, ``target_vertices``, ``decimation``
-        (:class:`MeshingParams`).  A parameter is set either in an object or as a keyword.
+        ``mesh_smoothing_step_um2``, ``target_vertices``, ``decimation``, ``topology``,
+        ``max_closing_um``, ``fill_cavities`` (:class:`MeshingParams`).  A parameter is set either in an object or as a keyword.
 
     Returns
     -------
@@ -480,6 +662,18 @@ def surface_from_image(
         When the cell touches the image border.
     VertexCountWarning
         When ``target_vertices`` is above the marching-cubes vertex count.
+    TopologyWarning
+        When the surface has handles (genus > 0): the mask's own with ``topology="keep"``,
+        or tunnels wider than ``max_closing_um`` (see :class:`MeshingParams`).
+
+    Notes
+    -----
+    The surface of a binary mask (``mode="mask"``) has the object's topology: it is drawn at
+    the marching-cubes level that encloses the mask's voxel volume and joins voxels sharing
+    a face or an edge, never by a tie-break (see
+    :mod:`napari_usignal3d.imaging.surface_topology`); enclosed cavities are filled (counted
+    in ``info["segmentation"]["cavity_voxels"]``) and handles closed (``topology``,
+    ``max_closing_um``), the voxels added recorded in ``info["mesh"]["topology"]``.
 
     References
     ----------
@@ -501,6 +695,7 @@ def surface_from_image(
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     raw, vox, _ = _select(image, voxel_size_um, channel, time_point)
+    mask_given = mask is not None
     if seg_p.mode == "mask" and mask is None:
         mask = np.asarray(raw)  # the image itself is the label / binary image
     raw = check_stack(raw)
@@ -516,7 +711,7 @@ def surface_from_image(
     seg, work_vox = _segmented(raw, vox, mask, seg_p, times)
     _check_foreground(seg.mask, limits["foreground_fraction"])
     t = time.perf_counter()
-    mesh, minfo = mesh_from_segmentation(
+    mesh, seg, minfo = mesh_from_segmentation(
         seg,
         work_vox,
         max_genus=limits["max_genus"],
@@ -539,6 +734,14 @@ def surface_from_image(
         area_um2=mesh.area,
         volume_um3=mesh.volume,
         working_voxel_size_um=work_vox,
+        label=seg_p.label,
+        mask_given=mask_given,
+        parameters={
+            "deconvolution": dec.to_dict(),
+            "segmentation": seg_p.to_dict(),
+            "meshing": mesh_p.to_dict(),
+            "sanity_limits": {k: recorded_value(v) for k, v in limits.items()},
+        },
     )
     times["total"] = time.perf_counter() - t0
     info["seconds"] = times

@@ -12,7 +12,7 @@ import numpy.typing as npt
 
 from napari_usignal3d.mesh.arrays import MeshLike, mesh_parts, validate_mesh_arrays
 
-__all__ = ["face_areas", "vertex_areas", "vertex_normals", "signed_volume"]
+__all__ = ["face_areas", "vertex_areas", "vertex_normals", "signed_volume", "sphericity"]
 
 
 def _arrays(
@@ -116,3 +116,26 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     # Centre first: the sum of tetrahedra is translation invariant but loses digits far away.
     o = v.mean(axis=0) if len(v) else np.zeros(3)
     return float(np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)).sum() / 6.0)
+
+
+def sphericity(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Sphericity ``pi^(1/3) (6 V)^(2/3) / A`` of a closed surface (Wadell 1935).
+
+    The area of a sphere of the same volume over the surface's area: 1 for a sphere, less for
+    any other shape (a cube 0.806), independent of size.
+
+    Returns
+    -------
+    float
+        Dimensionless; NaN for a surface without area.
+
+    References
+    ----------
+    .. [1] Wadell, H. Volume, shape, and roundness of quartz particles. J. Geol. 43, 250-280
+       (1935). :doi:`10.1086/624298`
+    """
+    area = float(face_areas(vertices, faces).sum())
+    if not area > 0:
+        return float("nan")
+    vol = abs(signed_volume(vertices, faces))
+    return float(np.pi ** (1 / 3) * (6.0 * vol) ** (2 / 3) / area)

@@ -556,11 +556,10 @@ def _object_surface(job: _ObjectJob) -> tuple:
         job.labels, vox, mode="mask", mask=job.labels, label=job.label,
         mask_sigma_px=job.mask_sigma_px,
     )  # fmt: skip
-    # the same box in the whole image: marching cubes places the vertices exactly as
+    # the cut-out placed in the whole image: marching cubes places the vertices exactly as
     # surface_from_image(label=k) does on the whole image
-    z, y, x = (slice(s.start + o, s.stop + o) for s, o in zip(seg.bbox, job.offset))
-    mesh, minfo = mesh_from_segmentation(
-        dataclasses.replace(seg, bbox=(z, y, x)), vox, **job.mesh_options
+    mesh, seg, minfo = mesh_from_segmentation(
+        seg, vox, origin_index=job.offset, **job.mesh_options
     )
     t_surface = time.perf_counter() - t0
     k = n_pairs(job.max_level)
