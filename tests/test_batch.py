@@ -11,6 +11,7 @@ import pytest
 
 import napari_usignal3d as us
 from napari_usignal3d.cli import main
+from napari_usignal3d.mesh.geometry import sphericity
 from napari_usignal3d.workflows.batches import (
     MARKER,
     SPECTRA_COLUMNS,
@@ -98,6 +99,10 @@ def test_batch_on_local_cluster_writes_tables(dataset, client, tmp_path):
     assert row["total_energy"] == pytest.approx(spec.total_energy, rel=1e-9)
     assert row["n_vertices"] == mesh.n_vertices
     assert row["area_um2"] == pytest.approx(mesh.area)
+    # mesh inputs: genus and sphericity from the mesh; the image steps' columns are empty
+    assert row["genus"] == 0
+    assert row["sphericity"] == pytest.approx(sphericity(mesh.vertices, mesh.faces))
+    assert pd.isna(row["n_components_removed"]) and pd.isna(row["volume_change_fraction"])
     assert row["volume_um3"] == pytest.approx(mesh.volume)
     # per-cell outputs
     folder = out / "cells" / "A" / "cell0" / "t0000"
@@ -354,6 +359,10 @@ def test_image_inputs_time_lapse(tmp_path):
     assert got == [("drop", 0), ("drop", 1), ("still", 0)]
     assert set(res.summary["channel"]) == {"0"} and set(res.summary["condition"]) == {"droplets"}
     assert (res.summary["area_um2"] > 100).all()
+    # the surface's quality columns: a droplet is one closed ball
+    assert (res.summary["genus"] == 0).all() and (res.summary["sphericity"] > 0.8).all()
+    assert (res.summary["volume_change_fraction"] >= 0).all()
+    assert (res.summary["n_components_removed"] >= 0).all()
     meta = json.loads(
         (tmp_path / "res" / "cells" / "droplets" / "drop" / "t0001" / "params.json").read_text()
     )

@@ -88,6 +88,8 @@ def test_every_label_once_and_nothing_merged(field, analysed):
         # one object per label: the volume is that label's, not that of a merged pair
         assert row["volume_um3"] == pytest.approx((labels == k).sum() * dv, rel=0.12)
         assert row["n_pieces"] == 1
+        assert row["genus"] == 0 and row["n_components_removed"] == 0
+        assert 0.7 < row["sphericity"] <= 1 and row["volume_change_fraction"] >= 0
     # the touching pair: two surfaces, each of its own size
     a, b = truth.labels[truth.touching]
     va, vb = res[a].mesh.volume, res[b].mesh.volume

@@ -65,6 +65,10 @@ def test_analyze_image_on_the_blebby_cell(blebby, tmp_path):
     assert res.spectra["reporter"].density[1:4].sum() > 0.5
     for stage in ("segment", "mesh", "intensity", "basis", "spectrum"):
         assert stage in res.info["seconds"]
+    quality = res.summary()["mesh"]
+    assert quality["genus"] == 0 and quality["resolved_level"] == res.info["resolved_level"]
+    assert 0.8 < quality["sphericity"] < 1 and quality["volume_change_fraction"] >= 0
+    assert quality["n_components_removed"] >= 0
 
     paths = res.save(tmp_path / "cell")
     assert set(paths) == {"mesh", "spectrum", "parameters"}

@@ -112,6 +112,10 @@ SUMMARY_COLUMNS = [
     "volume_um3",
     "max_level",
     "resolved_level",
+    "genus",
+    "n_components_removed",
+    "sphericity",
+    "volume_change_fraction",
     "touches_border",
     "warnings",
     "file",
@@ -863,6 +867,7 @@ def _run_cell(
 ) -> dict[str, int]:
     """The work of :func:`run_cell`; returns the counts of the warnings per code."""
     from napari_usignal3d.harmonics.basis import compute_basis
+    from napari_usignal3d.imaging.surface import surface_quality
     from napari_usignal3d.mesh.io import save_mesh
     from napari_usignal3d.warning_types import warning_code
 
@@ -925,6 +930,7 @@ def _run_cell(
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "touches_border": bool(info.get("surface", {}).get("touches_border")),
+        "quality": surface_quality(mesh, info.get("surface") or {}),
         "channels": summaries,
         "resolution_warning": res_msg or None,
         "warnings": sorted({str(w.message) for w in caught})[:20],
@@ -1625,11 +1631,17 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
         for c in ("cell", "condition", "channel"):
             df[c] = df[c].astype(str)
     summary["touches_border"] = summary["touches_border"].astype(bool)
+    for c in ("genus", "n_components_removed"):  # None for cells of earlier versions
+        summary[c] = pd.array(summary[c].tolist(), dtype="Int64")
+    for c in ("sphericity", "volume_change_fraction"):
+        summary[c] = pd.to_numeric(summary[c], errors="coerce").astype(float)
     summary["warnings"] = summary["warnings"].fillna("").astype(str)
     return spectra, summary, left_out
 
 
 def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
+    from napari_usignal3d.imaging.surface import QUALITY_COLUMNS
+
     return {
         "cell": t.cell,
         "condition": t.condition,
@@ -1646,6 +1658,7 @@ def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
         "volume_um3": rec["volume_um3"],
         "max_level": s["max_level"],
         "resolved_level": s["resolved_level"],
+        **{k: rec.get("quality", {}).get(k) for k in QUALITY_COLUMNS},  # None: earlier versions
         "touches_border": bool(rec.get("touches_border", False)),
         "warnings": ";".join(s.get("warnings", [])),
         "file": t.file,

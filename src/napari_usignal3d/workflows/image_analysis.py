@@ -63,13 +63,19 @@ class ImageAnalysis:
         return next(iter(self.spectra.values()))
 
     def summary(self) -> dict:
-        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh."""
+        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh:
+        size, ``resolved_level`` and the quality columns (``genus``, ``n_components_removed``,
+        ``sphericity``, ``volume_change_fraction``; see
+        :func:`~napari_usignal3d.imaging.surface.surface_quality`)."""
+        from napari_usignal3d.imaging.surface import surface_quality
+
         out = {name: s.summary() for name, s in self.spectra.items()}
         out["mesh"] = {
             "n_vertices": self.mesh.n_vertices,
             "area_um2": self.mesh.area,
             "volume_um3": self.mesh.volume,
-            "genus": self.mesh.genus,
+            "resolved_level": self.info.get("resolved_level"),
+            **surface_quality(self.mesh, self.info.get("surface") or {}),
         }
         return out
 

@@ -70,6 +70,10 @@ TABLE_COLUMNS = [
     "volume_um3",
     "touches_border",
     "resolved_level",
+    "genus",
+    "n_components_removed",
+    "sphericity",
+    "volume_change_fraction",
     "centroid_z_um",
     "centroid_y_um",
     "centroid_x_um",
@@ -279,7 +283,9 @@ class LabelResult(ImageAnalysis):
             "n_voxels": self.n_voxels,
             "n_pieces": int(self.info["surface"].get("n_mask_components", 1)),
             "touches_border": bool(self.touches_border),
-            **surface_row(self.mesh, self.spectra, self.info["resolved_level"]),
+            **surface_row(
+                self.mesh, self.spectra, self.info["resolved_level"], self.info["surface"]
+            ),
         }
         first = {k: row.pop(k) for k in TABLE_COLUMNS}
         return {**first, **row}
@@ -290,11 +296,15 @@ def label_layer_name(prefix: str, label: int) -> str:
     return f"{prefix} label {int(label)}"
 
 
-def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
-    """The geometry and spectrum columns of one analysed surface.
+def surface_row(
+    mesh, spectra: dict, resolved_level: int | None, surface_info: dict | None = None
+) -> dict:
+    """The geometry, quality and spectrum columns of one analysed surface.
 
     The columns of :attr:`LabelsAnalysis.table` that any surface has (not the label's own):
-    ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``,
+    ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``, the quality columns
+    ``genus``, ``n_components_removed``, ``sphericity``, ``volume_change_fraction``
+    (:func:`~napari_usignal3d.imaging.surface.surface_quality`),
     ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex, micrometres) and per spectrum
     ``<name>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``.
 
@@ -305,13 +315,19 @@ def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
         By signal (channel) name.
     resolved_level : int or None
         The highest level the mesh resolves (``basis.resolution.resolved_level``).
+    surface_info : dict, optional
+        :attr:`SurfaceResult.info` of a surface made from an image (without it the quality
+        columns that need it are None).
     """
+    from napari_usignal3d.imaging.surface import surface_quality
+
     centre = np.asarray(mesh.vertices, float).mean(axis=0)
     row = {
         "n_vertices": int(mesh.n_vertices),
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "resolved_level": None if resolved_level is None else int(resolved_level),
+        **surface_quality(mesh, surface_info or {}),
         "centroid_z_um": float(centre[0]),
         "centroid_y_um": float(centre[1]),
         "centroid_x_um": float(centre[2]),
@@ -337,8 +353,10 @@ class LabelsAnalysis:
     table : pandas.DataFrame
         One row per analysed label: ``label``, ``n_voxels``, ``n_pieces`` (connected pieces of
         the label; the largest is meshed), ``n_vertices``, ``area_um2``, ``volume_um3``,
-        ``touches_border``, ``resolved_level``, ``centroid_z_um``/``_y_um``/``_x_um`` (mean
-        vertex) and per measured channel ``<channel>_peak_level``, ``_median_level``,
+        ``touches_border``, ``resolved_level``, the surface's quality (``genus``,
+        ``n_components_removed``, ``sphericity``, ``volume_change_fraction``: see
+        :func:`~napari_usignal3d.imaging.surface.surface_quality`),
+        ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex) and per measured channel ``<channel>_peak_level``, ``_median_level``,
         ``_fwhm``, ``_auc``, ``_total_energy``.
     spectra : pandas.DataFrame
         Tidy per-level table of every analysed label and channel (columns ``label``,
