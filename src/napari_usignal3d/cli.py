@@ -67,6 +67,54 @@ def _add_voxel_size(p, help_text: str) -> None:
     p.add_argument("--voxel-size", type=float, nargs="+", metavar="D", help=help_text)
 
 
+def _axes(text: str) -> str:
+    """An argparse type: the axis letters of a stored image (``CZYX``)."""
+    from napari_usignal3d.imaging.io import check_axes
+
+    try:
+        return check_axes(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).replace(f"axes={text!r}: ", "")) from None
+
+
+_AXES_HELP = (
+    "axis order of TIFFs without ImageJ or OME metadata, as stored: CZYX, TZYX, TCZYX, ZCYX,"
+    " ZYX, ... (a plain 4D or 5D stack is refused without it; see docs/tiff-layouts.md)"
+)
+
+
+def _add_topology(p) -> None:
+    """The topology options of surfaces from images (``MeshingParams``)."""
+    p.add_argument(
+        "--topology",
+        choices=["close", "keep"],
+        help="image inputs: 'close' (default) removes handles of the segmented surface by the"
+        " smallest closing up to --max-closing; 'keep' keeps the mask's own tunnels",
+    )
+    p.add_argument(
+        "--max-closing",
+        type=float,
+        metavar="UM",
+        help="image inputs: largest closing radius in um (default 1)",
+    )
+    p.add_argument(
+        "--keep-cavities",
+        action="store_true",
+        help="image inputs: leave enclosed cavities out of the cell mask (default: filled)",
+    )
+
+
+def _topology_options(args) -> dict:
+    out: dict = {}
+    if args.topology is not None:
+        out["topology"] = args.topology
+    if args.max_closing is not None:
+        out["max_closing_um"] = args.max_closing
+    if args.keep_cavities:
+        out["fill_cavities"] = False
+    return out
+
+
 def _voxel_size(values) -> tuple[float, float, float] | None:
     """``--voxel-size``: one number (isotropic) or three (DZ DY DX)."""
     if values is None:
@@ -186,16 +234,40 @@ def _cmd_spectrum(args) -> int:
 
 # -- demo -----------------------------------------------------------------------------------
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="run the whole pipeline on the built-in sample data")
+    p = sub.add_parser(
+        "demo", help="run the whole pipeline on the built-in sample data (or on --image)"
+    )
     p.add_argument("-o", "--output", default="usignal3d-demo", help="output folder")
     p.add_argument("--max-level", type=int, default=20)
+    p.add_argument(
+        "--image", help="a TIFF of your own instead of the sample cell (one cell, 3D or 4D)"
+    )
+    p.add_argument("--axes", type=_axes, help="--image: " + _AXES_HELP)
+    _add_voxel_size(p, "--image: voxel size in um when the file lacks it (DZ DY DX, or one)")
+    p.add_argument("--surface-channel", type=int, default=0, help="--image: channel to segment")
+    p.add_argument(
+        "--channel", type=int, action="append", help="--image: channel to measure (default: all)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
 def _cmd_demo(args) -> int:
     from napari_usignal3d.workflows.demo import run_demo
 
-    paths = run_demo(args.output, max_level=args.max_level, overwrite=args.overwrite, log=print)
+    image = {}
+    if args.image is not None:
+        image = {
+            "image": args.image,
+            "axes": args.axes,
+            "voxel_size_um": _voxel_size(args.voxel_size),
+            "surface_channel": args.surface_channel,
+            "channels": args.channel,
+        }
+    elif args.axes or args.voxel_size or args.channel:
+        raise CLIError("--axes, --voxel-size and --channel go with --image")
+    paths = run_demo(
+        args.output, max_level=args.max_level, overwrite=args.overwrite, log=print, **image
+    )
     for p in paths:
         print(f"wrote {p}")
     return 0
@@ -236,6 +308,7 @@ def _add_batch(sub) -> None:
         help="mesh inputs: column order of the files (default: what each file declares, else"
         " xyz; zyx for dumps of napari Surface data)",
     )
+    p.add_argument("--axes", type=_axes, help="image inputs: " + _AXES_HELP)
     p.add_argument("--sampling-radius", type=float, default=1.0, help="um (default 1)")
     p.add_argument(
         "--intensity-convention",
@@ -261,6 +334,7 @@ def _add_batch(sub) -> None:
         type=_positive_int,
         help="image inputs: vertex count of the surface mesh (default: as segmented)",
     )
+    _add_topology(p)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument(
         "--conditions",
@@ -302,6 +376,7 @@ def _add_label_options(p) -> None:
         help="label image of every input: a file, or a pattern with {stem} (the image name"
         ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"',
     )
+    g.add_argument("--labels-axes", type=_axes, help="the label images' " + _AXES_HELP)
     g.add_argument(
         "--labels-channel",
         type=_whole_number(0),
@@ -327,6 +402,8 @@ def _label_options(args) -> dict:
     if args.labels is None and args.labels_channel is None:
         if args.min_voxels is not None or args.exclude_border:
             raise CLIError("--min-voxels and --exclude-border need --labels or --labels-channel")
+        if args.labels_axes is not None:
+            raise CLIError("--labels-axes needs --labels")
         return {}
     return {
         "labels": args.labels,
@@ -349,6 +426,8 @@ def _batch_params(args) -> dict:
         ("surface_channel", args.surface_channel),
         ("voxel_size_um", _voxel_size(args.voxel_size)),
         ("axis_order", args.axis_order),
+        ("axes", args.axes),
+        ("labels_axes", args.labels_axes),
     ):
         if val is not None:
             params[key] = val
@@ -362,8 +441,11 @@ def _batch_params(args) -> dict:
         intensity["normalize"] = args.normalize
     if intensity:
         params["intensity_options"] = intensity
+    surface = _topology_options(args)
     if args.target_vertices is not None:
-        params["surface_options"] = {"target_vertices": args.target_vertices}
+        surface["target_vertices"] = args.target_vertices
+    if surface:
+        params["surface_options"] = surface
     return params
 
 
@@ -646,6 +728,11 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"\bbackground='none'", "--background none"),
     (r"\bnormalize='none'", "--normalize none"),
     (r"\bvoxel_size_um=\(dz, dy, dx\)", "--voxel-size DZ DY DX"),
+    (r"\blabels_axes='([A-Z]+)'", r"--labels-axes \1"),
+    (r"\baxes='([A-Z]+)'", r"--axes \1"),
+    (r"\btopology='(close|keep)'", r"--topology \1"),
+    (r"\bmax_closing_um=([\d.]+)", r"--max-closing \1"),
+    (r"\bmax_closing_um=", "--max-closing"),
     (
         r"\(surface_from_image\(\.\.\., target_vertices=\.\.\.\) or us\.refine_mesh\)",
         "(--target-vertices for images, or a finer mesh)",

@@ -19,9 +19,26 @@ import numpy.typing as npt
 
 from napari_usignal3d.warning_types import CalibrationWarning
 
-__all__ = ["ImageData", "read_image", "check_voxel_size", "as_stack", "CANONICAL_AXES"]
+__all__ = [
+    "ImageData",
+    "ImageLayout",
+    "AmbiguousAxesError",
+    "read_image",
+    "image_layout",
+    "check_axes",
+    "check_voxel_size",
+    "as_stack",
+    "CANONICAL_AXES",
+]
 
 CANONICAL_AXES = "TCZYX"
+
+# tifffile's letters for an axis it cannot name (Q: a plain array's, I: a page sequence)
+_UNKNOWN_AXES = "QI"
+
+
+class AmbiguousAxesError(ValueError):
+    """A file's axes are not named (no ImageJ or OME metadata) and cannot be told apart."""
 
 # unit name -> factor to micrometres
 _UNITS = {
@@ -62,7 +79,8 @@ def check_voxel_size(
     if voxel_size_um is None:
         raise ValueError(
             f"{what} is required: pass the physical voxel size (dz, dy, dx) in micrometres,"
-            " e.g. voxel_size_um=(0.2, 0.1, 0.1); the file holds no voxel size"
+            " e.g. voxel_size_um=(0.2, 0.1, 0.1); an array or an uncalibrated file carries"
+            " none, and nothing is analysed in voxel units"
         )
     try:
         v = np.asarray(voxel_size_um, dtype=float).ravel()
@@ -211,8 +229,40 @@ def _imagej_voxel_size(tif) -> tuple[float | None, ...]:
     return tuple(out)
 
 
-def _canonical_axes(data: np.ndarray, axes: str) -> tuple[np.ndarray, str]:
+def check_axes(axes: str) -> str:
+    """Axis letters of a stored array (``"CZYX"``, ``"TZCYX"``, ...), checked and upper-cased.
+
+    Raises
+    ------
+    ValueError
+        For letters other than T, C, Z, Y, X, a repeated letter, or no Y and X.
+    """
+    if not isinstance(axes, str) or not axes.strip():
+        raise ValueError(f"axes must be letters such as 'CZYX' or 'TZYX', got {axes!r}")
+    a = axes.strip().upper()
+    bad = sorted({c for c in a if c not in CANONICAL_AXES})
+    if bad or len(set(a)) != len(a) or not {"Y", "X"} <= set(a):
+        raise ValueError(
+            f"axes={axes!r}: give each of T (time), C (channel), Z, Y, X at most once, in the"
+            " order the file stores them, with Y and X (e.g. 'CZYX', 'TZYX', 'TCZYX', 'ZCYX')"
+        )
+    return a
+
+
+def _canonical_axes(
+    data: np.ndarray, axes: str, what: str = "the image", shape: tuple | None = None
+) -> tuple[np.ndarray, str]:
+    """``data`` transposed to canonical axes; ``shape``: the file's, for messages."""
     axes = axes.upper()
+    unknown = [a for a in axes if a in _UNKNOWN_AXES]
+    if len(unknown) > 1:
+        # (C, Z, Y, X) or (T, Z, Y, X)? Guessing time made 60 "time points" of 2 planes.
+        raise AmbiguousAxesError(
+            f"{what} stores a {len(axes)}D array of shape {tuple(shape or data.shape)} without"
+            " axis names (no ImageJ or OME metadata), so its axes are unknown: say how it is"
+            " stored with axes='CZYX' (channels, then z, y, x), axes='TZYX', axes='ZCYX' or"
+            " axes='TCZYX'"
+        )
     # Map tifffile's generic letters: S (samples) -> C when no C; Q/I (unknown) -> Z, then T.
     repl = []
     for a in axes:
@@ -244,6 +294,102 @@ def _canonical_axes(data: np.ndarray, axes: str) -> tuple[np.ndarray, str]:
     return np.transpose(data, order), "".join(axes[i] for i in order)
 
 
+def _file_calibration(tif) -> tuple[tuple[float | None, ...], list[str], str]:
+    """``(voxel size (dz, dy, dx) or Nones, channel names, source)`` of an open TIFF."""
+    names: list[str] = []
+    file_vox: tuple[float | None, ...] = (None, None, None)
+    source = "none"
+    if tif.is_ome and tif.ome_metadata:
+        file_vox, names = _ome_voxel_size(tif.ome_metadata)
+        source = "ome"
+    if all(v is None for v in file_vox) and tif.is_imagej:
+        file_vox = _imagej_voxel_size(tif)
+        source = "imagej"
+    if all(v is None for v in file_vox):
+        source = "none"
+    return file_vox, names, source
+
+
+def _given_axes(axes: str | None, shape: tuple, file_axes: str) -> str:
+    """The axes to read a file with: the caller's (checked against the shape) or the file's."""
+    if axes is None:
+        return file_axes
+    axes = check_axes(axes)
+    if len(axes) != len(shape):
+        raise ValueError(
+            f"axes={axes!r} has {len(axes)} letters but the image has {len(shape)} dimensions"
+            f" (shape {tuple(shape)})"
+        )
+    return axes
+
+
+@dataclass(frozen=True)
+class ImageLayout:
+    """What a TIFF holds, from its metadata alone (:func:`image_layout`).
+
+    Attributes
+    ----------
+    axes : str
+        Canonical axis letters (a subset of ``"TCZYX"``), as :func:`read_image` returns them.
+    shape : tuple of int
+        In the order of ``axes``.
+    voxel_size_um : (dz, dy, dx) or None
+        The file's calibration (a missing z spacing taken as dx, as :func:`read_image` does);
+        None when the file holds none.
+    voxel_size_source : {"ome", "imagej", "none"}
+    """
+
+    axes: str
+    shape: tuple[int, ...]
+    voxel_size_um: tuple[float, float, float] | None
+    voxel_size_source: str
+
+    @property
+    def n_timepoints(self) -> int:
+        return self.shape[self.axes.index("T")] if "T" in self.axes else 1
+
+
+def image_layout(path: str | os.PathLike, *, axes: str | None = None) -> ImageLayout:
+    """Axes, shape and calibration of a TIFF without reading its pixels.
+
+    Parameters
+    ----------
+    path : str or Path
+    axes : str, optional
+        As :func:`read_image`: the axis letters of the stored array.
+
+    Raises
+    ------
+    AmbiguousAxesError
+        For a plain array of 4 or more dimensions without axis names and without ``axes``.
+    ValueError
+        If the file cannot be read as a TIFF, or ``axes`` does not fit it.
+    """
+    import tifffile
+
+    path = Path(path)
+    try:
+        from napari_usignal3d.imaging.tiff_checks import capture_tifffile_warnings
+
+        with capture_tifffile_warnings(), tifffile.TiffFile(path) as tif:
+            series = tif.series[0]
+            file_axes, shape = series.axes, tuple(int(n) for n in series.shape)
+            file_vox, _, source = _file_calibration(tif)
+    except (tifffile.TiffFileError, OSError, ValueError, EOFError, ET.ParseError) as exc:
+        raise ValueError(f"{path}: not a readable TIFF file ({exc})") from exc
+    # the axis mapping of read_image, run on a stand-in whose lengths name the file's axes
+    dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
+    out, out_axes = _canonical_axes(dummy, _given_axes(axes, shape, file_axes), str(path), shape)
+    canon = tuple(1 if n == 1 else shape[n - 2] for n in out.shape)
+    vox = None
+    dx = file_vox[2] if file_vox[2] is not None else file_vox[1]
+    if dx is not None:
+        dy = file_vox[1] if file_vox[1] is not None else dx
+        dz = file_vox[0] if file_vox[0] is not None else dx
+        vox = (float(dz), float(dy), float(dx))
+    return ImageLayout(out_axes, canon, vox, source if vox is not None else "none")
+
+
 def read_image(
     path: str | os.PathLike,
     *,
@@ -260,7 +406,10 @@ def read_image(
         Micrometres.  Used when the file holds no calibration, and overrides the file's values
         (with a warning when they differ by more than 1 %).
     axes : str, optional
-        Axis letters of the stored array (e.g. ``"TZYX"``) when tifffile guesses them wrongly.
+        Axis letters of the stored array in its stored order (``"CZYX"``, ``"TZYX"``,
+        ``"ZCYX"``, ``"TCZYX"``, ...).  Needed for a plain array of 4 or more dimensions
+        written without ImageJ or OME metadata, whose axes are otherwise unknown; overrides
+        the file's axes when tifffile names them wrongly.
 
     Returns
     -------
@@ -270,6 +419,8 @@ def read_image(
 
     Raises
     ------
+    AmbiguousAxesError
+        A ``ValueError`` for a plain 4D/5D array without axis names and without ``axes``.
     ValueError
         If the file does not exist, is not a readable TIFF, or has axes that cannot be mapped.
     """
@@ -290,30 +441,12 @@ def read_image(
             series = tif.series[0]
             data = series.asarray()
             file_axes = series.axes
-            names: list[str] = []
-            file_vox: tuple[float | None, ...] = (None, None, None)
-            source = "none"
-            if tif.is_ome and tif.ome_metadata:
-                file_vox, names = _ome_voxel_size(tif.ome_metadata)
-                source = "ome"
-            if all(v is None for v in file_vox) and tif.is_imagej:
-                file_vox = _imagej_voxel_size(tif)
-                source = "imagej"
+            file_vox, names, source = _file_calibration(tif)
     except TruncatedFileError:
         raise
     except (tifffile.TiffFileError, OSError, ValueError, EOFError, ET.ParseError) as exc:
         raise ValueError(f"{path}: not a readable TIFF file ({exc})") from exc
-    if axes is not None:
-        if len(axes) != data.ndim:
-            raise ValueError(
-                f"axes={axes!r} has {len(axes)} letters but the image has {data.ndim} dimensions"
-                f" (shape {data.shape})"
-            )
-        file_axes = axes
-    data, axes_out = _canonical_axes(data, file_axes)
-
-    if all(v is None for v in file_vox):
-        source = "none"
+    data, axes_out = _canonical_axes(data, _given_axes(axes, data.shape, file_axes), str(path))
     vox: tuple[float, float, float] | None = None
     if voxel_size_um is not None:
         vox = check_voxel_size(voxel_size_um)

@@ -169,6 +169,12 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    axes : str, optional
+        Image inputs: the axis letters of the stored arrays (``"CZYX"``, ``"TZYX"``,
+        ``"TCZYX"``, ``"ZCYX"``, ...), for TIFFs without ImageJ or OME metadata (see
+        :func:`napari_usignal3d.read_image`); a plain 4D or 5D array without it is refused.
+    labels_axes : str, optional
+        The same for the label images of :func:`batch` (``labels=``).
     """
 
     max_level: int = 30
@@ -184,6 +190,8 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    axes: str | None = None
+    labels_axes: str | None = None
 
     def __post_init__(self) -> None:
         self.max_level = int(self.max_level)
@@ -217,6 +225,12 @@ class BatchParams:
             raise ValueError(
                 f"axis_order must be one of {AXIS_ORDERS} or None, got {self.axis_order!r}"
             )
+        from napari_usignal3d.imaging.io import check_axes
+
+        if self.axes is not None:
+            self.axes = check_axes(self.axes)
+        if self.labels_axes is not None:
+            self.labels_axes = check_axes(self.labels_axes)
 
     @classmethod
     def from_any(cls, params) -> BatchParams:
@@ -238,8 +252,9 @@ class BatchParams:
         for k in ("signal", "channel", "voxel_size_um"):
             if d[k] is not None:
                 d[k] = list(d[k])
-        if d["axis_order"] is None:  # absent, as in earlier versions' parameter records
-            del d["axis_order"]
+        for k in ("axis_order", "axes", "labels_axes"):
+            if d[k] is None:  # absent, as in earlier versions' parameter records
+                del d[k]
         return d
 
     def key(self) -> str:
@@ -545,32 +560,17 @@ def _check_unique(tasks: list[CellTask]) -> None:
         folders[where] = tk
 
 
-def _image_n_times(path: Path) -> int | None:
-    """Length of the T axis of a TIFF (None without one), from its metadata only.
-
-    The axes are interpreted exactly as :func:`napari_usignal3d.imaging.io.read_image` does, by
-    running its axis mapping on a tiny stand-in array whose axis lengths identify the file's
-    axes (``2 + i`` for axis ``i``, 1 where the file's axis is 1).
-    """
-    import tifffile
-
-    from napari_usignal3d.imaging.io import _canonical_axes
-    from napari_usignal3d.imaging.tiff_checks import capture_tifffile_warnings
+def _image_n_times(path: Path, axes: str | None = None) -> int | None:
+    """Length of the T axis of a TIFF (None without one), from its metadata only, with the
+    axes :func:`napari_usignal3d.imaging.io.read_image` reads it with."""
+    from napari_usignal3d.imaging.io import image_layout
 
     try:
-        # tifffile logs broken page chains; the cell task reports them as its error
-        with capture_tifffile_warnings(), tifffile.TiffFile(path) as tf:
-            s = tf.series[0]
-            axes, shape = s.axes, tuple(s.shape)
-        dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
-        out, out_axes = _canonical_axes(dummy, axes)
+        layout = image_layout(path, axes=axes)
     except Exception:
         # unreadable files become failing tasks (recorded with their error), not a failed plan
         return None
-    if "T" not in out_axes:
-        return None
-    n = out.shape[out_axes.index("T")]
-    return 1 if n == 1 else int(shape[n - 2])
+    return layout.n_timepoints if "T" in layout.axes else None
 
 
 def _fingerprints(files: Iterable[str], progress: bool = False) -> dict[str, dict | None]:
@@ -706,6 +706,7 @@ def _image_signals(task: CellTask, params: BatchParams):
 
     return pipeline.batch_image_signals(
         task.file,
+        axes=params.axes,
         frame=task.frame,
         channels=params.channel,
         surface_channel=params.surface_channel,
@@ -1183,7 +1184,8 @@ def batch(
     out = Path(output_dir)
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
-    tasks = _planned_tasks(inputs, conditions, out)
+    tasks = _planned_tasks(inputs, conditions, out, params.axes)
+    _check_image_inputs(tasks, params)
     labels_skipped = None
     if labels is not None or labels_channel is not None:
         from napari_usignal3d.workflows.label_batches import label_tasks
@@ -1246,14 +1248,42 @@ def batch(
     )
 
 
-def _planned_tasks(inputs, conditions, out: Path) -> list[CellTask]:
+def _planned_tasks(inputs, conditions, out: Path, axes: str | None = None) -> list[CellTask]:
+    import functools
+
     files = collect_inputs(inputs) if inputs is not None else None
     if files is not None:
         # never analyse our own outputs (results folder inside an input folder)
         files = [f for f in files if not f.resolve().is_relative_to(out.resolve())]
         if not files:
             raise ValueError(f"every input lies inside the results folder {out}")
-    return plan_tasks(files, conditions)
+    return plan_tasks(files, conditions, n_times=functools.partial(_image_n_times, axes=axes))
+
+
+def _check_image_inputs(tasks: list[CellTask], params: BatchParams) -> None:
+    """Refuse, before any work, images whose axes are unknown or whose voxel size is.
+
+    A plain 4D stack without axis names is not guessed (``axes=``), and no cell is analysed in
+    voxel units (``voxel_size_um=``); an unreadable file is left to its cell's error record.
+    """
+    from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
+
+    uncalibrated = []
+    for f in dict.fromkeys(t.file for t in tasks if t.kind == "image"):
+        try:
+            layout = image_layout(f, axes=params.axes)
+        except AmbiguousAxesError:
+            raise
+        except ValueError:
+            continue
+        if layout.voxel_size_um is None:
+            uncalibrated.append(f)
+    if uncalibrated and params.voxel_size_um is None:
+        eg = ", ".join(uncalibrated[:3]) + (", ..." if len(uncalibrated) > 3 else "")
+        raise ValueError(
+            f"{len(uncalibrated)} image(s) hold no voxel size ({eg}); nothing was analysed:"
+            " pass voxel_size_um=(dz, dy, dx) in micrometres"
+        )
 
 
 @dataclass

@@ -19,6 +19,11 @@ def run_demo(
     target_vertices: int = 10_000,
     overwrite: bool = False,
     log: Callable[[str], None] | None = None,
+    image: str | os.PathLike | None = None,
+    axes: str | None = None,
+    voxel_size_um=None,
+    surface_channel: int = 0,
+    channels=None,
 ) -> list[Path]:
     """Image -> surface -> intensities -> basis -> spectrum on :func:`data.blebby_cell`.
 
@@ -29,6 +34,11 @@ def run_demo(
     hidden staging folder first and moved into place at the end, so a killed run leaves no
     incomplete set; the next run removes what it left behind.
 
+    ``image`` runs the same on a TIFF of one cell instead (its first time point): ``axes``,
+    ``voxel_size_um`` as :func:`napari_usignal3d.read_image` (an image without a voxel size
+    or with unknown axes is refused before any work), the channel ``surface_channel``
+    segmented and ``channels`` measured (default: every channel).
+
     Returns
     -------
     list of Path
@@ -38,10 +48,12 @@ def run_demo(
     ------
     OutputExistsError
         If any of the outputs exists and ``overwrite`` is False.
+    ValueError
+        For an ``image`` without a voxel size (none in the file, no ``voxel_size_um``) or
+        with unknown axes.
     """
     from napari_usignal3d.harmonics.spectra import reconstruction_error
     from napari_usignal3d.stats.plots import plot_spectrum, save_figure
-    from napari_usignal3d.synthetic.sample_data import blebby_cell
     from napari_usignal3d.workflows.image_analysis import analyze_image
 
     out = Path(output_dir)
@@ -49,11 +61,10 @@ def run_demo(
     _refuse_existing(out, overwrite)
     say = log or (lambda s: None)
     t0 = time.perf_counter()
-    image, voxel = blebby_cell()
-    say(
-        f"sample: synthetic blebby cell, 2 channels {image.shape[1:]} voxels of"
-        f" {voxel[0]} x {voxel[1]} x {voxel[2]} um (membrane, polarized reporter)"
-    )
+    if image is None:
+        data, options = _sample(say)
+    else:
+        data, options = _own_image(image, axes, voxel_size_um, surface_channel, channels, say)
     seen: set[str] = set()
 
     def stage(name: str, frac: float) -> None:
@@ -62,22 +73,16 @@ def run_demo(
             say(f"  {name} ...")
 
     result = analyze_image(
-        image,
-        voxel,
-        segmentation_channel=0,
-        channels=[1],
-        channel_names=["reporter"],
-        max_level=max_level,
-        target_vertices=target_vertices,
-        progress=stage,
+        data, max_level=max_level, target_vertices=target_vertices, progress=stage, **options
     )
     spec = result.spectrum
-    err = reconstruction_error(result.basis, result.intensities["reporter"])
+    name = next(iter(result.intensities))
+    err = reconstruction_error(result.basis, result.intensities[name])
     out.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, suffix=".part", dir=out))
     try:
         result.save(staging)
-        fig = plot_spectrum([spec], labels=["reporter"], error_ratio=err)
+        fig = plot_spectrum([spec], labels=[name], error_ratio=err)
         save_figure(fig, staging / "spectrum.png")
         _refuse_existing(out, overwrite)  # the user may have made one meanwhile
         paths = []
@@ -93,11 +98,52 @@ def run_demo(
         f" (resolved up to {s['resolved_level']})"
     )
     say(
-        f"reporter: peak level {s['peak_level']}, median level {s['median_level']},"
+        f"{name}: peak level {s['peak_level']}, median level {s['median_level']},"
         f" FWHM {s['fwhm']:.1f} levels, total energy {s['total_energy']:.3g}"
         f" ({time.perf_counter() - t0:.1f} s)"
     )
     return paths
+
+
+def _sample(say) -> tuple:
+    """The built-in blebby cell and how the demo analyses it."""
+    from napari_usignal3d.synthetic.sample_data import blebby_cell
+
+    image, voxel = blebby_cell()
+    say(
+        f"sample: synthetic blebby cell, 2 channels {image.shape[1:]} voxels of"
+        f" {voxel[0]} x {voxel[1]} x {voxel[2]} um (membrane, polarized reporter)"
+    )
+    return image, {
+        "voxel_size_um": voxel,
+        "segmentation_channel": 0,
+        "channels": [1],
+        "channel_names": ["reporter"],
+    }
+
+
+def _own_image(path, axes, voxel_size_um, surface_channel: int, channels, say) -> tuple:
+    """A TIFF of the user's: its layout checked from the metadata before it is read."""
+    from napari_usignal3d.imaging.io import image_layout, read_image
+
+    layout = image_layout(path, axes=axes)
+    if layout.voxel_size_um is None and voxel_size_um is None:
+        raise ValueError(
+            f"{path} holds no voxel size; nothing was analysed: pass voxel_size_um=(dz, dy, dx)"
+            " in micrometres"
+        )
+    img = read_image(path, voxel_size_um=voxel_size_um, axes=axes)
+    say(
+        f"image: {path}, axes {img.axes} {img.data.shape}, voxel"
+        f" {' x '.join(f'{v:g}' for v in img.voxel_size_um or ())} um"
+        f" ({img.voxel_size_source}); time point 0"
+    )
+    return img, {
+        "voxel_size_um": img.voxel_size_um,
+        "segmentation_channel": surface_channel,
+        "channels": channels,
+        "time_point": 0 if "T" in img.axes else None,
+    }
 
 
 #: The files of a demo, in the order they are moved into place.

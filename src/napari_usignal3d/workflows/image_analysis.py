@@ -409,11 +409,13 @@ def batch_image_signals(
     sampling_radius_um: float = 1.0,
     surface_options: dict | None = None,
     measure: Callable | None = None,
+    axes: str | None = None,
 ) -> tuple[Mesh, dict[int, np.ndarray], dict]:
     """Surface and per-channel intensities of one image file (used by the batch runner).
 
     ``measure`` replaces :func:`~napari_usignal3d.imaging.intensity.measure_intensity_result`
-    (same arguments, returns an ``IntensityResult``).
+    (same arguments, returns an ``IntensityResult``); ``axes`` is that of
+    :func:`~napari_usignal3d.imaging.io.read_image`.
 
     Returns
     -------
@@ -421,7 +423,7 @@ def batch_image_signals(
     signals : dict of channel index to normalised per-vertex intensities
     info : dict (JSON-serialisable): surface diagnostics, voxel size, unreached counts
     """
-    img = read_image(path, voxel_size_um=voxel_size_um)
+    img = read_image(path, voxel_size_um=voxel_size_um, axes=axes)
     stack, vox, _ = _as_channels(img, voxel_size_um, frame)
     chans = _channel_list(stack.shape[0], channels)
     if surface_channel is None:

@@ -197,18 +197,24 @@ def label_objects(labels) -> list[LabelObject]:
     return out
 
 
-def read_labels(path: str | os.PathLike, *, time_point: int = 0) -> np.ndarray:
+def read_labels(
+    path: str | os.PathLike, *, time_point: int = 0, axes: str | None = None
+) -> np.ndarray:
     """A label image from a TIFF: the (Z, Y, X) integer array (of ``time_point`` if it has T).
+
+    ``axes`` names the stored axes of a plain array without metadata (``"TZYX"``), as
+    :func:`napari_usignal3d.read_image`; a plain 4D label stack is not guessed.
 
     Raises
     ------
     ValueError
-        For an unreadable file, or one that is not a 3D integer label image.
+        For an unreadable file, one that is not a 3D integer label image, or a plain 4D
+        stack without ``axes``.
     """
-    return _labels_of(_read_quietly(path), time_point, path)
+    return _labels_of(_read_quietly(path, axes), time_point, path)
 
 
-def _read_quietly(path):
+def _read_quietly(path, axes: str | None = None):
     """:func:`read_image` without calibration warnings: a label image's voxel size is the
     image's business."""
     from napari_usignal3d.imaging.io import read_image
@@ -216,7 +222,7 @@ def _read_quietly(path):
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
-        return read_image(path)
+        return read_image(path, axes=axes)
 
 
 def _labels_of(img, frame: int, path) -> np.ndarray:

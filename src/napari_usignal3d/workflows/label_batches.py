@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from napari_usignal3d.imaging.io import AmbiguousAxesError
 from napari_usignal3d.workflows.label_analysis import (
     _cut_margin,
     _job,
@@ -64,36 +65,33 @@ def labels_path(pattern: str | os.PathLike, image: str | os.PathLike) -> Path:
     return Path(str(pattern).replace("{stem}", _stem(p)).replace("{parent}", str(p.parent)))
 
 
-def _image_grid(path: str) -> tuple[tuple[int, int, int], int | None]:
+def _image_grid(path: str, axes: str | None = None) -> tuple[tuple[int, int, int], int | None]:
     """(Z, Y, X) of an image file and its number of time points, from the metadata only."""
-    import tifffile
+    from napari_usignal3d.imaging.io import image_layout
 
-    from napari_usignal3d.imaging.io import _canonical_axes
-
-    with tifffile.TiffFile(path) as tf:
-        s = tf.series[0]
-        axes, shape = s.axes, tuple(s.shape)
-    # the axis mapping of read_image, run on a stand-in whose lengths name the file's axes
-    dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
-    out, out_axes = _canonical_axes(dummy, axes)
-    size = {a: (1 if n == 1 else shape[n - 2]) for a, n in zip(out_axes, out.shape)}
+    layout = image_layout(path, axes=axes)
+    size = dict(zip(layout.axes, layout.shape))
     if "Z" not in size:
-        raise ValueError(f"{path}: the image has axes {out_axes!r} (no Z): it needs a 3D stack")
+        raise ValueError(f"{path}: the image has axes {layout.axes!r} (no Z): it needs a 3D stack")
     return (size["Z"], size["Y"], size["X"]), size.get("T")
 
 
-def _task_labels(task, cache: dict | None = None) -> np.ndarray:
+def _task_labels(task, params, cache: dict | None = None) -> np.ndarray:
     """The label image of a cell task's time point (from its file or the image's channel)."""
     key = (task.labels, task.file, task.labels_channel, task.frame)
     if cache is not None and key in cache:
         return cache[key]
     if task.labels is not None:
         # a (T, Z, Y, X) label image follows the image's time points; a 3D one serves them all
-        a = _labels_of(_read_quietly(task.labels), task.frame or 0, task.labels)
+        try:
+            img = _read_quietly(task.labels, params.labels_axes)
+        except AmbiguousAxesError as exc:  # the label images have their own option
+            raise AmbiguousAxesError(str(exc).replace("with axes=", "with labels_axes=")) from None
+        a = _labels_of(img, task.frame or 0, task.labels)
     else:
         from napari_usignal3d.imaging.io import as_stack
 
-        img = _read_quietly(task.file)
+        img = _read_quietly(task.file, params.axes)
         if "C" not in img.axes or not -img.n_channels <= task.labels_channel < img.n_channels:
             raise ValueError(
                 f"{task.file}: no channel {task.labels_channel} to read the labels from (the"
@@ -178,9 +176,9 @@ def label_tasks(
     for t in tasks:
         lab = str(labels_path(labels, t.file)) if labels is not None else None
         base = dataclasses.replace(t, labels=lab, labels_channel=labels_channel)
-        grid, _ = _image_grid(t.file)
+        grid, _ = _image_grid(t.file, params.axes)
         try:
-            arr = _task_labels(base, cache)
+            arr = _task_labels(base, params, cache)
         except ValueError as exc:
             if "holds no object" not in str(exc):
                 raise
@@ -228,9 +226,9 @@ def label_signals(task, params):
     from napari_usignal3d.imaging.io import read_image
     from napari_usignal3d.workflows.image_analysis import _as_channels, _channel_list
 
-    img = read_image(task.file, voxel_size_um=params.voxel_size_um)
+    img = read_image(task.file, voxel_size_um=params.voxel_size_um, axes=params.axes)
     stack, vox, _ = _as_channels(img, params.voxel_size_um, task.frame)
-    labels = _task_labels(task)
+    labels = _task_labels(task, params)
     if labels.shape != stack.shape[1:]:
         raise ValueError(
             f"the label image has shape {labels.shape} but the image grid is {stack.shape[1:]}"
