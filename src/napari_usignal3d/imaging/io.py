@@ -254,6 +254,11 @@ def _canonical_axes(
 ) -> tuple[np.ndarray, str]:
     """``data`` transposed to canonical axes; ``shape``: the file's, for messages."""
     axes = axes.upper()
+    # an unnamed axis of length 1 says nothing: (1, Z, Y, X) is one stack whatever it was
+    keep = [i for i, a in enumerate(axes) if not (a in _UNKNOWN_AXES and data.shape[i] == 1)]
+    if len(keep) < len(axes):
+        data = data.reshape([data.shape[i] for i in keep])
+        axes = "".join(axes[i] for i in keep)
     unknown = [a for a in axes if a in _UNKNOWN_AXES]
     if len(unknown) > 1:
         # (C, Z, Y, X) or (T, Z, Y, X)? Guessing time made 60 "time points" of 2 planes.
