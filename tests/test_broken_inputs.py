@@ -329,10 +329,16 @@ def test_unreadable_mesh_files_name_the_file(files, name):
 
 
 def test_mesh_file_problems_name_the_file(files):
+    # read as they are, the defects reported; refused by the steps that need more
+    with pytest.warns(us.MeshDefectWarning, match="(?s)open.ply: read with defects.*not closed"):
+        m = us.load_mesh(files / "open.ply")
+    assert not m.report.is_closed
     with pytest.raises(us.MeshError, match="(?s)open.ply.*not closed"):
-        us.load_mesh(files / "open.ply")
-    with pytest.raises(us.MeshError, match="(?s)nan.ply.*NaN"):
+        us.load_mesh(files / "open.ply", validate="strict")
+    with pytest.warns(us.MeshDefectWarning, match="(?s)nan.ply.*NaN.*no basis can use it"):
         us.load_mesh(files / "nan.ply")
+    with pytest.raises(us.MeshError, match="(?s)nan.ply.*NaN"):
+        us.load_mesh(files / "nan.ply", validate="manifold")
     m = us.load_mesh(files / "nan.ply", validate="none")
     assert m.report.n_nonfinite_vertices == 2
 

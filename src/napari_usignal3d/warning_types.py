@@ -79,7 +79,7 @@ class MeshRepairWarning(USignal3DWarning):
 
 
 class MeshDefectWarning(USignal3DWarning):
-    """The robust Laplacian accepted a mesh defect (a small hole, a non-manifold edge, ...)."""
+    """A mesh has a defect (a small hole, a non-manifold edge, ...), read or used as it is."""
 
     code = "mesh_defect"
 

@@ -32,7 +32,7 @@ from napari_usignal3d.atomic_files import atomic_path
 from napari_usignal3d.mesh import formats
 from napari_usignal3d.mesh.container import Mesh, MeshError
 from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION, read_ushape3d_surface
-from napari_usignal3d.warning_types import AxisOrderWarning, FileFormatWarning
+from napari_usignal3d.warning_types import AxisOrderWarning, FileFormatWarning, MeshDefectWarning
 
 __all__ = [
     "load_mesh",
@@ -244,20 +244,29 @@ def _read_raw(path: Path, ext: str) -> tuple[formats.RawMesh, str | None]:
 def load_mesh(
     path: str | os.PathLike,
     *,
-    validate: str = "strict",
+    validate: str = "report",
     axis_order: str | None = None,
     voxel_size_um: npt.ArrayLike | None = None,
 ) -> Mesh:
-    """Read a triangle mesh and its per-vertex scalars.
+    """Read a triangle mesh and its per-vertex scalars, defects and all.
+
+    Reading never refuses a mesh it can parse: holes, non-manifold edges or vertices, several
+    components, degenerate faces are listed in ``mesh.report`` and in one
+    :class:`~napari_usignal3d.warning_types.MeshDefectWarning`, which says whether the robust
+    Laplacian accepts the mesh as it is.  Refusing is the job of the step that needs a
+    property: :func:`~napari_usignal3d.compute_basis` with ``laplacian="cotan"`` refuses a
+    defective mesh and names ``laplacian="robust"`` / ``"auto"`` when they work.
 
     Parameters
     ----------
     path : str or Path
         ``.ply``, ``.obj``, ``.off``, ``.stl``, ``.vtk`` or ``.vtu`` (columns (x, y, z)
         micrometres, as every tool writes them), or a u-shape3D ``surface_<c>_<t>.mat``.
-    validate : {"strict", "manifold", "none"}
-        Passed to :class:`Mesh`.  Whatever the choice, the faces are re-oriented when they are
-        inconsistent or point inward (with a warning and a line in ``mesh.report.fixes``).
+    validate : {"report", "strict", "manifold", "none"}
+        ``"report"`` (default): read it as it is and warn about its defects.  ``"strict"`` and
+        ``"manifold"`` refuse what :class:`Mesh` refuses with them; ``"none"`` reads without
+        a word.  Except with ``"none"``, the faces are re-oriented when they are inconsistent
+        or point inward (with a warning and a line in ``mesh.report.fixes``).
     axis_order : {"xyz", "zyx"}, optional
         The order of the file's coordinate columns.  Default: what the file declares (files
         written by :func:`save_mesh` do), else ``"xyz"``.  ``"zyx"`` reads files whose
@@ -278,10 +287,17 @@ def load_mesh(
     MeshReadError
         If the file is missing, unreadable, truncated or holds no triangles.
     MeshError
-        If the mesh fails ``validate`` (the message names the file).
+        If the mesh fails ``validate="strict"`` or ``"manifold"`` (the message names the file).
+
+    Warns
+    -----
+    MeshDefectWarning
+        ``validate="report"``: the defects found, and what accepts or repairs them.
     """
     path = Path(path)
     ext = path.suffix.lower()
+    if validate not in VALIDATE_MODES:
+        raise ValueError(f"validate must be one of {VALIDATE_MODES}, got {validate!r}")
     if axis_order is not None and axis_order not in AXIS_ORDERS:
         raise ValueError(f"axis_order must be 'xyz' or 'zyx', got {axis_order!r}")
     if not path.exists():
@@ -303,13 +319,39 @@ def load_mesh(
         raise MeshReadError(f"{path}: the file holds no triangles")
     try:
         mesh = Mesh(verts, faces, values, validate="none", name=path.stem)
-        if validate != "none":
+        if validate in ("strict", "manifold"):
             mesh._validate(validate, label=str(path))
-        elif np.all(np.isfinite(mesh.vertices)):
+        elif validate == "report" and np.all(np.isfinite(mesh.vertices)):
             mesh._fix_orientation(str(path))
     except MeshError as exc:
         raise MeshError(f"{path}: {exc}") from exc
+    if validate == "report" and not mesh.report.ok:
+        warnings.warn(_defects_message(path, mesh.report), MeshDefectWarning, stacklevel=2)
     return mesh
+
+
+#: ``validate=`` of :func:`load_mesh`
+VALIDATE_MODES = ("report", "strict", "manifold", "none")
+
+
+def _defects_message(path: Path, rep) -> str:
+    """What a mesh read with defects has, and which step accepts or repairs it."""
+    found = "; ".join(rep.problems)
+    if rep.n_nonfinite_vertices:
+        what = "no basis can use it: remove or fix those vertices"
+    elif not rep.robust_problems:
+        what = (
+            "the cotangent basis refuses it, the robust Laplacian accepts it as it is:"
+            ' compute_basis(..., laplacian="robust") or laplacian="auto"; or repair it with'
+            " us.repair_mesh(mesh)"
+        )
+    else:
+        what = (
+            "neither Laplacian accepts it as it is ("
+            + "; ".join(rep.robust_problems)
+            + "): repair it with us.repair_mesh(mesh)"
+        )
+    return f"{path}: read with defects: {found}; {what}"
 
 
 def _load_file(path: Path, ext: str, axis_order: str | None):

@@ -433,8 +433,8 @@ class MeshReport:
         lines = [
             f"{self.n_vertices} vertices, {self.n_faces} faces, {self.n_components} component(s),"
             f" genus {self.genus if self.genus is not None else 'n/a'},"
-            f" area {self.area:.6g}"
-            + (f", volume {self.volume:.6g}" if self.volume is not None else "")
+            f" area {self.area:.6g} um^2"
+            + (f", volume {self.volume:.6g} um^3" if self.volume is not None else "")
         ]
         lines += [f"  fixed: {x}" for x in self.fixes]
         lines += [f"  problem: {p}" for p in self.problems] or ["  closed oriented 2-manifold: ok"]
