@@ -195,10 +195,13 @@ def test_table_checks(basis):
     df = _population(basis, 3, 3)
     with pytest.raises(ValueError, match="lacks the columns"):
         an.compare_groups(df.drop(columns="density"))
-    two = pd.concat([df, df.assign(channel="1")])
+    two = pd.concat([df, df.assign(signal="1")])
     with pytest.raises(ValueError, match="several channels"):
         an.compare_groups(two)
     assert an.compare_groups(two, channel="1").curves["A"].n == 3
+    # tables of earlier versions name the signal column "channel"
+    old = two.rename(columns={"signal": "channel"})
+    assert an.compare_groups(old, channel="1").curves["A"].n == 3
     with pytest.raises(ValueError, match="name the two"):
         an.compare_groups(pd.concat([df, df.assign(condition="C")]))
 

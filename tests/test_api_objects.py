@@ -40,9 +40,10 @@ def test_parameter_objects_and_keywords_give_the_same_surface(small_sphere):
 
 
 def test_every_keyword_maps_onto_one_field():
-    # the 18 stage keywords of surface_from_image (besides image, voxel size, channel, time
+    # the 21 stage keywords of surface_from_image (besides image, voxel size, channel, time
     # point and mask) belong to exactly one parameter class each
-    assert len(SURFACE_KEYWORDS) == 18
+    assert len(SURFACE_KEYWORDS) == 21
+    assert SURFACE_KEYWORDS["topology"] == ("meshing", "topology")
     assert SURFACE_KEYWORDS["mesh_smoothing_iterations"] == ("meshing", "smoothing_iterations")
     assert SURFACE_KEYWORDS["deconvolution"] == ("deconvolution", "method")
     assert SURFACE_KEYWORDS["gamma"] == ("segmentation", "gamma")

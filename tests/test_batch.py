@@ -86,7 +86,7 @@ def test_batch_on_local_cluster_writes_tables(dataset, client, tmp_path):
     assert list(spectra.columns[: len(SPECTRA_COLUMNS)]) == SPECTRA_COLUMNS
     assert len(spectra) == 6 * (L + 1)
     assert sorted(spectra["condition"].unique()) == ["A", "B"]
-    assert set(spectra["channel"]) == {"signal"}
+    assert set(spectra["signal"]) == {"signal"}
     assert (out / "spectra.parquet").exists() and (out / "spectra.csv").exists()
     assert list(summary.columns) == SUMMARY_COLUMNS
     assert len(summary) == 6
@@ -357,7 +357,7 @@ def test_image_inputs_time_lapse(tmp_path):
     assert res.n_failed == 0, res.errors["error"].tolist()
     got = sorted(zip(res.summary["cell"], res.summary["time"]))
     assert got == [("drop", 0), ("drop", 1), ("still", 0)]
-    assert set(res.summary["channel"]) == {"0"} and set(res.summary["condition"]) == {"droplets"}
+    assert set(res.summary["signal"]) == {"0"} and set(res.summary["condition"]) == {"droplets"}
     assert (res.summary["area_um2"] > 100).all()
     # the surface's quality columns: a droplet is one closed ball
     assert (res.summary["genus"] == 0).all() and (res.summary["sphericity"] > 0.8).all()

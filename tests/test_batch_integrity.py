@@ -57,7 +57,7 @@ def test_channel_names_that_sanitise_alike_keep_their_own_files(tmp_path):
     m, u = cell_mesh(0, 1)
     us.save_mesh(tmp_path / "c.vtu", m, {"GFP 1": u, "GFP_1": u[::-1].copy()})
     res = _run(tmp_path / "c.vtu", tmp_path / "res")
-    assert sorted(res.summary["channel"]) == ["GFP 1", "GFP_1"]
+    assert sorted(res.summary["signal"]) == ["GFP 1", "GFP_1"]
     assert res.summary["total_energy"].nunique() == 2
     folder = tmp_path / "res" / "cells" / tmp_path.name / "c" / "t0000"
     assert len(list(folder.glob("spectrum_*.csv"))) == 2

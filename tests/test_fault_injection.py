@@ -253,7 +253,7 @@ class Campaign:
         assert set(keys) == self.expected, (self.expected ^ set(keys), errors, self.last_err)
         spectra = pd.read_csv(self.out / "spectra.csv")
         assert len(spectra) == N_CELLS * (L + 1)
-        assert not spectra.duplicated(["condition", "cell", "time", "channel", "level"]).any()
+        assert not spectra.duplicated(["condition", "cell", "time", "signal", "level"]).any()
         snap = self._snapshot(self.out)
         assert snap.keys() == self.clean.keys()
         differ = [k for k in snap if snap[k] != self.clean[k]]

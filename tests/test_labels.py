@@ -335,13 +335,13 @@ def test_cli_batch_with_a_labels_pattern(field, tmp_path, capsys):
     assert sorted(skipped["label"]) == sorted(truth.labels[truth.on_border].tolist())
     assert set(skipped["reason"]) == {"border"}
     assert set(summary["cell"]) == {f"field1_label{k}" for k in inner}
-    assert list(spectra.columns[:5]) == ["cell", "condition", "time", "label", "channel"]
+    assert list(spectra.columns[:5]) == ["cell", "condition", "time", "label", "signal"]
     assert len(spectra) == len(inner) * 2 * (L + 1)
     # the batch computes what the API computes
     with pytest.warns(us.BorderContactWarning):
         api = us.analyze_labels(image, labels, voxel_size_um=vox, max_level=L, workers=1)
     for row in summary.itertuples():
-        expect = api.table.set_index("label").loc[row.label, f"c{row.channel}_total_energy"]
+        expect = api.table.set_index("label").loc[row.label, f"c{row.signal}_total_energy"]
         assert row.total_energy == pytest.approx(expect, rel=1e-9)
     # resume: nothing recomputed; a changed label image recomputes its labels
     assert _cli(*args) == 0
@@ -368,7 +368,7 @@ def test_labels_channel_conditions_and_dask(field, tmp_path):
     )  # fmt: skip
     assert by_channel.n_computed == 6 and by_channel.labels_skipped.empty
     s1 = by_channel.summary
-    assert set(s1["condition"]) == {"treated"} and set(s1["channel"]) == {"0", "1"}
+    assert set(s1["condition"]) == {"treated"} and set(s1["signal"]) == {"0", "1"}
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
     ) as cluster, distributed.Client(cluster) as client:  # fmt: skip
@@ -515,7 +515,7 @@ def test_time_lapse_labels_follow_the_frames(field, tmp_path):
                    output_dir=tmp_path / "o", workers=1, progress=False,
                    labels="{parent}/{stem}_labels.tif")  # fmt: skip
     assert (res.n_total, res.n_failed) == (4, 0)
-    s = res.summary.set_index(["label", "channel", "time"])["total_energy"]
+    s = res.summary.set_index(["label", "signal", "time"])["total_energy"]
     for k in inner:  # the same nucleus, moved: the same spectrum
         for ch in ("0", "1"):
             assert s.loc[(k, ch, 1)] == pytest.approx(s.loc[(k, ch, 0)], rel=1e-9)

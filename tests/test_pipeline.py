@@ -71,11 +71,18 @@ def test_analyze_image_on_the_blebby_cell(blebby, tmp_path):
     assert quality["n_components_removed"] >= 0
 
     paths = res.save(tmp_path / "cell")
-    assert set(paths) == {"mesh", "spectrum", "parameters"}
+    assert set(paths) == {"mesh", "spectrum", "provenance", "parameters"}
+    record = json.loads(paths["parameters"].read_text())
+    side = json.loads(paths["provenance"].read_text())
+    assert side["version"] == us.__version__ and side["mask"] == "segmented cell"
+    assert side["sampling_radius_um"] == 0.5 and side["max_level"] == 8
+    assert side["intensity_convention"] == "paper" and side["voxel_size_um"] == list(vox)
+    assert record["summary"]["mesh"]["resolved_level"] == record["info"]["resolved_level"]
+    assert record["summary"]["reporter"]["resolved_level"] == record["info"]["resolved_level"]
     back = us.load_mesh(paths["mesh"])
     np.testing.assert_allclose(back.values["reporter"], rep, rtol=1e-6)
     table = pd.read_csv(paths["spectrum"])
-    assert set(table["channel"]) == {"membrane", "reporter"} and len(table) == 18
+    assert set(table["signal"]) == {"membrane", "reporter"} and len(table) == 18
     record = json.loads(paths["parameters"].read_text())
     assert record["version"] == us.__version__
     assert record["parameters"]["max_level"] == 8

@@ -151,8 +151,9 @@ def test_cli_batch_reads_a_plain_czyx_stack_with_axes_and_refuses_it_without(
     spectra, summary = us.read_results(out)
     assert len(summary[["cell", "time"]].drop_duplicates()) == 1  # one cell, both channels
     assert sorted(summary["signal"]) == ["0", "1"]
-    rc = main([*base[:2], "-o", str(tmp_path / "r2"), "--axes", "CZQX"])
-    assert rc == 2 and "at most once" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # argparse refuses it: usage and one line
+        main([*base[:2], "-o", str(tmp_path / "r2"), "--axes", "CZQX"])
+    assert exc.value.code == 2 and "at most once" in capsys.readouterr().err
 
 
 def test_a_plain_4d_label_stack_is_refused_naming_the_labels_option(cell, files, tmp_path, capsys):

@@ -223,7 +223,11 @@ def _cmd_spectrum(args) -> int:
         mesh, args.max_level, args.laplacian, cache=args.cache, workers=args.workers
     )
     spec = spectrum(basis, mesh.values[name], name=name)
-    spec.to_csv(out, overwrite=args.overwrite)
+    # the values came with the mesh: how they were measured is not known here
+    spec.to_csv(
+        out, overwrite=args.overwrite, input=str(args.mesh), laplacian=basis.laplacian,
+        n_vertices=mesh.n_vertices,
+    )  # fmt: skip
     s = spec.summary()
     print(
         f"{out}: peak level {s['peak_level']}, median level {s['median_level']},"

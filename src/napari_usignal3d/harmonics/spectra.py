@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -180,12 +181,31 @@ class Spectrum:
             df.insert(0, "signal", self.name)
         return df
 
-    def to_csv(self, path: str | os.PathLike, *, overwrite: bool = False) -> None:
-        """Write :meth:`to_frame` as CSV, atomically."""
+    def to_csv(
+        self, path: str | os.PathLike, *, overwrite: bool = False, **provenance: Any
+    ) -> None:
+        """Write :meth:`to_frame` as CSV, atomically, with its provenance sidecar.
+
+        ``<path>.json`` (:func:`napari_usignal3d.provenance.write_provenance`) records the
+        package version, ``max_level`` and ``resolved_level``; ``provenance`` adds what the
+        caller knows of how the signal was measured (``mask``, ``intensity_convention``,
+        ``sampling_radius_um``, ``voxel_size_um``: None when not given) and anything else.
+        """
         from napari_usignal3d.atomic_files import atomic_path
+        from napari_usignal3d.provenance import PROVENANCE_KEYS, write_provenance
 
         with atomic_path(path, overwrite=overwrite) as tmp:
             self.to_frame().to_csv(tmp, index=False)
+        known = {k: provenance.pop(k, None) for k in PROVENANCE_KEYS if k != "max_level"}
+        write_provenance(
+            path,
+            kind="spectrum",
+            max_level=self.max_level,
+            signal=self.name,
+            resolved_level=self.resolved_level,
+            **known,
+            **provenance,
+        )
 
 
 def median_level(density: np.ndarray):

@@ -105,6 +105,13 @@ class IntensityInfo:
     n_zero : int
         ``positive_only``: vertices whose cell voxels in reach were all at or below the
         background; they got 0 (the original code gives NaN there).
+    mask_voxels : int or None
+        Voxels of the cell mask the values were sampled in; None when no mask was given
+        (every voxel within the radius counted, inside the cell or not).
+    voxel_size_um : (dz, dy, dx) or None
+        The voxel size the radius was measured with (micrometres).
+    normalize : str or None
+        ``"mean"`` or ``"none"`` / None.
     """
 
     n_unreached: int
@@ -118,9 +125,29 @@ class IntensityInfo:
     positive_only: bool = False
     sampling_radius_px: int | None = None
     n_zero: int = 0
+    mask_voxels: int | None = None
+    voxel_size_um: tuple[float, float, float] | None = None
+    normalize: str | None = "mean"
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        d = dict(self.__dict__)
+        if d["voxel_size_um"] is not None:
+            d["voxel_size_um"] = [float(v) for v in d["voxel_size_um"]]
+        return d
+
+    @property
+    def how(self) -> str:
+        """How the values were measured, in one line (for a layer, a table, a log)."""
+        where = (
+            f"in a {self.mask_voxels}-voxel cell mask"
+            if self.mask_voxels is not None
+            else "without a cell mask (every voxel within reach)"
+        )
+        return (
+            f"{self.convention} convention, mean of the voxels within {self.sampling_radius_um:g}"
+            f" um {where}, background {self.background_mode} ({self.background:.4g}),"
+            f" normalized {self.normalize or 'none'}"
+        )
 
 
 def _background_mode(background, convention: str) -> str:
@@ -388,6 +415,8 @@ def _measure(
     img, msk, verts, vox, r = _checked(
         image, mesh, mask, voxel_size_um, sampling_radius_um, normalize
     )
+    mask_voxels = None if mask is None else int(np.count_nonzero(msk))
+    vox_um = tuple(float(v) for v in vox)
     r_px = None
     reach = r  # radius in the units of the measured grid
     if convention == "u-signal3d":
@@ -430,6 +459,9 @@ def _measure(
         positive_only=bool(positive_only),
         sampling_radius_px=r_px,
         n_zero=int((reached & ~used).sum()),
+        mask_voxels=mask_voxels,
+        voxel_size_um=vox_um,
+        normalize=normalize,
     )
     return IntensityResult(out, info)
 

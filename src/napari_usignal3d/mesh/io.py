@@ -265,8 +265,8 @@ def load_mesh(
     validate : {"report", "strict", "manifold", "none"}
         ``"report"`` (default): read it as it is and warn about its defects.  ``"strict"`` and
         ``"manifold"`` refuse what :class:`Mesh` refuses with them; ``"none"`` reads without
-        a word.  Except with ``"none"``, the faces are re-oriented when they are inconsistent
-        or point inward (with a warning and a line in ``mesh.report.fixes``).
+        the defects warning.  Whatever the choice, the faces are re-oriented when they are
+        inconsistent or point inward (with a warning and a line in ``mesh.report.fixes``).
     axis_order : {"xyz", "zyx"}, optional
         The order of the file's coordinate columns.  Default: what the file declares (files
         written by :func:`save_mesh` do), else ``"xyz"``.  ``"zyx"`` reads files whose
@@ -321,7 +321,7 @@ def load_mesh(
         mesh = Mesh(verts, faces, values, validate="none", name=path.stem)
         if validate in ("strict", "manifold"):
             mesh._validate(validate, label=str(path))
-        elif validate == "report" and np.all(np.isfinite(mesh.vertices)):
+        elif np.all(np.isfinite(mesh.vertices)):
             mesh._fix_orientation(str(path))
     except MeshError as exc:
         raise MeshError(f"{path}: {exc}") from exc

@@ -156,7 +156,7 @@ class ClusterResult:
 
     Attributes
     ----------
-    index : DataFrame ``condition, cell, time, channel, cluster, pc1, pc2, ...``
+    index : DataFrame ``condition, cell, time, signal, cluster, pc1, pc2, ...``
     pca : PCAResult
     k : chosen number of clusters
     labels : (n,) cluster of each spectrum

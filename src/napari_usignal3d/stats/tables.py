@@ -2,8 +2,9 @@
 rows, the matrix of curves, and the per-cell summary numbers.
 
 The table is the one :func:`napari_usignal3d.batch` writes (columns ``cell, condition, time,
-channel, level, energy, density``; one row per level); tables from other sources work as long
-as they have those columns.  :data:`KEY` names the columns that identify one spectrum.  The
+signal, level, energy, density``; one row per level; ``signal`` is the channel or per-vertex
+field analysed, ``channel`` in files of earlier versions); tables from other sources work as
+long as they have those columns.  :data:`KEY` names the columns that identify one spectrum.  The
 summary numbers (:data:`SUMMARY_METRICS`: median level, peak level, FWHM, AUC, total energy)
 are recomputed from the curves with the definitions of :mod:`napari_usignal3d.harmonics.spectra`.
 """
@@ -24,6 +25,7 @@ __all__ = [
     "SUMMARY_METRICS",
     "KEY",
     "tidy_table",
+    "with_signal_column",
     "spectra_matrix",
     "curve_summaries",
 ]
@@ -37,7 +39,15 @@ def _stats():
 
 
 SUMMARY_METRICS = ("median_level", "peak_level", "fwhm", "auc", "total_energy")
-KEY = ["condition", "cell", "time", "channel"]
+KEY = ["condition", "cell", "time", "signal"]
+
+
+def with_signal_column(spectra: pd.DataFrame) -> pd.DataFrame:
+    """``spectra`` with the analysed quantity in ``signal`` (tables of earlier versions call
+    it ``channel``)."""
+    if "signal" not in spectra.columns and "channel" in spectra.columns:
+        return spectra.rename(columns={"channel": "signal"})
+    return spectra
 
 
 # -- tables -> matrices ---------------------------------------------------------------------
@@ -48,11 +58,12 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     ----------
     records : iterable of dict
         Each with ``cell``, ``condition``, ``spectrum`` (a :class:`~napari_usignal3d.Spectrum`)
-        and optionally ``time`` (default 0) and ``channel`` (default ``"0"``).
+        and optionally ``time`` (default 0) and ``signal`` (default ``"0"``; ``channel`` is
+        read too).
 
     Returns
     -------
-    DataFrame with the columns of ``spectra.parquet``: cell, condition, time, channel, level,
+    DataFrame with the columns of ``spectra.parquet``: cell, condition, time, signal, level,
     energy, density.
     """
     import pandas as pd
@@ -66,7 +77,7 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
                     "cell": str(r["cell"]),
                     "condition": str(r["condition"]),
                     "time": int(r.get("time", 0)),
-                    "channel": str(r.get("channel", "0")),
+                    "signal": str(r.get("signal", r.get("channel", "0"))),
                     "level": sp.levels,
                     "energy": sp.level_energy,
                     "density": sp.density,
@@ -79,6 +90,7 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
 
 
 def _check_table(spectra, value: str) -> None:
+    spectra = with_signal_column(spectra)
     need = set(KEY) | {"level", value}
     missing = sorted(need - set(spectra.columns))
     if missing:
@@ -91,18 +103,21 @@ def _check_table(spectra, value: str) -> None:
 
 
 def _select(spectra, *, channel=None, time=None, conditions=None):
-    df = spectra.copy()
-    for c in ("cell", "condition", "channel"):
+    """Rows of one signal (``channel``: a value of the ``signal`` column), time, conditions."""
+    df = with_signal_column(spectra).copy()
+    for c in ("cell", "condition", "signal"):
         df[c] = df[c].astype(str)
-    chans = sorted(df["channel"].unique())
+    chans = sorted(df["signal"].unique())
     if channel is None:
         if len(chans) > 1:
-            raise ValueError(f"the table holds several channels {chans}; pick one with channel=")
+            raise ValueError(
+                f"the table holds several channels (signals) {chans}; pick one with channel="
+            )
     else:
         channel = str(channel)
         if channel not in chans:
-            raise ValueError(f"no channel {channel!r} in the table; it has {chans}")
-        df = df[df["channel"] == channel]
+            raise ValueError(f"no channel (signal) {channel!r} in the table; it has {chans}")
+        df = df[df["signal"] == channel]
     if time is not None and time != "mean":
         times = sorted(df["time"].unique())
         if int(time) not in times:
@@ -131,11 +146,12 @@ def spectra_matrix(
     Parameters
     ----------
     spectra : pandas.DataFrame
-        Tidy table (``cell, condition, time, channel, level, <value>``).
+        Tidy table (``cell, condition, time, signal, level, <value>``).
     value : str
         Column to use (``"density"`` or ``"energy"``).
     channel, time : optional
-        Keep one channel / one time point.  With several channels ``channel`` is required.
+        Keep one signal (a value of the ``signal`` column: the channel or field analysed) /
+        one time point.  With several signals ``channel`` is required.
     conditions : sequence of str, optional
         Keep these conditions.
     average_time : bool
@@ -143,10 +159,11 @@ def spectra_matrix(
 
     Returns
     -------
-    index : DataFrame with ``condition, cell, time, channel`` (one row per spectrum)
+    index : DataFrame with ``condition, cell, time, signal`` (one row per spectrum)
     levels : (L+1,) int array
     X : (n, L+1) float array
     """
+    spectra = with_signal_column(spectra)
     _check_table(spectra, value)
     df = _select(spectra, channel=channel, time=time, conditions=conditions)
     if len(df) == 0:
@@ -159,7 +176,7 @@ def spectra_matrix(
             " spectra computed with one max_level"
         )
     if average_time:
-        wide = wide.groupby(level=["condition", "cell", "channel"]).mean()
+        wide = wide.groupby(level=["condition", "cell", "signal"]).mean()
         index = wide.index.to_frame(index=False)
         index.insert(2, "time", -1)
         index = index[KEY]

@@ -65,7 +65,7 @@ def spectrogram(
     return Spectrogram(
         str(cell),
         conds[0],
-        str(index["channel"].iloc[0]),
+        str(index["signal"].iloc[0]),
         index["time"].to_numpy()[order],
         levels,
         X[order].T,

@@ -21,7 +21,8 @@ Only ``complete.json`` makes a cell count as finished, and it is written after e
 the finished cells (resumable) after verifying them: the checksums of their outputs and of the
 marker itself, and the content hash of their input.  Damaged or changed cells are recomputed
 (and the run says so).  At the end the tidy tables ``spectra.parquet``/``.csv`` (columns cell,
-condition, time, channel, level, energy, density, ...) and ``summary.parquet``/``.csv`` (one
+condition, time, signal, level, energy, density, ...; ``signal`` is the image channel or the
+mesh's per-vertex field) and ``summary.parquet``/``.csv`` (one
 row per cell, time and channel), ``errors.json``/``.csv`` and ``batch.json`` are written in the
 results folder.  The tables are regenerated on every run from every verified finished cell of
 the folder: those of this run's inputs and those earlier runs left there.
@@ -95,13 +96,13 @@ __all__ = [
 ]
 
 IMAGE_EXTENSIONS = (".tif", ".tiff")
-SPECTRA_COLUMNS = ["cell", "condition", "time", "label", "channel", "level", "energy", "density"]
+SPECTRA_COLUMNS = ["cell", "condition", "time", "label", "signal", "level", "energy", "density"]
 SUMMARY_COLUMNS = [
     "cell",
     "condition",
     "time",
     "label",
-    "channel",
+    "signal",
     "peak_level",
     "fwhm",
     "median_level",
@@ -964,7 +965,7 @@ def _write_spectrum(folder: Path, fname: str, task: CellTask, basis, ch, values)
             "condition": task.condition,
             "time": task.time,
             "label": pd.array([task.label] * len(df), dtype="Int64"),
-            "channel": str(ch),
+            "signal": str(ch),
         },
         index=df.index,
     )
@@ -982,9 +983,9 @@ class BatchResult:
     ----------
     output_dir : Path
     spectra : pandas.DataFrame
-        Tidy table, one row per (cell, condition, time, channel, level).
+        Tidy table, one row per (cell, condition, time, signal, level).
     summary : pandas.DataFrame
-        One row per (cell, condition, time, channel).
+        One row per (cell, condition, time, signal).
     errors : pandas.DataFrame
         One row per failed cell task of this run (file, error_type, error, traceback), and
         one per damaged cell of an earlier run that this run's inputs do not name.
@@ -1214,18 +1215,20 @@ def batch(
         raise
     finally:
         errors = [r for r in records if r["status"] != "ok"]
-        _write_errors(out, errors + plan.damaged_earlier)
+        _write_errors(out, errors + plan.damaged_earlier, batch_provenance(params, labels_skipped))
         _write_batch_json(out, params, tasks, plan, records, errors, interrupted, t0)
     for e in errors + plan.damaged_earlier:
         log(f"failed: {e['key']} ({e['file']}): {e['error_type']}: {e['error']}")
     spectra, summary, left_out = _collect(tasks + plan.earlier, params, out, verified=True)
     for t, why in left_out:
         log(f"left out of the tables: {t.key}: {why}; re-run to recompute it")
-    written = write_tables(out, spectra, summary)
+    written = write_tables(out, spectra, summary, batch_provenance(params, labels_skipped))
     if labels_skipped is not None:
         from napari_usignal3d.workflows.label_batches import write_skipped
 
-        labels_skipped, written["skipped.csv"] = write_skipped(out, labels_skipped, log)
+        labels_skipped, written["skipped.csv"] = write_skipped(
+            out, labels_skipped, log, batch_provenance(params, labels_skipped)
+        )
     warning_cells = _warning_cells(summary, records)
     for line in _warning_lines(warning_cells, summary):
         log(line)
@@ -1585,13 +1588,16 @@ def _run_cells(plan: _RunPlan, params, out, records, progress, cell_options, cli
 _ERROR_COLUMNS = ["key", "cell", "condition", "time", "file", "error_type", "error", "traceback"]
 
 
-def _write_errors(out: Path, errors: list[dict]) -> None:
+def _write_errors(out: Path, errors: list[dict], provenance: dict) -> None:
     import pandas as pd
+
+    from napari_usignal3d.provenance import write_provenance
 
     rows = [{k: e.get(k) for k in _ERROR_COLUMNS} for e in errors]
     _write_json(out / "errors.json", {"errors": rows})
     with atomic_path(out / "errors.csv", overwrite=True) as tmp:
         pd.DataFrame(rows, columns=_ERROR_COLUMNS).to_csv(tmp, index=False)
+    write_provenance(out / "errors.csv", kind="batch errors", **provenance)
 
 
 def collect_tables(tasks: Iterable[CellTask], params: BatchParams, output_dir):
@@ -1612,6 +1618,8 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
     import io
 
     import pandas as pd
+
+    from napari_usignal3d.stats.tables import with_signal_column
 
     frames, rows, left_out = [], [], []
     for t in tasks:
@@ -1636,11 +1644,11 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
             left_out.append((t, str(exc)))
             continue
         for ch, s in rec["channels"].items():
-            frames.append(
-                pd.read_csv(
-                    io.BytesIO(data[ch]), dtype={"channel": str, "cell": str, "condition": str}
-                )
+            frame = pd.read_csv(
+                io.BytesIO(data[ch]),
+                dtype={"signal": str, "channel": str, "cell": str, "condition": str},
             )
+            frames.append(with_signal_column(frame))  # cells of earlier versions: "channel"
             rows.append(_summary_row(t, rec, ch, s))
     if frames:
         spectra = pd.concat(frames, ignore_index=True)
@@ -1652,13 +1660,13 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
         spectra = pd.DataFrame(columns=SPECTRA_COLUMNS)
     summary = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
     spectra = spectra.sort_values(
-        ["condition", "cell", "time", "channel", "level"], ignore_index=True
+        ["condition", "cell", "time", "signal", "level"], ignore_index=True
     )
-    summary = summary.sort_values(["condition", "cell", "time", "channel"], ignore_index=True)
+    summary = summary.sort_values(["condition", "cell", "time", "signal"], ignore_index=True)
     for df in (spectra, summary):
         df["time"] = df["time"].astype(np.int64)
         df["label"] = df["label"].astype("Int64")
-        for c in ("cell", "condition", "channel"):
+        for c in ("cell", "condition", "signal"):
             df[c] = df[c].astype(str)
     summary["touches_border"] = summary["touches_border"].astype(bool)
     for c in ("genus", "n_components_removed"):  # None for cells of earlier versions
@@ -1677,7 +1685,7 @@ def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
         "condition": t.condition,
         "time": t.time,
         "label": t.label,
-        "channel": ch,
+        "signal": ch,
         "peak_level": s["peak_level"],
         "fwhm": s["fwhm"],
         "median_level": s["median_level"],
@@ -1703,11 +1711,30 @@ def _has_parquet() -> bool:
     return True
 
 
-def write_tables(output_dir, spectra, summary) -> dict:
-    """Write ``spectra``/``summary`` as CSV, and Parquet when pyarrow is installed.
+def batch_provenance(params: BatchParams, labels=None) -> dict:
+    """The provenance sidecar keywords of a batch's tables
+    (:func:`~napari_usignal3d.provenance.write_provenance`)."""
+    return {
+        "mask": "each label" if labels is not None else "segmented cell (images)",
+        "intensity_convention": params.intensity_convention,
+        "sampling_radius_um": params.sampling_radius_um,
+        "max_level": params.max_level,
+        "voxel_size_um": params.voxel_size_um or "from each file",
+        "laplacian": params.laplacian,
+        "params": params.to_dict(),
+        "params_key": params.key(),
+    }
+
+
+def write_tables(output_dir, spectra, summary, provenance: dict | None = None) -> dict:
+    """Write ``spectra``/``summary`` as CSV, and Parquet when pyarrow is installed, each with
+    its provenance sidecar (``spectra.csv.json``, ...) when ``provenance`` is given (the
+    keywords of :func:`~napari_usignal3d.provenance.write_provenance`).
 
     These tables are regenerated from the cell folders on every run, so they are replaced.
     """
+    from napari_usignal3d.provenance import write_provenance
+
     out = Path(output_dir)
     written = {}
     parquet = _has_parquet()
@@ -1718,13 +1745,16 @@ def write_tables(output_dir, spectra, summary) -> dict:
             stacklevel=3,
         )
     for name, df in (("spectra", spectra), ("summary", summary)):
-        with atomic_path(out / f"{name}.csv", overwrite=True) as tmp:
-            df.to_csv(tmp, index=False)
-        written[f"{name}.csv"] = out / f"{name}.csv"
-        if parquet:
-            with atomic_path(out / f"{name}.parquet", overwrite=True) as tmp:
-                df.to_parquet(tmp, index=False)
-            written[f"{name}.parquet"] = out / f"{name}.parquet"
+        paths = [out / f"{name}.csv"] + ([out / f"{name}.parquet"] if parquet else [])
+        for path in paths:
+            with atomic_path(path, overwrite=True) as tmp:
+                if path.suffix == ".csv":
+                    df.to_csv(tmp, index=False)
+                else:
+                    df.to_parquet(tmp, index=False)
+            written[path.name] = path
+            if provenance is not None:
+                write_provenance(path, kind=f"batch {name}", **provenance)
     return written
 
 
@@ -1760,7 +1790,10 @@ def read_results(path: str | os.PathLike):
 
 
 def _typed(df):
-    for c in ("cell", "condition", "channel"):
+    from napari_usignal3d.stats.tables import with_signal_column
+
+    df = with_signal_column(df)  # tables of earlier versions call it "channel"
+    for c in ("cell", "condition", "signal"):
         if c in df.columns:
             df[c] = df[c].astype(str)
     if "label" in df.columns:

@@ -147,7 +147,7 @@ def _own_image(path, axes, voxel_size_um, surface_channel: int, channels, say) -
 
 
 #: The files of a demo, in the order they are moved into place.
-OUTPUTS = ("mesh.ply", "spectrum.csv", "parameters.json", "spectrum.png")
+OUTPUTS = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json", "spectrum.png")
 _STAGING_PREFIX = ".usignal3d-demo-"
 
 

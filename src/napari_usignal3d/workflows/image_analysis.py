@@ -80,28 +80,51 @@ class ImageAnalysis:
         return out
 
     def spectra_frame(self):
-        """One tidy table (pandas) of every channel's spectrum (column ``channel``)."""
+        """One tidy table (pandas) of every channel's spectrum (column ``signal``: the name of
+        the measured channel)."""
         import pandas as pd
 
         frames = []
         for name, s in self.spectra.items():
             df = s.to_frame().drop(columns=["signal"], errors="ignore")
-            df.insert(0, "channel", name)
+            df.insert(0, "signal", name)
             frames.append(df)
         return pd.concat(frames, ignore_index=True)
 
+    def provenance(self) -> dict:
+        """How the spectra were made: the keywords of
+        :func:`~napari_usignal3d.provenance.write_provenance` for the tables written."""
+        p = self.parameters
+        return {
+            "mask": self._mask_name(),
+            "intensity_convention": p.get("intensity_convention"),
+            "sampling_radius_um": p.get("sampling_radius_um"),
+            "max_level": p.get("max_level"),
+            "voxel_size_um": p.get("voxel_size_um"),
+            "laplacian": p.get("laplacian"),
+            "background": p.get("background"),
+            "normalize": p.get("normalize"),
+            "resolved_level": self.info.get("resolved_level"),
+        }
+
+    def _mask_name(self) -> str:
+        return "segmented cell"
+
     def save(self, folder: str | os.PathLike, *, overwrite: bool = False) -> dict[str, Path]:
-        """Write ``mesh.ply`` (with values), ``spectrum.csv`` and ``parameters.json``.
+        """Write ``mesh.ply`` (with values), ``spectrum.csv`` (with its provenance sidecar
+        ``spectrum.csv.json``) and ``parameters.json``.
 
         Every file is written atomically; existing files are refused unless ``overwrite``.
         Returns the paths by kind.
         """
         from napari_usignal3d.mesh.io import save_mesh
+        from napari_usignal3d.provenance import provenance_path, write_provenance
 
         folder = Path(folder)
         paths = {
             "mesh": folder / "mesh.ply",
             "spectrum": folder / "spectrum.csv",
+            "provenance": provenance_path(folder / "spectrum.csv"),
             "parameters": folder / "parameters.json",
         }
         if not overwrite:
@@ -116,6 +139,10 @@ class ImageAnalysis:
         save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
         with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
             self.spectra_frame().to_csv(tmp, index=False)
+        write_provenance(
+            paths["spectrum"], kind="spectra of one cell", parameters_file="parameters.json",
+            **self.provenance(),
+        )  # fmt: skip
         record = {
             "package": "napari-usignal3d",
             "version": __version__,
@@ -313,7 +340,8 @@ def analyze_image(
         "surface": sinfo,
         "intensity": {name: r.info.to_dict() for name, r in measured.items()},
         "seconds": seconds,
-        "resolved_level": basis.resolution.resolved_level,
+        # of the spectra, as their summaries give it (the mesh may resolve higher levels)
+        "resolved_level": min(basis.resolution.resolved_level, int(max_level)),
     }
     return ImageAnalysis(mesh, surf.mask, intensities, basis, spectra, params, info)
 

@@ -79,7 +79,7 @@ TABLE_COLUMNS = [
     "centroid_x_um",
 ]
 SKIPPED_COLUMNS = ["label", "n_voxels", "touches_border", "reason", "message"]
-_SPECTRA_START = ["label", "channel", "level", "energy", "density"]
+_SPECTRA_START = ["label", "signal", "level", "energy", "density"]
 
 # Surface options that a label image makes meaningless: the objects come from the labels
 # (no threshold, no image smoothing) and are meshed on the image grid.
@@ -278,6 +278,9 @@ class LabelResult(ImageAnalysis):
         out[box] = self.mask
         return out
 
+    def _mask_name(self) -> str:
+        return f"label {self.label}"
+
     def layer_name(self, prefix: str = "labels") -> str:
         """Name of its napari layer, e.g. ``"nuclei label 7"``."""
         return label_layer_name(prefix, self.label)
@@ -366,7 +369,7 @@ class LabelsAnalysis:
         ``_fwhm``, ``_auc``, ``_total_energy``.
     spectra : pandas.DataFrame
         Tidy per-level table of every analysed label and channel (columns ``label``,
-        ``channel``, ``level``, ``energy``, ``density``, ...).
+        ``signal`` (the channel's name), ``level``, ``energy``, ``density``, ...).
     skipped : pandas.DataFrame
         One row per label left out: ``label``, ``n_voxels``, ``touches_border``, ``reason``
         (one of :data:`SKIP_REASONS`) and ``message``.
@@ -424,11 +427,12 @@ class LabelsAnalysis:
         """
         from napari_usignal3d._version import __version__
         from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_json
+        from napari_usignal3d.provenance import write_provenance
 
         folder = Path(folder)
         tables = {name: folder / f"{name}.csv" for name in ("table", "spectra", "skipped")}
         subs = {k: folder / _label_folder(k) for k in self.results}
-        per_label = ("mesh.ply", "spectrum.csv", "parameters.json")
+        per_label = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json")
         if not overwrite:
             planned = [*tables.values(), folder / "parameters.json"]
             planned += [d / f for d in subs.values() for f in per_label]
@@ -452,6 +456,7 @@ class LabelsAnalysis:
         for name, path in tables.items():
             with atomic_path(path, overwrite=overwrite) as tmp:
                 getattr(self, name).to_csv(tmp, index=False)
+            write_provenance(path, kind=f"labels {name}", **_labels_provenance(self))
             paths[name] = path
         record = {
             "package": "napari-usignal3d",
@@ -464,6 +469,19 @@ class LabelsAnalysis:
         }
         paths["parameters"] = write_json(marker, record, overwrite=True)
         return paths
+
+
+def _labels_provenance(analysis: LabelsAnalysis) -> dict:
+    p = analysis.parameters
+    return {
+        "mask": "each label",
+        "intensity_convention": p.get("intensity_convention", "paper"),
+        "sampling_radius_um": p.get("sampling_radius_um"),
+        "max_level": p.get("max_level"),
+        "voxel_size_um": p.get("voxel_size_um"),
+        "laplacian": p.get("laplacian"),
+        "parameters_file": "parameters.json",
+    }
 
 
 def _label_folder(label: int) -> str:
@@ -642,7 +660,8 @@ def _object_analysis(job: _ObjectJob, solver_workers) -> LabelResult:
     info["seconds"]["basis"] = time.perf_counter() - t
     spectra = {n: spectrum(basis, r.values, name=n) for n, r in measured.items()}
     info["seconds"]["all"] = time.perf_counter() - t0
-    info["resolved_level"] = basis.resolution.resolved_level
+    # of the spectra, as their summaries give it (the mesh may resolve higher levels)
+    info["resolved_level"] = min(basis.resolution.resolved_level, int(job.max_level))
     return LabelResult(
         mesh=mesh,
         mask=mask,

@@ -274,11 +274,15 @@ def label_signals(task, params):
     return mesh, {c: measured[f"c{c}"].values for c in chans}, info
 
 
-def write_skipped(output_dir, rows: list[dict], log: Callable[[str], None]):
-    """``skipped.csv`` of a batch (regenerated each run) and a one-line summary in ``log``."""
+def write_skipped(
+    output_dir, rows: list[dict], log: Callable[[str], None], provenance: dict | None = None
+):
+    """``skipped.csv`` of a batch (regenerated each run, with its provenance sidecar when
+    ``provenance`` is given) and a one-line summary in ``log``."""
     import pandas as pd
 
     from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.provenance import write_provenance
 
     df = pd.DataFrame(rows, columns=SKIPPED_COLUMNS)
     df["label"] = df["label"].astype("Int64")
@@ -286,6 +290,8 @@ def write_skipped(output_dir, rows: list[dict], log: Callable[[str], None]):
     path = Path(output_dir) / "skipped.csv"
     with atomic_path(path, overwrite=True) as tmp:
         df.to_csv(tmp, index=False)
+    if provenance is not None:
+        write_provenance(path, kind="batch skipped labels", **provenance)
     if len(df):
         why = ", ".join(f"{n} {r}" for r, n in df["reason"].value_counts().items())
         log(f"{len(df)} labels left out ({why}); see {path}")

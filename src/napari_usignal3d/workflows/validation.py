@@ -355,10 +355,20 @@ class _Run:
         return path
 
     def save_frame(self, name: str, df) -> Path:
+        from napari_usignal3d.provenance import write_provenance
+
         path = self.out / name
         with atomic_path(path, overwrite=self.overwrite) as tmp:
             df.to_csv(tmp, index=False)
         self.files.append(path)
+        # synthetic polka-dot patterns on synthetic cells: nothing was measured in an image
+        self.files.append(
+            write_provenance(
+                path, kind="validation", mask=None, intensity_convention=None,
+                sampling_radius_um=None, max_level=None, voxel_size_um=None,
+                overwrite=self.overwrite,
+            )
+        )  # fmt: skip
         return path
 
     def basis(self, mesh: Mesh, max_level: int):
