@@ -390,7 +390,8 @@ def test_labels_channel_conditions_and_dask(field, tmp_path):
 def test_batch_label_errors(field, tmp_path):
     image, labels, vox, _ = field
     img_path, lab_path = _write_field(tmp_path, image, labels)
-    run = lambda **kw: us.batch(img_path, {"max_level": L}, output_dir=tmp_path / "o",  # noqa: E731
+    params = {"max_level": L, "voxel_size_um": vox}
+    run = lambda **kw: us.batch(img_path, params, output_dir=tmp_path / "o",  # noqa: E731
                                 workers=1, progress=False, **kw)  # fmt: skip
     with pytest.raises(ValueError, match="no label image"):
         run(labels=str(tmp_path / "nothere" / "{stem}.tif"))
@@ -401,7 +402,7 @@ def test_batch_label_errors(field, tmp_path):
     with pytest.raises(ValueError, match="labels must be integers"):
         run(labels=tmp_path / "float.tif")
     with pytest.raises(ValueError, match="surface_channel"):
-        us.batch(img_path, {"max_level": L, "surface_channel": 0}, output_dir=tmp_path / "o",
+        us.batch(img_path, {**params, "surface_channel": 0}, output_dir=tmp_path / "o",
                  workers=1, progress=False, labels=lab_path)  # fmt: skip
     # an image whose label image is empty is reported, not an error
     tifffile.imwrite(tmp_path / "empty.tif", np.zeros_like(labels))

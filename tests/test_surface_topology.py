@@ -99,7 +99,9 @@ def test_binary_mask_level_encloses_the_voxel_volume_anisotropic_too():
     for vox in (1.0, (0.6, 0.2, 0.25)):
         res = us.surface_from_image(ball > 0, voxel_size_um=vox, mode="mask")
         assert res.info["mesh"]["level"] == pytest.approx(level)
-        assert res.mesh.volume == pytest.approx(ball.sum() * np.prod(np.broadcast_to(vox, 3)), rel=1e-3)
+        assert res.mesh.volume == pytest.approx(
+            ball.sum() * np.prod(np.broadcast_to(vox, 3)), rel=1e-3
+        )
     # a mask touching the image border is closed half a voxel out, as between voxels
     cut = ball[:, :13]
     with pytest.warns(us.BorderContactWarning):
@@ -149,9 +151,7 @@ def test_every_platynereis_nucleus_is_genus_0_with_its_voxel_volume(vox):
         box = tuple(slice(max(s.start - 3, 0), s.stop + 3) for s in ob.bbox)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", us.BorderContactWarning)
-            res = us.surface_from_image(
-                labels[box], voxel_size_um=vox, mode="mask", label=ob.label
-            )
+            res = us.surface_from_image(labels[box], voxel_size_um=vox, mode="mask", label=ob.label)
         voxel_volume = ob.n_voxels * np.prod(np.broadcast_to(vox, 3))
         rows.append((ob.label, res.mesh.genus, res.mesh.volume / voxel_volume - 1))
     assert len(rows) == 36

@@ -90,7 +90,10 @@ def test_cli_batch_and_demo_refuse_an_uncalibrated_image_in_one_line(files, tmp_
 # -- TIFF layouts ----------------------------------------------------------------------------
 def test_a_plain_4d_stack_is_refused_not_guessed_and_read_with_axes(cell, files):
     img, _ = cell
-    with pytest.raises(AmbiguousAxesError, match=r"plain_czyx.tif stores a 4D array of shape \(2, 30, 64, 64\).*axes='CZYX'"):
+    with pytest.raises(
+        AmbiguousAxesError,
+        match=r"plain_czyx.tif stores a 4D array of shape \(2, 30, 64, 64\).*axes='CZYX'",
+    ):
         us.read_image(files["plain_czyx"])
     with pytest.raises(AmbiguousAxesError):
         image_layout(files["plain_czyx"])

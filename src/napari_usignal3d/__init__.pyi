@@ -22,7 +22,7 @@ from .imaging.intensity import (
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -87,6 +87,7 @@ __all__ = [
     "measure_intensity",
     "measure_intensity_result",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",

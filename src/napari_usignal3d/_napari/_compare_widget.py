@@ -238,8 +238,10 @@ class CompareSpectraWidget(PluginWidget):
     # -- files ------------------------------------------------------------------------------
     def load_table(self, path: str | os.PathLike) -> None:
         """Show a spectrum table read from a CSV file (columns ``level``, ``density``, ...)."""
+        from napari_usignal3d.stats.tables import with_signal_column
+
         try:
-            df = pd.read_csv(path)
+            df = with_signal_column(pd.read_csv(path))  # earlier versions: "channel"
         except (OSError, ValueError) as exc:
             raise ValueError(f"{path}: cannot read the table ({exc})") from exc
         if "name" not in df:

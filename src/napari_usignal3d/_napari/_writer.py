@@ -91,8 +91,16 @@ def spectra_table(meta: dict) -> pd.DataFrame:
 
 def write_spectrum_csv(path: str, data, meta: dict) -> list[str]:
     """Write the layer's spectra (see :func:`spectra_table`) as CSV."""
+    from napari_usignal3d.provenance import write_provenance
+
     table = spectra_table(meta)
     table.insert(0, "layer", meta.get("name", ""))
     with atomic_path(path, overwrite=True) as tmp:
         table.to_csv(tmp, index=False)
+    # how each signal was measured is the layer's (its metadata), not known here
+    write_provenance(
+        path, kind="napari layer spectra", mask=None, intensity_convention=None,
+        sampling_radius_um=None, max_level=int(table["level"].max()), voxel_size_um=None,
+        layer=meta.get("name", ""), signals=sorted(table["signal"].astype(str).unique()),
+    )  # fmt: skip
     return [str(path)]

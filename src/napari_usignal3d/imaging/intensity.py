@@ -416,7 +416,7 @@ def _measure(
         image, mesh, mask, voxel_size_um, sampling_radius_um, normalize
     )
     mask_voxels = None if mask is None else int(np.count_nonzero(msk))
-    vox_um = tuple(float(v) for v in vox)
+    vox_um = (float(vox[0]), float(vox[1]), float(vox[2]))
     r_px = None
     reach = r  # radius in the units of the measured grid
     if convention == "u-signal3d":

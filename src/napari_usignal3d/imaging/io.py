@@ -40,6 +40,7 @@ _UNKNOWN_AXES = "QI"
 class AmbiguousAxesError(ValueError):
     """A file's axes are not named (no ImageJ or OME metadata) and cannot be told apart."""
 
+
 # unit name -> factor to micrometres
 _UNITS = {
     "um": 1.0,

@@ -35,8 +35,8 @@ from napari_usignal3d.imaging.surface_topology import (
     BINARY_LEVEL_RANGE,
     MAX_CLOSING_UM,
     TOPOLOGY_MODES,
-    border_padded,
     binary_mask_level,
+    border_padded,
     close_handles,
     replace_surface,
 )
@@ -202,7 +202,9 @@ def mesh_from_segmentation(
     binary = bool(seg.info.get("binary"))
     level = BINARY_LEVEL_RANGE[1] if binary else seg.level
     origin = np.asarray(origin_index, dtype=np.int64)
-    v, f, info = marching_cubes_mesh(seg.surface_image, level, vox, offset_index=seg.offset + origin)
+    v, f, info = marching_cubes_mesh(
+        seg.surface_image, level, vox, offset_index=seg.offset + origin
+    )
     cell_um3 = float(seg.mask.sum() * np.prod(vox))
     info.update(_check_surface_limits(v, f, cell_um3, max_genus, max_area_ratio))
     n_before = int(seg.mask.sum()) - int(seg.info.get("cavity_voxels", 0))
@@ -640,7 +642,8 @@ def surface_from_image(
         ``psf``, ``psf_voxel_size_um``, ``wiener_w``, ``rl_iterations``, ``apodization``
         (:class:`DeconvolutionParams`); ``mesh_smoothing_iterations``,
         ``mesh_smoothing_step_um2``, ``target_vertices``, ``decimation``, ``topology``,
-        ``max_closing_um``, ``fill_cavities`` (:class:`MeshingParams`).  A parameter is set either in an object or as a keyword.
+        ``max_closing_um``, ``fill_cavities`` (:class:`MeshingParams`).  A parameter is set
+        either in an object or as a keyword.
 
     Returns
     -------

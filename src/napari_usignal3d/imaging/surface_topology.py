@@ -102,7 +102,9 @@ def surface_euler(surface_image: npt.ArrayLike, level: float) -> int:
 
 
 def binary_mask_level(
-    surface_image: npt.ArrayLike, voxels: float, level_range: tuple[float, float] = BINARY_LEVEL_RANGE
+    surface_image: npt.ArrayLike,
+    voxels: float,
+    level_range: tuple[float, float] = BINARY_LEVEL_RANGE,
 ) -> float:
     """The marching-cubes level of a binary mask whose surface encloses ``voxels`` voxels.
 
@@ -189,10 +191,10 @@ def close_handles(
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Remove handles by the smallest closing of the mask, up to ``max_closing_um``.
 
-    Radii grow from one finest-axis voxel by half a voxel (10 % beyond 5 voxels); at each, the pieces the closing
-    adds are kept only where they raise the surface's Euler characteristic (they plug a
-    tunnel; a piece that fills a dent changes nothing and is left out), cavities the plugs
-    enclose are filled, and the genus is measured again.
+    Radii grow from one finest-axis voxel by half a voxel (10 % beyond 5 voxels); at each,
+    the pieces the closing adds are kept only where they raise the surface's Euler
+    characteristic (they plug a tunnel; a piece that fills a dent changes nothing and is left
+    out), cavities the plugs enclose are filled, and the genus is measured again.
 
     Parameters
     ----------
@@ -223,8 +225,8 @@ def close_handles(
         def genus_of(img):
             return max((2 - surface_euler(img, level)) // 2, 0)
 
-    record = {"genus_before": int(genus), "genus": int(genus), "closing_radius_um": None,
-              "closing_voxels": 0, "n_plugs": 0}  # fmt: skip
+    record: dict = {"genus_before": int(genus), "genus": int(genus), "closing_radius_um": None,
+                    "closing_voxels": 0, "n_plugs": 0}  # fmt: skip
     if genus <= 0 or not max_closing_um > 0:
         return surface_image, mask, record
     s, m = np.array(surface_image, dtype=np.float32), mask.copy()
@@ -266,7 +268,9 @@ def _plugs(s: np.ndarray, m: np.ndarray, added: np.ndarray, level: float, inside
     for k, box in enumerate(ndi.find_objects(lab), start=1):
         if box is None:
             continue
-        sl = tuple(slice(max(b.start - 2, 0), min(b.stop + 2, size)) for b, size in zip(box, s.shape))
+        sl = tuple(
+            slice(max(b.start - 2, 0), min(b.stop + 2, size)) for b, size in zip(box, s.shape)
+        )
         piece = lab[sl] == k
         crop = s[sl]
         plugged = crop.copy()

@@ -22,7 +22,6 @@ For :func:`napari_usignal3d.batch` (``usignal3d batch --labels``) see
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import sys
 import time
@@ -365,8 +364,8 @@ class LabelsAnalysis:
         ``touches_border``, ``resolved_level``, the surface's quality (``genus``,
         ``n_components_removed``, ``sphericity``, ``volume_change_fraction``: see
         :func:`~napari_usignal3d.imaging.surface.surface_quality`),
-        ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex) and per measured channel ``<channel>_peak_level``, ``_median_level``,
-        ``_fwhm``, ``_auc``, ``_total_energy``.
+        ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex) and per measured channel
+        ``<channel>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``.
     spectra : pandas.DataFrame
         Tidy per-level table of every analysed label and channel (columns ``label``,
         ``signal`` (the channel's name), ``level``, ``energy``, ``density``, ...).
@@ -600,9 +599,7 @@ def _object_surface(job: _ObjectJob) -> tuple:
     )  # fmt: skip
     # the cut-out placed in the whole image: marching cubes places the vertices exactly as
     # surface_from_image(label=k) does on the whole image
-    mesh, seg, minfo = mesh_from_segmentation(
-        seg, vox, origin_index=job.offset, **job.mesh_options
-    )
+    mesh, seg, minfo = mesh_from_segmentation(seg, vox, origin_index=job.offset, **job.mesh_options)
     t_surface = time.perf_counter() - t0
     k = n_pairs(job.max_level)
     if mesh.n_vertices <= k:
