@@ -89,7 +89,7 @@ def _spectrum(us, mesh, values, max_level: int):
             basis = us.compute_basis(mesh, max_level, method=method, warn_resolution=False)
             return us.spectrum(basis, values)
         except Exception as exc:  # an eigensolver error: say it, try the next
-            print(f"basis ({method}) failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            print(f"{mesh.n_vertices} vertices: basis ({method}) failed: {exc}", file=sys.stderr)
     return None
 
 

@@ -187,7 +187,8 @@ def test_the_limits_pass_cells_and_can_be_relaxed():
     # a torus has genus 1: refused by max_genus=0, accepted by default
     zz, yy, xx = np.indices((20, 48, 48)) - np.array([9.5, 23.5, 23.5])[:, None, None, None]
     ring = (np.sqrt(yy**2 + xx**2) - 13) ** 2 + zz**2 < 4.5**2
-    torus = us.surface_from_image(ring.astype(np.float32), voxel_size_um=0.5)
+    with pytest.warns(us.TopologyWarning, match="genus 1"):  # a real hole: kept, and said
+        torus = us.surface_from_image(ring.astype(np.float32), voxel_size_um=0.5)
     assert torus.mesh.genus == 1
     with pytest.raises(ValueError, match="genus 1.*max_genus=0"):
         us.surface_from_image(ring.astype(np.float32), voxel_size_um=0.5, max_genus=0)
