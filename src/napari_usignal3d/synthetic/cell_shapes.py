@@ -30,6 +30,8 @@ All lengths are micrometres; vertices are returned in (z, y, x) order like every
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, overload
 
 import numpy as np
 from scipy.spatial import ConvexHull
@@ -47,6 +49,7 @@ __all__ = [
     "spheroid_shape",
     "ellipsoid_shape",
     "blebby_cell_shape",
+    "BlebTruth",
     "filopodia_cell_shape",
     "lamellipodia_cell_shape",
     "bumpy_sphere",
@@ -424,6 +427,45 @@ def _range(rng: np.random.Generator, value, n: int) -> np.ndarray:
     return rng.uniform(a[0], a[1], size=n)
 
 
+@dataclass(frozen=True)
+class BlebTruth:
+    """The blebs behind a :func:`blebby_cell_shape` mesh, for validating bleb detection.
+
+    Attributes
+    ----------
+    labels : (N,) int array
+        Bleb id of every vertex (1..B, in the order of the other arrays), 0 on the body: the
+        bleb whose cap rises highest in the vertex's direction, where any does.
+    directions : (B, 3) float array
+        Unit vector (z, y, x) from the cell centre to each bleb's apex.
+    radii_um : (B,) float array
+        Each bleb's radius: the radius of its base and its height above the body (um).
+    """
+
+    labels: np.ndarray
+    directions: np.ndarray
+    radii_um: np.ndarray
+
+    @property
+    def n_blebs(self) -> int:
+        return int(len(self.radii_um))
+
+
+def _cap(d: np.ndarray, c: np.ndarray, wi: float, bi: float) -> np.ndarray:
+    """Height (um) over the directions ``d`` of a bleb at ``c`` (angular radius ``wi``)."""
+    t = np.arccos(np.clip(d @ c, -1.0, 1.0)) / wi
+    # (1 - t^2)^1.5: a cap with a round top that meets the body with zero slope
+    return bi * np.clip(1.0 - t * t, 0.0, None) ** 1.5
+
+
+@overload
+def blebby_cell_shape(
+    n_blebs: int = ..., *, return_truth: Literal[False] = ..., **options: Any
+) -> Mesh: ...
+@overload
+def blebby_cell_shape(
+    n_blebs: int = ..., *, return_truth: Literal[True], **options: Any
+) -> tuple[Mesh, BlebTruth]: ...
 def blebby_cell_shape(
     n_blebs: int = 10,
     *,
@@ -433,7 +475,8 @@ def blebby_cell_shape(
     n_vertices: int = 3000,
     seed: int = 0,
     oversample: int = 8,
-) -> Mesh:
+    return_truth: bool = False,
+) -> Mesh | tuple[Mesh, BlebTruth]:
     """A rounded cell body covered with hemispherical blebs (like MV3 melanoma cells).
 
     Parameters
@@ -451,20 +494,32 @@ def blebby_cell_shape(
         Seeds the bleb positions, sizes and the body; the same seed gives the same mesh.
     oversample : int
         See :func:`radial_mesh` (1 is much faster for meshes of tens of thousands of vertices).
+    return_truth : bool
+        Also return a :class:`BlebTruth`: which vertex lies on which bleb.
+
+    Returns
+    -------
+    Mesh, or (Mesh, BlebTruth) with ``return_truth=True``
     """
     _check_positive(radius_um=radius_um, bleb_radius_um=bleb_radius_um)
     rng, body, nb = _start(seed, radius_um, body_variation, n_blebs, "n_blebs")
     b = _range(rng, bleb_radius_um, nb)
     w = b / radius_um  # angular base radius
     centres = _random_directions(rng, nb, 1.6 * float(np.median(w)) if nb else 0.0)
-
-    def bleb(d: np.ndarray, c: np.ndarray, wi: float, bi: float) -> np.ndarray:
-        t = np.arccos(np.clip(d @ c, -1.0, 1.0)) / wi
-        # (1 - t^2)^1.5: a cap with a round top that meets the body with zero slope
-        return bi * np.clip(1.0 - t * t, 0.0, None) ** 1.5
-
-    fn = _protruded(body, bleb, list(zip(centres, w, b)))
-    return radial_mesh(fn, n_vertices, oversample=oversample, name=f"blebs_{seed}")
+    fn = _protruded(body, _cap, list(zip(centres, w, b)))
+    mesh = radial_mesh(fn, n_vertices, oversample=oversample, name=f"blebs_{seed}")
+    if not return_truth:
+        return mesh
+    d = mesh.vertices[:, ::-1]  # (x, y, z), the frame of the directions
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    caps = np.zeros((len(d), nb))
+    for k, (c, wi, bi) in enumerate(zip(centres, w, b)):
+        caps[:, k] = _cap(d, c, wi, bi)
+    labels = np.zeros(len(d), dtype=np.int64)
+    if nb:
+        labels = np.where(caps.max(axis=1) > 0, caps.argmax(axis=1) + 1, 0)
+    truth = BlebTruth(labels.astype(np.int64), centres[:, ::-1].copy(), b.copy())
+    return mesh, truth
 
 
 def bumpy_sphere(
