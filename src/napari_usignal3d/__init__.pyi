@@ -38,6 +38,10 @@ from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
+from .shape.blebs import BlebClassifier, BlebResult, detect_blebs, train_bleb_classifier
+from .shape.curvature import gaussian_curvature, mean_curvature
+from .shape.regions import enrichment
+from .shape.signals import SHAPE_SIGNALS, shape_signals
 from .stats import plots as plots
 from .synthetic import cell_shapes as cell_shapes
 from .synthetic import patterns as patterns
@@ -93,6 +97,15 @@ __all__ = [
     "DeconvolutionParams",
     "SegmentationParams",
     "MeshingParams",
+    "mean_curvature",
+    "gaussian_curvature",
+    "detect_blebs",
+    "BlebResult",
+    "BlebClassifier",
+    "train_bleb_classifier",
+    "enrichment",
+    "shape_signals",
+    "SHAPE_SIGNALS",
     "batch",
     "BatchParams",
     "BatchResult",

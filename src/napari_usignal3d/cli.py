@@ -53,6 +53,8 @@ def _basis_with_progress(mesh, max_level: int, laplacian: str, *, cache=None, wo
 LAPLACIANS = ("cotan", "robust", "auto")
 # mesh.io.AXIS_ORDERS, spelled out for the same reason
 AXIS_ORDERS = ("xyz", "zyx")
+# shape.signals.SHAPE_SIGNALS, spelled out for the same reason
+SHAPE_SIGNALS = ("curvature", "gaussian_curvature", "blebs", "bleb_base", "bleb_height")
 _MESH_HELP = (
     "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu, columns (x, y, z) um; or a u-shape3D"
     " surface_<c>_<t>.mat (with --voxel-size)"
@@ -261,6 +263,13 @@ def _add_batch(sub) -> None:
         type=_positive_int,
         help="image inputs: vertex count of the surface mesh (default: as segmented)",
     )
+    p.add_argument(
+        "--shape-signals",
+        metavar="NAMES",
+        help="shape signals analysed beside the molecular ones, comma-separated, of: "
+        + ", ".join(SHAPE_SIGNALS)
+        + " (e.g. curvature,blebs); with a bleb signal every cell folder also gets blebs.csv",
+    )
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument(
         "--conditions",
@@ -349,6 +358,7 @@ def _batch_params(args) -> dict:
         ("surface_channel", args.surface_channel),
         ("voxel_size_um", _voxel_size(args.voxel_size)),
         ("axis_order", args.axis_order),
+        ("shape_signals", args.shape_signals),
     ):
         if val is not None:
             params[key] = val
@@ -415,6 +425,13 @@ def _add_plot(sub) -> None:
     )
     p.add_argument("--channel", help="channel to use when the results hold several")
     p.add_argument("--time", type=int, help="time point (groups/paired/pca; default: all)")
+    p.add_argument(
+        "--beside",
+        action="append",
+        metavar="CHANNEL",
+        help="groups: also draw this channel's curves, dashed (repeatable), e.g. --channel c1"
+        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B)",
+    )
     p.add_argument("--a", help="groups: first condition")
     p.add_argument("--b", help="groups: second condition")
     p.add_argument("--before", help="paired: condition before treatment")
@@ -433,9 +450,11 @@ def _cmd_plot(args) -> int:
         raise CLIError(f"{out}: use a figure file ending in {', '.join(FIGURE_FORMATS)}")
     if out.exists() and not args.overwrite:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    if args.beside and args.kind != "groups":
+        raise CLIError("--beside draws channels beside each other in --kind groups only")
     kw = {"value": args.value, "channel": args.channel}
     if args.kind == "groups":
-        kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed)
+        kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed, beside=args.beside)
     elif args.kind == "paired":
         kw.update(before=args.before, after=args.after, time=args.time, seed=args.seed)
     elif args.kind == "pca":
@@ -655,6 +674,7 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"us\.repair_mesh\((?:[^()]|\([^()]*\))*\)", _REPAIR),
     (r"us\.largest_component\(mesh\)", _REPAIR),
     (r"mesh\.flipped\(\)", _REPAIR),
+    (r"\bshape_signals=", "--shape-signals"),
     (r"\bmax_level=(\d+)", r"--max-level \1"),
     (r"\bmax_level\b", "--max-level"),
 ]

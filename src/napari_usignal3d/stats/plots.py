@@ -693,9 +693,14 @@ def plot_groups(
     fig: Figure | None = None,
     seed: int = 0,
     ax: Axes | None = None,
+    beside: str | Sequence[str] | None = None,
 ) -> Figure:
     """Mean curve per condition with its min-max band (light) and +-SD band (dark), annotated
     with the paper's KS p-value and the per-cell permutation p-values (paper Fig. 5A.ii).
+
+    With ``beside``, the mean curves of other channels of the same cells (shape signals such as
+    ``"blebs"``) are drawn dashed in the colour of their condition, with their min-max band:
+    the molecular spectrum beside the morphology's, as in the paper's Fig. 4B.
 
     Parameters
     ----------
@@ -713,11 +718,19 @@ def plot_groups(
         Seed of the permutation tests.
     ax : Axes, optional
         Draw into these axes instead.
+    beside : str or sequence of str, optional
+        Channels drawn beside ``channel`` (a spectra DataFrame only; the tests compare the
+        conditions of ``channel`` alone).
 
     Returns
     -------
     matplotlib.figure.Figure
     """
+    others = [beside] if isinstance(beside, str) else list(beside or [])
+    if others and isinstance(data, an.GroupComparison):
+        raise ValueError("beside= needs the spectra table, not a GroupComparison")
+    if others and channel is None:
+        raise ValueError("beside= draws other channels beside one: pick it with channel=")
     if isinstance(data, an.GroupComparison):
         comp, curves = data, data.curves
     else:
@@ -735,7 +748,9 @@ def plot_groups(
         col = f"C{i % 10}"
         ax.fill_between(g.levels, g.minimum, g.maximum, color=col, alpha=0.15, lw=0)
         ax.fill_between(g.levels, g.mean - g.sd, g.mean + g.sd, color=col, alpha=0.3, lw=0)
-        handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{cond} (n={g.n})")
+        lab = f"{cond}: {channel}" if others else str(cond)
+        handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{lab} (n={g.n})")
+    handles += _beside_curves(ax, data, others, list(curves), value, time)
     ax.set_xlabel("frequency level")
     ax.set_ylabel(_label(value))
     integer_ticks(ax.xaxis)
@@ -771,6 +786,29 @@ def plot_groups(
         color="0.4",
     )
     return fig
+
+
+def _beside_curves(ax: Axes, data, channels: list[str], conditions: list, value, time):
+    """The dashed mean curves (and min-max bands) of ``channels`` per condition."""
+    styles = ("--", ":", "-.")
+    handles: list[Line2D] = []
+    for j, ch in enumerate(channels):
+        curves = an.group_curves(data, value=value, channel=ch, time=time)
+        for i, cond in enumerate(conditions):
+            g = curves.get(cond)
+            if g is None:
+                continue
+            col = f"C{i % 10}"
+            ax.fill_between(g.levels, g.minimum, g.maximum, color=col, alpha=0.08, lw=0)
+            handles += ax.plot(
+                g.levels,
+                g.mean,
+                color=col,
+                lw=1.5,
+                ls=styles[j % len(styles)],
+                label=f"{cond}: {ch} (n={g.n})",
+            )
+    return handles
 
 
 def plot_paired(

@@ -165,6 +165,11 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    shape_signals : sequence of str
+        Shape signals (:data:`napari_usignal3d.SHAPE_SIGNALS`: ``"curvature"``, ``"blebs"``,
+        ...) analysed beside the molecular ones, as extra channels of every cell (a
+        comma-separated string is accepted); with a bleb signal each cell folder also gets its
+        bleb table, ``blebs.csv``.
     """
 
     max_level: int = 30
@@ -180,6 +185,7 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    shape_signals: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self.max_level = int(self.max_level)
@@ -209,6 +215,9 @@ class BatchParams:
         self.surface_options = _surface_options(self.surface_options)
         self.intensity_options = dict(self.intensity_options or {})
         _check_convention(self.intensity_convention, self.intensity_options)
+        from napari_usignal3d.shape.signals import check_shape_signals
+
+        self.shape_signals = check_shape_signals(self.shape_signals)
         if self.axis_order is not None and self.axis_order not in AXIS_ORDERS:
             raise ValueError(
                 f"axis_order must be one of {AXIS_ORDERS} or None, got {self.axis_order!r}"
@@ -236,6 +245,10 @@ class BatchParams:
                 d[k] = list(d[k])
         if d["axis_order"] is None:  # absent, as in earlier versions' parameter records
             del d["axis_order"]
+        if d["shape_signals"]:
+            d["shape_signals"] = list(d["shape_signals"])
+        else:  # absent without shape signals: earlier versions' keys and records stay
+            del d["shape_signals"]
         return d
 
     def key(self) -> str:
@@ -875,6 +888,7 @@ def _run_cell(
         mesh, signals, info = _mesh_signals(task, params)
     else:
         mesh, signals, info = _image_signals(task, params)
+    shape_files, shape_info = _add_shape_signals(task, params, mesh, signals, folder)
     spectrum_files = _channel_files(task, signals)
     _write_json(
         folder / "params.json",
@@ -900,7 +914,7 @@ def _run_cell(
     res_msg = basis.resolution.message(params.max_level)
     cell_codes = {warning_code(w.category) for w in caught} - _RUN_CODES
     cell_codes |= {"resolution"} if res_msg else set()
-    files = ["params.json"]
+    files = ["params.json", *shape_files]
     summaries = {}
     for ch, values in signals.items():
         with warnings.catch_warnings(record=True) as own:
@@ -926,6 +940,7 @@ def _run_cell(
         "volume_um3": float(mesh.volume),
         "touches_border": bool(info.get("surface", {}).get("touches_border")),
         "channels": summaries,
+        **shape_info,
         "resolution_warning": res_msg or None,
         "warnings": sorted({str(w.message) for w in caught})[:20],
         "warning_counts": _warning_counts(caught, res_msg),
@@ -936,6 +951,30 @@ def _run_cell(
     # the marker goes last: only a folder with it counts as finished
     write_marker(folder, record)
     return record["warning_counts"]
+
+
+def _add_shape_signals(task: CellTask, params: BatchParams, mesh, signals: dict, folder: Path):
+    """Add the shape signals of ``params`` to ``signals`` and ``mesh.values``; with blebs, write
+    the bleb table.  Returns ``(files written, marker fields)``."""
+    if not params.shape_signals:
+        return [], {}
+    from napari_usignal3d.shape.signals import shape_signals
+
+    extra, blebs = shape_signals(mesh, params.shape_signals)
+    clash = sorted(set(map(str, signals)) & set(extra))
+    if clash:
+        raise ValueError(
+            f"{task.file}: the cell has signals named {clash} already, like the shape signals;"
+            " rename those fields or leave them out of shape_signals="
+        )
+    for name, values in extra.items():
+        mesh.set_values(name, values)
+        signals[name] = values
+    if blebs is None:
+        return [], {}
+    with atomic_path(folder / "blebs.csv", overwrite=True) as tmp:
+        blebs.table.to_csv(tmp, index=False)
+    return ["blebs.csv"], {"shape": {"n_blebs": blebs.n_blebs, "blebs_file": "blebs.csv"}}
 
 
 # warnings about this run's environment (cache, missing packages), not about a cell's data: not
