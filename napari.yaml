@@ -29,6 +29,9 @@ contributions:
     - id: napari-usignal3d.make_results_widget
       title: Results table
       python_name: napari_usignal3d._napari._results_widget:ResultsTableWidget
+    - id: napari-usignal3d.make_shape_widget
+      title: Shape signals
+      python_name: napari_usignal3d._napari._shape_widget:ShapeSignalsWidget
     # --- readers -----------------------------------------------------------------------------
     - id: napari-usignal3d.get_mesh_reader
       title: Open a mesh with per-vertex values
@@ -77,6 +80,8 @@ contributions:
       display_name: Map signal to another cell
     - command: napari-usignal3d.make_results_widget
       display_name: Results table
+    - command: napari-usignal3d.make_shape_widget
+      display_name: Shape signals
   readers:
     - command: napari-usignal3d.get_mesh_reader
       filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtu", "*.mat"]

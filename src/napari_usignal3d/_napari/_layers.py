@@ -334,6 +334,19 @@ def set_result_row(layer, row: dict, t: int | None = None) -> None:
     rows[key] = {**rows.get(key, {}), **row}
 
 
+def set_bleb_rows(layer, rows: list[dict], t: int | None = None) -> None:
+    """Replace the per-bleb rows of ``layer`` at time point ``t`` (the Results table shows them
+    under the surface's own row, one per bleb, with a ``bleb`` column)."""
+    blebs = state(layer).setdefault("bleb_rows", {})
+    blebs[-1 if t is None else int(t)] = [dict(r) for r in rows]
+
+
+def bleb_rows(layer) -> dict[int, list[dict]]:
+    """The per-bleb rows of a layer by time point (-1 for a 3D surface)."""
+    md = layer.metadata.get(META)
+    return dict(md.get("bleb_rows", {})) if isinstance(md, dict) else {}
+
+
 def result_rows(layer) -> dict[int, dict]:
     """The result rows of a layer by time point (-1 for a 3D surface)."""
     md = layer.metadata.get(META)

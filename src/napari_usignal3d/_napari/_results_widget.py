@@ -4,7 +4,8 @@ The rows live on the layers (:func:`._layers.set_result_row`): "Cell surface fro
 "all labels" stores one per label surface (the columns of ``us.analyze_labels``'s table) and
 keeps the labels it left out, with their reason, on the Labels layer; "Cellular harmonics"
 stores one per surface and time point it computed (geometry, resolved level, and the spectrum
-statistics of each signal analysed).  The table shows them with the layer's current name,
+statistics of each signal analysed); "Shape signals" adds the cell's bleb count and one row per
+bleb (with its ``bleb`` id).  The table shows them with the layer's current name,
 sorts by any column (click its header), filters by border contact, resolved level and layer
 name, and exports what it shows to CSV.  Selecting a row selects its layer and centres the
 camera on the surface.
@@ -49,10 +50,13 @@ BORDER_ANY, BORDER_INSIDE, BORDER_ONLY = "any", "inside only", "on the border on
 # columns before the per-signal ones (what a filter or a glance needs first, then the sizes);
 # the centroids and the skip message go last
 _FIRST = [
-    "layer", "t", "label", "skipped", "touches_border", "resolved_level",
+    "layer", "t", "label", "bleb", "skipped", "touches_border", "resolved_level",
     "n_vertices", "area_um2", "volume_um3", "n_voxels", "n_pieces",
 ]  # fmt: skip
 _LAST = [c for c in TABLE_COLUMNS if c.startswith("centroid_")] + ["message"]
+
+# what a bleb row takes from its cell's row (so that the filters keep or drop them together)
+_CELL_KEYS = ("label", "touches_border", "resolved_level")
 
 _TABLES: weakref.WeakSet = weakref.WeakSet()
 
@@ -97,8 +101,15 @@ def table_rows(viewer) -> pd.DataFrame:
     recs: list[dict] = []
     for lay in viewer.layers:
         if isinstance(lay, Surface):
-            for t, row in sorted(L.result_rows(lay).items()):
-                recs.append({"layer": lay.name, "t": None if t < 0 else t, **row, "_layer": lay})
+            rows, blebs = L.result_rows(lay), L.bleb_rows(lay)
+            for t in sorted(set(rows) | set(blebs)):
+                tt = None if t < 0 else t
+                if t in rows:
+                    recs.append({"layer": lay.name, "t": tt, **rows[t], "_layer": lay})
+                # the blebs of "Shape signals": filtered with their cell
+                cell = {k: rows[t][k] for k in _CELL_KEYS if k in rows.get(t, {})}
+                for b in blebs.get(t, []):
+                    recs.append({"layer": lay.name, "t": tt, **cell, **b, "_layer": lay})
     for lay in viewer.layers:
         if isinstance(lay, Labels):
             for rec in L.state(lay).get("skipped_labels", []):
@@ -298,9 +309,12 @@ class ResultsTableWidget(QWidget):
         self.model.set_frame(self.shown)
         self.view.resizeColumnsToContents()
         self._restore_selection(selected)
-        n_surf = int(rows["_layer"].notna().sum()) if len(rows) else 0
-        n_skip = len(rows) - n_surf
-        text = f"{n_surf} surfaces" + (f", {n_skip} labels skipped" if n_skip else "")
+        on_layer = rows["_layer"].notna() if len(rows) else pd.Series([], dtype=bool)
+        n_bleb = int((on_layer & rows["bleb"].notna()).sum()) if "bleb" in rows else 0
+        n_surf = int(on_layer.sum()) - n_bleb
+        n_skip = len(rows) - n_surf - n_bleb
+        text = f"{n_surf} surfaces" + (f", {n_bleb} blebs" if n_bleb else "")
+        text += f", {n_skip} labels skipped" if n_skip else ""
         if len(self.shown) != len(rows):
             text += f"; {len(self.shown)} rows shown (filters)"
         self.status.setText(text)

@@ -33,9 +33,15 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from napari_usignal3d.mesh.arrays import MeshLike
-from napari_usignal3d.mesh.container import Mesh, as_mesh
+from napari_usignal3d.mesh.container import Mesh
 from napari_usignal3d.mesh.geometry import vertex_areas, vertex_normals
-from napari_usignal3d.shape.curvature import ball_mean, curvatures, mean_edge_length, median_filter
+from napari_usignal3d.shape.curvature import (
+    ball_mean,
+    curvatures,
+    mean_edge_length,
+    median_filter,
+    oriented_surface,
+)
 from napari_usignal3d.shape.patches import segment_patches
 
 if TYPE_CHECKING:
@@ -258,7 +264,7 @@ def detect_blebs(
     8
     """
     _check_params(min_radius_um, max_radius_um, smoothing_um, base_width_um, min_height_ratio)
-    m = as_mesh(mesh, validate="manifold")
+    m = oriented_surface(mesh)
     v, f = m.vertices, m.faces
     smooth = 0.5 * float(min_radius_um) if smoothing_um is None else float(smoothing_um)
     h_raw, _ = curvatures(m)

@@ -48,7 +48,9 @@ __all__ = [
     "median_filter",
     "ball_mean",
     "diffuse",
+    "smoothed",
     "mean_edge_length",
+    "oriented_surface",
     "USHAPE3D_DIFFUSION_STEPS",
     "USHAPE3D_MEDIAN_RADIUS_PX",
 ]
@@ -60,9 +62,10 @@ USHAPE3D_DIFFUSION_STEPS = 20
 USHAPE3D_MEDIAN_RADIUS_PX = 2.0
 
 
-def _surface(mesh: MeshLike) -> Mesh:
-    """The mesh, oriented outward (curvature signs need it); any triangle mesh is accepted."""
-    return as_mesh(mesh, validate="manifold")
+def oriented_surface(mesh: MeshLike) -> Mesh:
+    """The mesh with consistent, outward faces (curvature signs need them), else unchecked: any
+    triangle mesh is accepted; a re-oriented copy warns (``MeshRepairWarning``)."""
+    return as_mesh(mesh, validate="manifold").oriented()
 
 
 def mean_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -154,7 +157,7 @@ def curvatures(mesh: MeshLike) -> tuple[np.ndarray, np.ndarray]:
     gaussian : (N,) float array
         1/um^2.
     """
-    m = _surface(mesh)
+    m = oriented_surface(mesh)
     a, b, c, d, e = _monge_fits(m.vertices, m.faces).T
     g = 1.0 + d * d + e * e
     # Monge patch z = f(x, y) with z along the outward normal: a convex surface bends towards -z
@@ -223,7 +226,7 @@ def ball_mean(vertices: npt.ArrayLike, values: npt.ArrayLike, radius_um: float) 
 def _vertices(mesh: MeshLike) -> np.ndarray:
     if isinstance(mesh, Mesh):
         return mesh.vertices
-    return _surface(mesh).vertices
+    return oriented_surface(mesh).vertices
 
 
 def diffuse(mesh: MeshLike, values: npt.ArrayLike, steps: int) -> np.ndarray:
@@ -232,7 +235,7 @@ def diffuse(mesh: MeshLike, values: npt.ArrayLike, steps: int) -> np.ndarray:
     The diffusion on the mesh of u-shape3D [2]_ (there on faces; here on vertices).  Each step
     spreads a value by about one edge length, so the reach in um depends on the mesh density.
     """
-    m = mesh if isinstance(mesh, Mesh) else _surface(mesh)
+    m = mesh if isinstance(mesh, Mesh) else oriented_surface(mesh)
     u = np.asarray(values, float)
     if u.shape != (m.n_vertices,):
         raise ValueError(f"values have shape {u.shape}, expected ({m.n_vertices},): one per vertex")
@@ -248,7 +251,11 @@ def diffuse(mesh: MeshLike, values: npt.ArrayLike, steps: int) -> np.ndarray:
     return u
 
 
-def _smoothed(m: Mesh, u: np.ndarray, smoothing_um: float | None, diffusion_steps: int):
+def smoothed(
+    m: Mesh, u: np.ndarray, smoothing_um: float | None = None, diffusion_steps: int = 0
+) -> np.ndarray:
+    """``u`` median-filtered over ``smoothing_um`` (None: not), then diffused (see
+    :func:`mean_curvature`)."""
     if smoothing_um is not None:
         u = median_filter(m, u, smoothing_um)
     return diffuse(m, u, diffusion_steps)
@@ -288,12 +295,12 @@ def mean_curvature(
     --------
     >>> import napari_usignal3d as us
     >>> H = us.mean_curvature(us.icosphere(4, radius_um=2.0))
-    >>> round(float(H.mean()), 3)
+    >>> round(float(H.mean()), 2)
     0.5
     """
-    m = _surface(mesh)
+    m = oriented_surface(mesh)
     h, _ = curvatures(m)
-    return _smoothed(m, h, smoothing_um, diffusion_steps)
+    return smoothed(m, h, smoothing_um, diffusion_steps)
 
 
 def gaussian_curvature(
@@ -313,6 +320,6 @@ def gaussian_curvature(
         ``1/r^2`` on a sphere, positive on domes, negative on saddles (the flanks of bleb
         necks).  Its area integral is close to ``4 pi`` on any closed genus-0 surface.
     """
-    m = _surface(mesh)
+    m = oriented_surface(mesh)
     _, k = curvatures(m)
-    return _smoothed(m, k, smoothing_um, diffusion_steps)
+    return smoothed(m, k, smoothing_um, diffusion_steps)

@@ -21,9 +21,9 @@ import numpy as np
 import numpy.typing as npt
 
 from napari_usignal3d.mesh.arrays import MeshLike
-from napari_usignal3d.mesh.container import as_mesh
 from napari_usignal3d.mesh.geometry import vertex_areas
 from napari_usignal3d.shape.blebs import BlebResult
+from napari_usignal3d.shape.curvature import oriented_surface
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -112,7 +112,7 @@ def enrichment(
     """
     import pandas as pd
 
-    m = as_mesh(mesh, validate="manifold")
+    m = oriented_surface(mesh)
     if isinstance(signal, str):
         if signal not in m.values:
             raise ValueError(f"the mesh has no values {signal!r}; it has {sorted(m.values)}")

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from napari_usignal3d.mesh.arrays import MeshLike
-from napari_usignal3d.mesh.container import as_mesh
+from napari_usignal3d.shape.curvature import oriented_surface
 
 __all__ = ["SHAPE_SIGNALS", "shape_signals", "check_shape_signals"]
 
@@ -53,6 +53,7 @@ def shape_signals(
     mesh: MeshLike,
     names: str | Iterable[str] = ("curvature", "blebs"),
     *,
+    curvature_options: Mapping[str, Any] | None = None,
     bleb_options: Mapping[str, Any] | None = None,
 ):
     """The named shape signals of a surface, and the bleb detection if one was needed.
@@ -62,6 +63,9 @@ def shape_signals(
     mesh : Mesh or (vertices, faces)
     names : str or sequence of str
         Names of :data:`SHAPE_SIGNALS` (``"curvature,blebs"`` or ``["curvature", "blebs"]``).
+    curvature_options : dict, optional
+        ``smoothing_um`` and ``diffusion_steps`` of :func:`~napari_usignal3d.mean_curvature`
+        (the curvature signals only; the bleb detection smooths its own).
     bleb_options : dict, optional
         Keywords of :func:`~napari_usignal3d.detect_blebs`.
 
@@ -73,15 +77,16 @@ def shape_signals(
         The detection behind the bleb signals (None when none was asked for).
     """
     from napari_usignal3d.shape.blebs import detect_blebs
-    from napari_usignal3d.shape.curvature import curvatures
+    from napari_usignal3d.shape.curvature import curvatures, smoothed
 
     wanted = check_shape_signals(names)
-    m = as_mesh(mesh, validate="manifold")
+    m = oriented_surface(mesh)
     out: dict[str, np.ndarray] = {}
     blebs = None
     if {"curvature", "gaussian_curvature"} & set(wanted):
         h, k = curvatures(m)
-        out.update(curvature=h, gaussian_curvature=k)
+        opts = dict(curvature_options or {})
+        out.update(curvature=smoothed(m, h, **opts), gaussian_curvature=smoothed(m, k, **opts))
     if set(_BLEB_KINDS) & set(wanted):
         blebs = detect_blebs(m, **dict(bleb_options or {}))
         for name, kind in _BLEB_KINDS.items():
