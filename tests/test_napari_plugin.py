@@ -43,7 +43,7 @@ def add_mesh(viewer, mesh, name, **values):
 def test_manifest_validates():
     mf = manifest()
     assert mf.name == PLUGIN
-    assert len(mf.contributions.widgets) == 8  # + the Results table (issue 16)
+    assert len(mf.contributions.widgets) == 9  # + the Results table, Shape signals
     # every command resolves to a real callable
     for cmd in mf.contributions.commands:
         mod, _, attr = cmd.python_name.partition(":")

@@ -445,13 +445,13 @@ def _add_plot(sub) -> None:
 def _cmd_plot(args) -> int:
     from napari_usignal3d.stats.plots import FIGURE_FORMATS, plot_results, save_figure
 
+    if args.beside and args.kind != "groups":
+        raise CLIError("--beside draws channels beside each other in --kind groups only")
     out = Path(args.output)
     if out.suffix.lower() not in FIGURE_FORMATS:
         raise CLIError(f"{out}: use a figure file ending in {', '.join(FIGURE_FORMATS)}")
     if out.exists() and not args.overwrite:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
-    if args.beside and args.kind != "groups":
-        raise CLIError("--beside draws channels beside each other in --kind groups only")
     kw = {"value": args.value, "channel": args.channel}
     if args.kind == "groups":
         kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed, beside=args.beside)
