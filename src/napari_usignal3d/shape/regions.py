@@ -62,11 +62,10 @@ def _region_masks(regions, n: int) -> dict[str, np.ndarray]:
             " BlebResult, or a dict of name -> vertex mask)"
         )
     if lab.dtype.kind in "iub":  # integer labels: 0 is the body (as bleb labels)
-        keys = sorted(int(k) for k in np.unique(lab))
-        return {("body" if k == 0 else str(k)): lab == k for k in keys}
-    keys = sorted({str(x) for x in lab.tolist()})
-    s = lab.astype(str)
-    return {k: s == k for k in keys}
+        ids = sorted(int(k) for k in np.unique(lab))
+        return {("body" if k == 0 else str(k)): lab == k for k in ids}
+    text = lab.astype(str)
+    return {name: text == name for name in sorted({str(x) for x in lab.tolist()})}
 
 
 def enrichment(

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, overload
+from typing import Literal, TypedDict, Unpack, overload
 
 import numpy as np
 from scipy.spatial import ConvexHull
@@ -458,13 +458,27 @@ def _cap(d: np.ndarray, c: np.ndarray, wi: float, bi: float) -> np.ndarray:
     return bi * np.clip(1.0 - t * t, 0.0, None) ** 1.5
 
 
+class _BlebbyShapeOptions(TypedDict, total=False):
+    """The keywords of :func:`blebby_cell_shape` other than ``return_truth``, for type checkers."""
+
+    radius_um: float
+    bleb_radius_um: float | tuple[float, float]
+    body_variation: float
+    n_vertices: int
+    seed: int
+    oversample: int
+
+
 @overload
 def blebby_cell_shape(
-    n_blebs: int = ..., *, return_truth: Literal[False] = ..., **options: Any
+    n_blebs: int = ...,
+    *,
+    return_truth: Literal[False] = ...,
+    **options: Unpack[_BlebbyShapeOptions],
 ) -> Mesh: ...
 @overload
 def blebby_cell_shape(
-    n_blebs: int = ..., *, return_truth: Literal[True], **options: Any
+    n_blebs: int = ..., *, return_truth: Literal[True], **options: Unpack[_BlebbyShapeOptions]
 ) -> tuple[Mesh, BlebTruth]: ...
 def blebby_cell_shape(
     n_blebs: int = 10,
