@@ -194,11 +194,13 @@ def test_typed_keyword_lists_match_the_functions():
     import inspect
 
     from napari_usignal3d.mesh.remeshing import _SmoothingOptions, smooth_mesh
+    from napari_usignal3d.synthetic.cell_shapes import _BlebbyShapeOptions, blebby_cell_shape
     from napari_usignal3d.synthetic.sample_data import _BlebbyCellOptions, blebby_cell
 
     for options, fn, flag in (
         (_SmoothingOptions, smooth_mesh, None),
         (_BlebbyCellOptions, blebby_cell, "return_truth"),
+        (_BlebbyShapeOptions, blebby_cell_shape, "return_truth"),
     ):
         params = inspect.signature(fn).parameters.values()
         keywords = {p.name: p.annotation for p in params if p.kind is p.KEYWORD_ONLY}

@@ -13,21 +13,9 @@ pytest.importorskip("pytestqt")
 import napari_usignal3d as us  # noqa: E402
 from napari_usignal3d._napari import _layers as L  # noqa: E402
 from napari_usignal3d.synthetic import cell_shapes as cs  # noqa: E402
+from test_napari_options import add_mesh, dock  # noqa: E402
 
 pytestmark = [pytest.mark.gui, pytest.mark.usefixtures("basis_cache_dir")]
-
-PLUGIN = "napari-usignal3d"
-
-
-def dock(viewer, name):
-    _, w = viewer.window.add_plugin_dock_widget(PLUGIN, name)
-    w.reset_choices()
-    return w
-
-
-def add_mesh(viewer, mesh, name, **values):
-    data, kw, _ = L.surface_layer_data(mesh, values=values, name=name)
-    return viewer.add_surface(data, **kw)
 
 
 def test_shape_signals_end_to_end(make_napari_viewer, wait_task, notifications):

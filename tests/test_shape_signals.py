@@ -74,13 +74,17 @@ def test_fig4b_on_synthetic_cells(tmp_path):
     """The paper's Fig. 4B on synthetic cells: a molecule on the blebs has a spectrum close to
     the blebs' own; a polarised one peaks at a lower level."""
     _cells(tmp_path / "in" / "mv3")
-    res = us.batch(
-        [tmp_path / "in"],
-        us.BatchParams(max_level=15, shape_signals=("blebs", "curvature")),
-        output_dir=tmp_path / "out",
-        workers=1,
-        progress=False,
-    )
+
+    def run():
+        return us.batch(
+            [tmp_path / "in"],
+            us.BatchParams(max_level=15, shape_signals=("blebs", "curvature")),
+            output_dir=tmp_path / "out",
+            workers=1,
+            progress=False,
+        )
+
+    res = run()
     assert res.n_failed == 0 and res.n_computed == 5
     spectra, summary = us.read_results(tmp_path / "out")
     assert set(spectra["channel"]) == {"on_blebs", "polarised", "blebs", "curvature"}
@@ -109,13 +113,7 @@ def test_fig4b_on_synthetic_cells(tmp_path):
     with pytest.raises(ValueError, match="pick it with channel="):
         us.plots.plot_groups(spectra, beside="blebs")
     # a re-run resumes: the bleb tables are verified like every other output
-    again = us.batch(
-        [tmp_path / "in"],
-        us.BatchParams(max_level=15, shape_signals=("blebs", "curvature")),
-        output_dir=tmp_path / "out",
-        workers=1,
-        progress=False,
-    )
+    again = run()
     assert again.n_skipped == 5 and again.n_computed == 0
 
 

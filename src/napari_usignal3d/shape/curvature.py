@@ -196,12 +196,24 @@ def median_filter(mesh: MeshLike, values: npt.ArrayLike, radius_um: float) -> np
     return 0.5 * (vals[starts + (counts - 1) // 2] + vals[starts + counts // 2])
 
 
+_MAX_BALL_PAIRS = 4e7  # neighbour pairs of all the balls together (~1 GB of indices)
+
+
 def _ball_pairs(v: np.ndarray, radius_um: float) -> tuple[np.ndarray, np.ndarray]:
     """(row, column) pairs of the vertices within ``radius_um`` of each other, self included."""
     r = float(radius_um)
     if not r > 0:
         raise ValueError(f"radius_um must be > 0, got {radius_um}")
-    pairs = cKDTree(v).query_pairs(r, output_type="ndarray")
+    tree = cKDTree(v)
+    if len(v) > 1000:  # a ball that holds much of the surface would exhaust the memory
+        probe = v[np.linspace(0, len(v) - 1, 256).astype(np.int64)]
+        per_ball = float(np.mean(tree.query_ball_point(probe, r, return_length=True)))
+        if per_ball * len(v) > _MAX_BALL_PAIRS:
+            raise ValueError(
+                f"a smoothing ball of {r:g} um holds ~{per_ball:.0f} of the mesh's {len(v)}"
+                " vertices; smooth over a smaller radius (a few vertex spacings)"
+            )
+    pairs = tree.query_pairs(r, output_type="ndarray")
     own = np.arange(len(v))
     return np.concatenate([pairs[:, 0], pairs[:, 1], own]), np.concatenate(
         [pairs[:, 1], pairs[:, 0], own]
