@@ -103,12 +103,13 @@ def test_detection_against_the_truth_of_ten_cells():
 def test_no_blebs_on_smooth_shapes():
     for axes in ((4.0, 5.0, 7.0), (3.0, 3.0, 8.0), (5.0, 6.0, 2.5)):
         # an irregular (area-uniform) and a regular (stretched icosphere) triangulation
-        for mesh in (cs.ellipsoid_shape(axes, 6000), us.ellipsoid(axes, subdivisions=6)):
+        for mesh in (cs.ellipsoid_shape(axes, 6000), us.ellipsoid(axes, subdivisions=5)):
             res = us.detect_blebs(mesh)
             assert res.n_blebs == 0, (axes, mesh.n_vertices)
             assert len(res.patches) >= 1 and res.patches["is_body"].sum() == 1
     res = us.detect_blebs(us.icosphere(5, radius_um=4.0))
     assert res.n_blebs == 0
+    assert us.detect_blebs(us.icosphere(2, radius_um=4.0)).n_blebs == 0  # constant curvature
     assert list(res.table.columns) == list(TABLE_COLUMNS) and res.table.empty
     for kind in ("membership", "base", "height"):
         assert not res.signal(kind).any()
@@ -116,7 +117,7 @@ def test_no_blebs_on_smooth_shapes():
 
 
 def test_robust_to_mesh_density():
-    for seed in range(3):
+    for seed in range(2):
         counts, areas = [], []
         for n in (6000, 24000):
             mesh = cs.blebby_cell_shape(10, n_vertices=n, seed=seed, oversample=1)

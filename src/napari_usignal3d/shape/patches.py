@@ -38,8 +38,8 @@ def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
     """Otsu's threshold of a 1D sample (the value that best splits it in two classes)."""
     x = np.asarray(values, float)
     x = x[np.isfinite(x)]
-    if len(x) < 2 or np.ptp(x) == 0:
-        return float(x[0]) if len(x) else 0.0
+    if len(x) < 2 or np.ptp(x) <= 1e-9 * np.abs(x).max():  # (nearly) constant: no split
+        return float(x.mean()) if len(x) else 0.0
     hist, edges = np.histogram(x, bins=bins)
     p = hist / hist.sum()
     centres = 0.5 * (edges[1:] + edges[:-1])
