@@ -48,11 +48,9 @@ def main(n_vertices: int = 20_000, repeats: int = 3) -> None:
     print(f"baseline: cotan Laplacian + mass        {base:6.3f} s")
 
     def line(name: str, seconds: float, target: float | None = None) -> None:
-        goal = (
-            ""
-            if target is None
-            else f"   target <= {target:g} s: {'ok' if seconds <= target else 'MISSED'}"
-        )
+        goal = ""
+        if target is not None and mesh.n_vertices <= 20_000:  # the targets are for 20k
+            goal = f"   target <= {target:g} s: {'ok' if seconds <= target else 'MISSED'}"
         print(f"{name:40s}{seconds:6.3f} s  ({seconds / base:5.1f} x baseline){goal}")
 
     t, _ = best(lambda: us.mean_curvature(mesh), repeats)
