@@ -961,7 +961,7 @@ def _add_shape_signals(task: CellTask, params: BatchParams, mesh, signals: dict,
     from napari_usignal3d.shape.signals import shape_signals
 
     extra, blebs = shape_signals(mesh, params.shape_signals)
-    clash = sorted(set(map(str, signals)) & set(extra))
+    clash = sorted((set(map(str, signals)) | set(mesh.values)) & set(extra))
     if clash:
         raise ValueError(
             f"{task.file}: the cell has signals named {clash} already, like the shape signals;"
