@@ -53,6 +53,8 @@ def _basis_with_progress(mesh, max_level: int, laplacian: str, *, cache=None, wo
 LAPLACIANS = ("cotan", "robust", "auto")
 # mesh.io.AXIS_ORDERS, spelled out for the same reason
 AXIS_ORDERS = ("xyz", "zyx")
+# shape.signals.SHAPE_SIGNALS, spelled out for the same reason
+SHAPE_SIGNALS = ("curvature", "gaussian_curvature", "blebs", "bleb_base", "bleb_height")
 _MESH_HELP = (
     "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu, columns (x, y, z) um; or a u-shape3D"
     " surface_<c>_<t>.mat (with --voxel-size)"
@@ -339,6 +341,13 @@ def _add_batch(sub) -> None:
         help="image inputs: vertex count of the surface mesh (default: as segmented)",
     )
     _add_topology(p)
+    p.add_argument(
+        "--shape-signals",
+        metavar="NAMES",
+        help="shape signals analysed beside the molecular ones, comma-separated, of: "
+        + ", ".join(SHAPE_SIGNALS)
+        + " (e.g. curvature,blebs); with a bleb signal every cell folder also gets blebs.csv",
+    )
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument(
         "--conditions",
@@ -432,6 +441,7 @@ def _batch_params(args) -> dict:
         ("axis_order", args.axis_order),
         ("axes", args.axes),
         ("labels_axes", args.labels_axes),
+        ("shape_signals", args.shape_signals),
     ):
         if val is not None:
             params[key] = val
@@ -501,6 +511,13 @@ def _add_plot(sub) -> None:
     )
     p.add_argument("--channel", help="channel to use when the results hold several")
     p.add_argument("--time", type=int, help="time point (groups/paired/pca; default: all)")
+    p.add_argument(
+        "--beside",
+        action="append",
+        metavar="CHANNEL",
+        help="groups: also draw this channel's curves, dashed (repeatable), e.g. --channel c1"
+        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B)",
+    )
     p.add_argument("--a", help="groups: first condition")
     p.add_argument("--b", help="groups: second condition")
     p.add_argument("--before", help="paired: condition before treatment")
@@ -514,6 +531,8 @@ def _add_plot(sub) -> None:
 def _cmd_plot(args) -> int:
     from napari_usignal3d.stats.plots import FIGURE_FORMATS, plot_results, save_figure
 
+    if args.beside and args.kind != "groups":
+        raise CLIError("--beside draws channels beside each other in --kind groups only")
     out = Path(args.output)
     if out.suffix.lower() not in FIGURE_FORMATS:
         raise CLIError(f"{out}: use a figure file ending in {', '.join(FIGURE_FORMATS)}")
@@ -521,7 +540,7 @@ def _cmd_plot(args) -> int:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
     kw = {"value": args.value, "channel": args.channel}
     if args.kind == "groups":
-        kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed)
+        kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed, beside=args.beside)
     elif args.kind == "paired":
         kw.update(before=args.before, after=args.after, time=args.time, seed=args.seed)
     elif args.kind == "pca":
@@ -746,6 +765,7 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"us\.repair_mesh\((?:[^()]|\([^()]*\))*\)", _REPAIR),
     (r"us\.largest_component\(mesh\)", _REPAIR),
     (r"mesh\.flipped\(\)", _REPAIR),
+    (r"\bshape_signals=", "--shape-signals"),
     (r"\bmax_level=(\d+)", r"--max-level \1"),
     (r"\bmax_level\b", "--max-level"),
 ]
