@@ -22,7 +22,7 @@ from .imaging.intensity import (
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -38,6 +38,10 @@ from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
+from .shape.blebs import BlebClassifier, BlebResult, detect_blebs, train_bleb_classifier
+from .shape.curvature import gaussian_curvature, mean_curvature
+from .shape.regions import enrichment
+from .shape.signals import SHAPE_SIGNALS, shape_signals
 from .stats import plots as plots
 from .synthetic import cell_shapes as cell_shapes
 from .synthetic import patterns as patterns
@@ -58,6 +62,7 @@ from .warning_types import (
     ResolutionWarning,
     RobustLaplacianWarning,
     SignalRangeWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -87,6 +92,7 @@ __all__ = [
     "measure_intensity",
     "measure_intensity_result",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
@@ -94,6 +100,15 @@ __all__ = [
     "DeconvolutionParams",
     "SegmentationParams",
     "MeshingParams",
+    "mean_curvature",
+    "gaussian_curvature",
+    "detect_blebs",
+    "BlebResult",
+    "BlebClassifier",
+    "train_bleb_classifier",
+    "enrichment",
+    "shape_signals",
+    "SHAPE_SIGNALS",
     "batch",
     "BatchParams",
     "BatchResult",
@@ -149,6 +164,7 @@ __all__ = [
     "MissingDependencyWarning",
     "ResolutionWarning",
     "SignalRangeWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]

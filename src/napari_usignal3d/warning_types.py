@@ -19,6 +19,7 @@ __all__ = [
     "ConstantSignalWarning",
     "SignalRangeWarning",
     "BorderContactWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
     "MeshDefectWarning",
@@ -67,6 +68,12 @@ class BorderContactWarning(USignal3DWarning):
     code = "border"
 
 
+class TopologyWarning(USignal3DWarning):
+    """A surface from an image has handles (genus > 0) that were not closed."""
+
+    code = "topology"
+
+
 class UnreachedVerticesWarning(USignal3DWarning):
     """Vertices had no voxel within the sampling radius and took a neighbour's value."""
 
@@ -80,7 +87,7 @@ class MeshRepairWarning(USignal3DWarning):
 
 
 class MeshDefectWarning(USignal3DWarning):
-    """The robust Laplacian accepted a mesh defect (a small hole, a non-manifold edge, ...)."""
+    """A mesh has a defect (a small hole, a non-manifold edge, ...), read or used as it is."""
 
     code = "mesh_defect"
 
@@ -145,6 +152,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     ConstantSignalWarning,
     SignalRangeWarning,
     BorderContactWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,
     MeshDefectWarning,

@@ -22,7 +22,6 @@ For :func:`napari_usignal3d.batch` (``usignal3d batch --labels``) see
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import sys
 import time
@@ -70,12 +69,16 @@ TABLE_COLUMNS = [
     "volume_um3",
     "touches_border",
     "resolved_level",
+    "genus",
+    "n_components_removed",
+    "sphericity",
+    "volume_change_fraction",
     "centroid_z_um",
     "centroid_y_um",
     "centroid_x_um",
 ]
 SKIPPED_COLUMNS = ["label", "n_voxels", "touches_border", "reason", "message"]
-_SPECTRA_START = ["label", "channel", "level", "energy", "density"]
+_SPECTRA_START = ["label", "signal", "level", "energy", "density"]
 
 # Surface options that a label image makes meaningless: the objects come from the labels
 # (no threshold, no image smoothing) and are meshed on the image grid.
@@ -193,18 +196,24 @@ def label_objects(labels) -> list[LabelObject]:
     return out
 
 
-def read_labels(path: str | os.PathLike, *, time_point: int = 0) -> np.ndarray:
+def read_labels(
+    path: str | os.PathLike, *, time_point: int = 0, axes: str | None = None
+) -> np.ndarray:
     """A label image from a TIFF: the (Z, Y, X) integer array (of ``time_point`` if it has T).
+
+    ``axes`` names the stored axes of a plain array without metadata (``"TZYX"``), as
+    :func:`napari_usignal3d.read_image`; a plain 4D label stack is not guessed.
 
     Raises
     ------
     ValueError
-        For an unreadable file, or one that is not a 3D integer label image.
+        For an unreadable file, one that is not a 3D integer label image, or a plain 4D
+        stack without ``axes``.
     """
-    return _labels_of(_read_quietly(path), time_point, path)
+    return _labels_of(_read_quietly(path, axes), time_point, path)
 
 
-def _read_quietly(path):
+def _read_quietly(path, axes: str | None = None):
     """:func:`read_image` without calibration warnings: a label image's voxel size is the
     image's business."""
     from napari_usignal3d.imaging.io import read_image
@@ -212,7 +221,7 @@ def _read_quietly(path):
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
-        return read_image(path)
+        return read_image(path, axes=axes)
 
 
 def _labels_of(img, frame: int, path) -> np.ndarray:
@@ -268,6 +277,9 @@ class LabelResult(ImageAnalysis):
         out[box] = self.mask
         return out
 
+    def _mask_name(self) -> str:
+        return f"label {self.label}"
+
     def layer_name(self, prefix: str = "labels") -> str:
         """Name of its napari layer, e.g. ``"nuclei label 7"``."""
         return label_layer_name(prefix, self.label)
@@ -279,7 +291,9 @@ class LabelResult(ImageAnalysis):
             "n_voxels": self.n_voxels,
             "n_pieces": int(self.info["surface"].get("n_mask_components", 1)),
             "touches_border": bool(self.touches_border),
-            **surface_row(self.mesh, self.spectra, self.info["resolved_level"]),
+            **surface_row(
+                self.mesh, self.spectra, self.info["resolved_level"], self.info["surface"]
+            ),
         }
         first = {k: row.pop(k) for k in TABLE_COLUMNS}
         return {**first, **row}
@@ -290,11 +304,15 @@ def label_layer_name(prefix: str, label: int) -> str:
     return f"{prefix} label {int(label)}"
 
 
-def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
-    """The geometry and spectrum columns of one analysed surface.
+def surface_row(
+    mesh, spectra: dict, resolved_level: int | None, surface_info: dict | None = None
+) -> dict:
+    """The geometry, quality and spectrum columns of one analysed surface.
 
     The columns of :attr:`LabelsAnalysis.table` that any surface has (not the label's own):
-    ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``,
+    ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``, the quality columns
+    ``genus``, ``n_components_removed``, ``sphericity``, ``volume_change_fraction``
+    (:func:`~napari_usignal3d.imaging.surface.surface_quality`),
     ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex, micrometres) and per spectrum
     ``<name>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``.
 
@@ -305,13 +323,19 @@ def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
         By signal (channel) name.
     resolved_level : int or None
         The highest level the mesh resolves (``basis.resolution.resolved_level``).
+    surface_info : dict, optional
+        :attr:`SurfaceResult.info` of a surface made from an image (without it the quality
+        columns that need it are None).
     """
+    from napari_usignal3d.imaging.surface import surface_quality
+
     centre = np.asarray(mesh.vertices, float).mean(axis=0)
     row = {
         "n_vertices": int(mesh.n_vertices),
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "resolved_level": None if resolved_level is None else int(resolved_level),
+        **surface_quality(mesh, surface_info or {}),
         "centroid_z_um": float(centre[0]),
         "centroid_y_um": float(centre[1]),
         "centroid_x_um": float(centre[2]),
@@ -337,12 +361,14 @@ class LabelsAnalysis:
     table : pandas.DataFrame
         One row per analysed label: ``label``, ``n_voxels``, ``n_pieces`` (connected pieces of
         the label; the largest is meshed), ``n_vertices``, ``area_um2``, ``volume_um3``,
-        ``touches_border``, ``resolved_level``, ``centroid_z_um``/``_y_um``/``_x_um`` (mean
-        vertex) and per measured channel ``<channel>_peak_level``, ``_median_level``,
-        ``_fwhm``, ``_auc``, ``_total_energy``.
+        ``touches_border``, ``resolved_level``, the surface's quality (``genus``,
+        ``n_components_removed``, ``sphericity``, ``volume_change_fraction``: see
+        :func:`~napari_usignal3d.imaging.surface.surface_quality`),
+        ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex) and per measured channel
+        ``<channel>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``.
     spectra : pandas.DataFrame
         Tidy per-level table of every analysed label and channel (columns ``label``,
-        ``channel``, ``level``, ``energy``, ``density``, ...).
+        ``signal`` (the channel's name), ``level``, ``energy``, ``density``, ...).
     skipped : pandas.DataFrame
         One row per label left out: ``label``, ``n_voxels``, ``touches_border``, ``reason``
         (one of :data:`SKIP_REASONS`) and ``message``.
@@ -400,11 +426,12 @@ class LabelsAnalysis:
         """
         from napari_usignal3d._version import __version__
         from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_json
+        from napari_usignal3d.provenance import write_provenance
 
         folder = Path(folder)
         tables = {name: folder / f"{name}.csv" for name in ("table", "spectra", "skipped")}
         subs = {k: folder / _label_folder(k) for k in self.results}
-        per_label = ("mesh.ply", "spectrum.csv", "parameters.json")
+        per_label = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json")
         if not overwrite:
             planned = [*tables.values(), folder / "parameters.json"]
             planned += [d / f for d in subs.values() for f in per_label]
@@ -428,6 +455,7 @@ class LabelsAnalysis:
         for name, path in tables.items():
             with atomic_path(path, overwrite=overwrite) as tmp:
                 getattr(self, name).to_csv(tmp, index=False)
+            write_provenance(path, kind=f"labels {name}", **_labels_provenance(self))
             paths[name] = path
         record = {
             "package": "napari-usignal3d",
@@ -440,6 +468,19 @@ class LabelsAnalysis:
         }
         paths["parameters"] = write_json(marker, record, overwrite=True)
         return paths
+
+
+def _labels_provenance(analysis: LabelsAnalysis) -> dict:
+    p = analysis.parameters
+    return {
+        "mask": "each label",
+        "intensity_convention": p.get("intensity_convention", "paper"),
+        "sampling_radius_um": p.get("sampling_radius_um"),
+        "max_level": p.get("max_level"),
+        "voxel_size_um": p.get("voxel_size_um"),
+        "laplacian": p.get("laplacian"),
+        "parameters_file": "parameters.json",
+    }
 
 
 def _label_folder(label: int) -> str:
@@ -556,12 +597,9 @@ def _object_surface(job: _ObjectJob) -> tuple:
         job.labels, vox, mode="mask", mask=job.labels, label=job.label,
         mask_sigma_px=job.mask_sigma_px,
     )  # fmt: skip
-    # the same box in the whole image: marching cubes places the vertices exactly as
+    # the cut-out placed in the whole image: marching cubes places the vertices exactly as
     # surface_from_image(label=k) does on the whole image
-    z, y, x = (slice(s.start + o, s.stop + o) for s, o in zip(seg.bbox, job.offset))
-    mesh, minfo = mesh_from_segmentation(
-        dataclasses.replace(seg, bbox=(z, y, x)), vox, **job.mesh_options
-    )
+    mesh, seg, minfo = mesh_from_segmentation(seg, vox, origin_index=job.offset, **job.mesh_options)
     t_surface = time.perf_counter() - t0
     k = n_pairs(job.max_level)
     if mesh.n_vertices <= k:
@@ -619,7 +657,8 @@ def _object_analysis(job: _ObjectJob, solver_workers) -> LabelResult:
     info["seconds"]["basis"] = time.perf_counter() - t
     spectra = {n: spectrum(basis, r.values, name=n) for n, r in measured.items()}
     info["seconds"]["all"] = time.perf_counter() - t0
-    info["resolved_level"] = basis.resolution.resolved_level
+    # of the spectra, as their summaries give it (the mesh may resolve higher levels)
+    info["resolved_level"] = min(basis.resolution.resolved_level, int(job.max_level))
     return LabelResult(
         mesh=mesh,
         mask=mask,
