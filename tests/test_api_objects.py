@@ -40,9 +40,13 @@ def test_parameter_objects_and_keywords_give_the_same_surface(small_sphere):
 
 
 def test_every_keyword_maps_onto_one_field():
-    # the 18 stage keywords of surface_from_image (besides image, voxel size, channel, time
-    # point and mask) belong to exactly one parameter class each
-    assert len(SURFACE_KEYWORDS) == 18
+    # the 32 stage keywords of surface_from_image (besides image, voxel size, channel, time
+    # point and mask) belong to exactly one parameter class each; 14 are the options of the
+    # segmentation modes beyond otsu/two_level (MODE_DEFAULTS)
+    from napari_usignal3d.imaging.cell_segmenters import MODE_DEFAULTS
+
+    assert len(SURFACE_KEYWORDS) == 18 + len(MODE_DEFAULTS) == 32
+    assert all(SURFACE_KEYWORDS[k] == ("segmentation", k) for k in MODE_DEFAULTS)
     assert SURFACE_KEYWORDS["mesh_smoothing_iterations"] == ("meshing", "smoothing_iterations")
     assert SURFACE_KEYWORDS["deconvolution"] == ("deconvolution", "method")
     assert SURFACE_KEYWORDS["gamma"] == ("segmentation", "gamma")

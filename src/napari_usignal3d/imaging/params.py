@@ -20,6 +20,7 @@ from typing import Any, ClassVar, Self, TypeVar
 import numpy as np
 
 from napari_usignal3d.imaging.deconvolution import RL_ITERATIONS, WIENER_W
+from napari_usignal3d.imaging.cell_segmenters import MODE_DEFAULTS, check_mode_options
 from napari_usignal3d.imaging.segmentation import SEGMENTATION_MODES
 from napari_usignal3d.mesh.remeshing import SMOOTHING_ITERATIONS
 
@@ -241,13 +242,17 @@ class SegmentationParams(_Params):
 
     Attributes
     ----------
-    mode : {"otsu", "two_level", "threshold", "mask"}
-        See :func:`napari_usignal3d.imaging.segmentation.segment`; ``"mask"`` takes the cell
-        from ``surface_from_image(..., mask=...)`` (or the image itself).
+    mode : str
+        ``"otsu"``, ``"two_level"``, ``"threshold"``, ``"mask"``, ``"three_level"``,
+        ``"surface_filter"``, ``"active_contour"`` or ``"otsu_multicell"``; see
+        :func:`napari_usignal3d.imaging.segmentation.segment` and ``docs/segmentation.md``.
+        ``"mask"`` takes the cell from ``surface_from_image(..., mask=...)`` (or the image
+        itself).
     threshold : float, optional
         ``mode="threshold"``: the intensity threshold in the units of the input image.
     threshold_scale : float
-        ``mode="otsu"``: factor on the Otsu threshold (default 1).
+        Factor on the Otsu threshold (default 1): ``"otsu"``, the start of
+        ``"active_contour"`` and both thresholds of ``"otsu_multicell"``.
     label : int, optional
         ``mode="mask"`` with a label image: the object to use (default: the largest).
     mask_sigma_px : float
@@ -259,6 +264,37 @@ class SegmentationParams(_Params):
         Gaussian sigma in pixels (of the finest axis) before segmenting (default 0).
     gamma : float
         Gamma applied after rescaling to [0, 1] (default 1).
+    filter_scales_px : tuple of float
+        ``"three_level"``, ``"surface_filter"``: Gaussian sigmas of the multiscale surface
+        filter, pixels of the finest axis (default (1.5, 2, 4), u-signal3D's filterScales).
+    filter_n_std : float
+        ``"three_level"``, ``"surface_filter"``: the filter response counts above its mean
+        plus this many standard deviations (default 2, filterNumStdSurface).
+    inside_gamma, inside_blur_px, inside_dilate_px, inside_erode_px : float
+        ``"two_level"``, ``"three_level"``: the "inside" image: gamma (0.6), Gaussian sigma
+        (2 px), dilation (5 px) and erosion (6.5 px) radii (insideGamma, insideBlur,
+        insideDilateRadius, insideErodeRadius); pixels of the finest axis.
+    contour_method : {"chan_vese", "geodesic"}
+        ``"active_contour"``: Chan-Vese (two mean intensities; default) or geodesic (edges).
+    contour_iterations : int
+        ``"active_contour"``: number of steps (default 150).
+    contour_smoothing : int
+        ``"active_contour"``: curvature smoothings per step (default 1).
+    multicell_sigma_px : float
+        ``"otsu_multicell"``: Gaussian sigma before the cells are told apart (default 1 px,
+        multicellGaussSizePreThresh).
+    multicell_min_volume_um3 : float
+        ``"otsu_multicell"``: smallest cell, cubic micrometres (default 1000,
+        multicellMinVolume).
+    multicell_dilate_px : float
+        ``"otsu_multicell"``: radius of the region around the chosen cell in which its own
+        Otsu threshold is found (default 12 px, multicellDilateRadius).
+    multicell_index : int
+        ``"otsu_multicell"``: which cell, by decreasing total brightness (default 1: the
+        brightest; multicellCellIndex).  Every cell at once: :func:`napari_usignal3d.label_cells`.
+    multicell_exclude_border : bool
+        ``"otsu_multicell"``: leave out cells that touch the image border (default True, as
+        u-signal3D).
     """
 
     mode: str = "otsu"
@@ -269,10 +305,34 @@ class SegmentationParams(_Params):
     isotropic: bool = False
     smoothing_sigma_px: float = 0.0
     gamma: float = 1.0
+    filter_scales_px: tuple[float, ...] = MODE_DEFAULTS["filter_scales_px"]
+    filter_n_std: float = MODE_DEFAULTS["filter_n_std"]
+    inside_gamma: float = MODE_DEFAULTS["inside_gamma"]
+    inside_blur_px: float = MODE_DEFAULTS["inside_blur_px"]
+    inside_dilate_px: float = MODE_DEFAULTS["inside_dilate_px"]
+    inside_erode_px: float = MODE_DEFAULTS["inside_erode_px"]
+    contour_method: str = MODE_DEFAULTS["contour_method"]
+    contour_iterations: int = MODE_DEFAULTS["contour_iterations"]
+    contour_smoothing: int = MODE_DEFAULTS["contour_smoothing"]
+    multicell_sigma_px: float = MODE_DEFAULTS["multicell_sigma_px"]
+    multicell_min_volume_um3: float = MODE_DEFAULTS["multicell_min_volume_um3"]
+    multicell_dilate_px: float = MODE_DEFAULTS["multicell_dilate_px"]
+    multicell_index: int = MODE_DEFAULTS["multicell_index"]
+    multicell_exclude_border: bool = MODE_DEFAULTS["multicell_exclude_border"]
 
     def __post_init__(self) -> None:
         if self.mode not in SEGMENTATION_MODES:
             raise ValueError(f"mode must be one of {SEGMENTATION_MODES}, got {self.mode!r}")
+        checked = check_mode_options(self.mode_options())
+        for name, value in checked.items():
+            if not _same(value, getattr(self, name)) or type(value) is not type(
+                getattr(self, name)
+            ):
+                object.__setattr__(self, name, value)
+
+    def mode_options(self) -> dict[str, Any]:
+        """The options of the modes beyond otsu (keywords of ``segment``)."""
+        return {name: getattr(self, name) for name in MODE_DEFAULTS}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -12,6 +12,10 @@ doi:10.1038/s41592-019-0539-z):
   -1.8 %); dim cell interiors are still inside.
 - ``"threshold"``: like ``"otsu"`` with a user threshold in the units of the input image.
 - ``"mask"``: a user-supplied binary or label image (e.g. a napari Labels layer).
+- ``"three_level"``, ``"surface_filter"``, ``"active_contour"``, ``"otsu_multicell"``: the
+  other segmentations of u-signal3D (:mod:`.cell_segmenters`): bright cortex with a dim
+  interior, the surface-filter response alone, an active contour from the Otsu mask, and one
+  cell of a field of many.
 
 Every mode fills holes and keeps the largest connected component.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -38,7 +43,18 @@ __all__ = [
     "SEGMENTATION_MODES",
 ]
 
-SEGMENTATION_MODES = ("otsu", "two_level", "threshold", "mask")
+SEGMENTATION_MODES = (
+    "otsu",
+    "two_level",
+    "threshold",
+    "mask",
+    "three_level",
+    "surface_filter",
+    "active_contour",
+    "otsu_multicell",
+)
+#: the modes of :mod:`.cell_segmenters` (their options: ``MODE_DEFAULTS`` there)
+_OTHER_MODES = ("three_level", "surface_filter", "active_contour", "otsu_multicell")
 TWO_LEVEL_SURFACE = 0.999
 
 _FULL = np.ones((3, 3, 3), dtype=bool)
@@ -211,6 +227,7 @@ def segment(
     mask_sigma_px: float = 0.0,
     intensity_range: tuple[float, float] | None = None,
     gamma: float = 1.0,
+    **mode_options: Any,
 ) -> Segmentation:
     """Segment the cell in a pre-processed 3D stack.
 
@@ -221,12 +238,15 @@ def segment(
         ``mode="mask"`` except for its shape.
     voxel_size_um : (dz, dy, dx)
         Micrometres; structuring elements and Gaussian kernels are round in physical space.
-    mode : {"otsu", "two_level", "threshold", "mask"}
+    mode : {"otsu", "two_level", "threshold", "mask", "three_level", "surface_filter",
+            "active_contour", "otsu_multicell"}
+        See the module notes and :mod:`.cell_segmenters`.
     threshold : float
         ``mode="threshold"``: the intensity threshold in the units of the original image
         (mapped through ``intensity_range`` and ``gamma``, as :func:`preprocess` did).
     threshold_scale : float
-        Factor on the Otsu threshold (``"otsu"``; default 1).
+        Factor on the Otsu threshold (``"otsu"``, ``"active_contour"``'s start and both
+        thresholds of ``"otsu_multicell"``; default 1).
     mask : (Z, Y, X) bool or int array
         ``mode="mask"``: binary mask or label image.
     label : int, optional
@@ -240,6 +260,16 @@ def segment(
         (for ``threshold``); default: ``image``'s own minimum and maximum.
     gamma : float
         Gamma applied in pre-processing (for ``threshold``, used with ``intensity_range``).
+    **mode_options
+        The options of the other modes, with u-signal3D's defaults: ``filter_scales_px``
+        ((1.5, 2, 4)) and ``filter_n_std`` (2) of the surface filter; ``inside_gamma`` (0.6),
+        ``inside_blur_px`` (2), ``inside_dilate_px`` (5) and ``inside_erode_px`` (6.5) of the
+        inside image of ``"two_level"`` and ``"three_level"``; ``contour_method``
+        ("chan_vese" or "geodesic"), ``contour_iterations`` (150), ``contour_smoothing`` (1);
+        ``multicell_sigma_px`` (1), ``multicell_min_volume_um3`` (1000),
+        ``multicell_dilate_px`` (12), ``multicell_index`` (1, the brightest) and
+        ``multicell_exclude_border`` (True).  See
+        :class:`~napari_usignal3d.SegmentationParams`.
 
     Returns
     -------
@@ -252,6 +282,9 @@ def segment(
     """
     if mode not in SEGMENTATION_MODES:
         raise ValueError(f"mode must be one of {SEGMENTATION_MODES}, got {mode!r}")
+    from napari_usignal3d.imaging import cell_segmenters
+
+    options = cell_segmenters.check_mode_options(mode_options)
     vox = np.asarray(check_voxel_size(voxel_size_um))
     a = np.asarray(image)
     if a.ndim != 3:
@@ -267,7 +300,11 @@ def segment(
                 " and the time point"
             )
         if mode == "two_level":
-            cell, s, box, n, thr, level = _two_level(img, vox, info)
+            cell, s, box, n, thr, level = _two_level(img, vox, options, info)
+        elif mode in _OTHER_MODES:
+            cell, s, box, n, thr, level = _other_mode(
+                mode, img, vox, threshold_scale, options, info
+            )
         else:
             if mode == "otsu":
                 thr = _otsu_level(img, threshold_scale, info)
@@ -349,32 +386,39 @@ def _user_level(a: np.ndarray, img: np.ndarray, threshold, intensity_range, gamm
     return thr
 
 
-def _two_level(img: np.ndarray, vox: np.ndarray, info: dict):
+def _other_mode(mode: str, img: np.ndarray, vox: np.ndarray, scale: float, options, info):
+    """The modes of :mod:`.cell_segmenters`."""
+    from napari_usignal3d.imaging import cell_segmenters as cs
+
+    if not scale > 0:
+        raise ValueError(f"threshold_scale must be positive, got {scale}")
+    if mode == "three_level":
+        return cs.three_level(img, vox, options, info)
+    if mode == "surface_filter":
+        return cs.surface_filter(img, vox, options, info)
+    if mode == "active_contour":
+        return cs.active_contour(img, vox, options, float(scale), info)
+    return cs.otsu_multicell(img, vox, options, float(scale), info)
+
+
+def _two_level(img: np.ndarray, vox: np.ndarray, options, info: dict):
     """u-shape3D's two-level surface, kernels round in physical space.
 
-    "Inside" image: Gaussian (sigma 2 px) of ``img ** 0.6`` above its Otsu threshold, dilated
-    by a ball of 5 px, holes filled, eroded by 6.5 px, Gaussian (sigma 1 px); "cell" image:
-    ``(img - Otsu(img)) / std(img)``; the surface is the level 0.999 of their maximum.
+    "Inside" image (:func:`.cell_segmenters.inside_image`): Gaussian (``inside_blur_px``, 2)
+    of ``img ** inside_gamma`` (0.6) above its Otsu threshold, dilated by a ball of
+    ``inside_dilate_px`` (5), holes filled, eroded by ``inside_erode_px`` (6.5), Gaussian
+    (sigma 1 px); "cell" image: ``(img - Otsu(img)) / std(img)``; the surface is the level
+    0.999 of their maximum.
     """
-    inside_src = gaussian_smooth(np.power(img, np.float32(0.6)), 2.0, voxel_size_um=vox)
-    t_in = otsu_threshold(inside_src)
-    inside_bin, n_in = largest_mask_component(inside_src > t_in)
-    if n_in == 0:
-        raise ValueError("the two-level segmentation found no cell (empty inside image)")
-    # Work in a box around the inside mask that leaves room for the dilation and the blur.
-    box = _bbox(inside_bin, margin=12)
-    ib = inside_bin[box]
-    ib = _ball_dilate(ib, 5.0, vox)
-    ib = fill_holes(ib)
-    ib = _ball_erode(ib, 6.5, vox)
-    inside = np.zeros(img.shape, dtype=np.float32)
-    inside[box] = gaussian_smooth(ib.astype(np.float32), 1.0, voxel_size_um=vox)
+    from napari_usignal3d.imaging.cell_segmenters import inside_image
+
+    inside = inside_image(img, vox, options, info)
     otsu = otsu_threshold(img)
     std = float(img.std())
     cell = (img - np.float32(otsu)) / np.float32(std)
     combined = np.maximum(inside, cell)
     np.clip(combined, 0, None, out=combined)
     level = TWO_LEVEL_SURFACE
-    info.update(otsu=otsu, inside_threshold=t_in, std=std)
+    info.update(otsu=otsu, std=std)
     mask, s, box2, n = _cell_and_surface(combined > level, combined, level, margin=2)
     return mask, s, box2, n, otsu, level

@@ -591,6 +591,7 @@ def _segmented(raw: np.ndarray, vox, mask, params: SegmentationParams, times: di
         mask_sigma_px=params.mask_sigma_px,
         intensity_range=rng,
         gamma=params.gamma,
+        **params.mode_options(),
     )
     times["segment"] = time.perf_counter() - t
     return seg, work_vox
