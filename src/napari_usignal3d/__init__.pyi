@@ -16,9 +16,12 @@ from .harmonics.spectra import (
     spectrum,
     spectrum_from_coefficients,
 )
+from .imaging.bleach import BleachCorrection, bleach_correction
+from .imaging.cell_segmenters import label_cells
 from .imaging.intensity import (
     IntensityInfo,
     IntensityResult,
+    depth_normalize,
     measure_intensity,
     measure_intensity_result,
 )
@@ -85,6 +88,10 @@ __all__ = [
     "decimate_mesh",
     "measure_intensity",
     "measure_intensity_result",
+    "depth_normalize",
+    "bleach_correction",
+    "BleachCorrection",
+    "label_cells",
     "read_image",
     "refine_mesh",
     "smooth_mesh",

@@ -12,7 +12,13 @@ Two conventions (``convention=``):
   outside the cell are set to 0, and every vertex gets the mean of the voxels above 0 within
   ``round(sampling_radius_um / pixel size)`` whole pixels.
 
-Both normalise to a mean of 1 over the vertices.  They agree where the cytosol is dark (the
+Both normalise to a mean of 1 over the vertices.  The original's other intensity modes are
+options of either convention: ``region="outside"`` or ``"all"`` (intensityOtherOutsideRaw,
+intensityOtherRaw: a second channel measured outside the cell, or everywhere),
+``depth_normalize=True`` (intensityInsideDepthNormal: every voxel divided by the mean of the
+voxels at the same distance from the cell's surface, :func:`depth_normalize`) and
+``normalize="inside_mean"`` (normInsideBackground: divided by the cell's mean instead of the
+mean over the vertices).  They agree where the cytosol is dark (the
 synthetic sample cell: per-vertex correlation 1.000, peak and median level 1 under both); where
 it is bright the paper's convention removes it and u-signal3D's keeps it: on the real oil
 droplet of the napari-stress sample data (1.98 um pixels, radius 2 um, 5 time points) the
@@ -47,6 +53,10 @@ __all__ = [
     "INTENSITY_CONVENTIONS",
     "BACKGROUND_MODES",
     "POSITIVE_ONLY_HELP",
+    "REGIONS",
+    "NORMALIZE_MODES",
+    "DEPTH_NORMALIZE_HELP",
+    "depth_normalize",
 ]
 
 #: ``convention=`` values and one sentence each on what they do (for tooltips and help)
@@ -62,9 +72,39 @@ INTENSITY_CONVENTIONS: dict[str, str] = {
     ),
 }
 
+#: ``region=`` values and one sentence each
+REGIONS: dict[str, str] = {
+    "inside": "Average the voxels inside the cell mask (the cell's own signal; default).",
+    "outside": (
+        "Average the voxels outside the cell mask (e.g. a matrix or a second cell around it;"
+        " u-signal3D's intensityOtherOutsideRaw)."
+    ),
+    "all": "Average every voxel in reach, inside and outside (intensityOtherRaw).",
+}
+
+#: ``normalize=`` values and one sentence each
+NORMALIZE_MODES: dict[str, str] = {
+    "mean": "Divide by the mean over the vertices: the signal has mean 1 (default).",
+    "inside_mean": (
+        "Divide by the mean of the same values over the cell's voxels: 2 means twice as bright"
+        " as the cell on average (u-signal3D's normInsideBackground)."
+    ),
+    "none": "Keep the background-corrected intensities (image units).",
+}
+
+#: what ``depth_normalize=`` does, in one sentence
+DEPTH_NORMALIZE_HELP = (
+    "Divide every voxel by the mean of the voxels at the same distance from the cell's surface"
+    " before averaging (u-signal3D's depthNormalize): a signal that only fades with depth"
+    " becomes flat."
+)
+
 #: ``background=`` values and one sentence each (a number is also accepted: it is subtracted)
 BACKGROUND_MODES: dict[str, str] = {
-    "auto": "The convention's choice: median_inside for 'paper', median_outside for 'u-signal3d'.",
+    "auto": (
+        "The convention's choice: median_inside for 'paper' (median_outside when the region"
+        " is 'outside' or 'all'), median_outside for 'u-signal3d'."
+    ),
     "median_inside": "Subtract the median intensity of the voxels inside the cell mask.",
     "median_outside": "Subtract the median intensity of the voxels outside the cell mask.",
     "none": "Subtract nothing.",
@@ -105,6 +145,14 @@ class IntensityInfo:
     n_zero : int
         ``positive_only``: vertices whose cell voxels in reach were all at or below the
         background; they got 0 (the original code gives NaN there).
+    region : {"inside", "outside", "all"}
+        Which voxels were averaged.
+    depth_normalize : bool
+        Whether the voxels were depth-normalised first.
+    normalize : {"mean", "inside_mean", "none"}
+        The normalisation; ``scale`` is its divisor.
+    n_dark_shells : int
+        ``depth_normalize``: distance shells whose mean was not above 0 (their voxels got 0).
     """
 
     n_unreached: int
@@ -118,19 +166,24 @@ class IntensityInfo:
     positive_only: bool = False
     sampling_radius_px: int | None = None
     n_zero: int = 0
+    region: str = "inside"
+    depth_normalize: bool = False
+    normalize: str = "mean"
+    n_dark_shells: int = 0
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
 
 
-def _background_mode(background, convention: str) -> str:
+def _background_mode(background, convention: str, region: str = "inside") -> str:
     """The background rule: a name of :data:`BACKGROUND_MODES` (``"auto"`` resolved) or
     ``"value"`` for a number."""
     if background is None:
         return "none"
     if isinstance(background, str):
         if background == "auto":
-            return "median_outside" if convention == "u-signal3d" else "median_inside"
+            outside = convention == "u-signal3d" or region != "inside"
+            return "median_outside" if outside else "median_inside"
         if background in BACKGROUND_MODES:
             return background
     elif (
@@ -213,6 +266,8 @@ def measure_intensity(
     normalize: str | None = ...,
     convention: str = ...,
     positive_only: bool | None = ...,
+    region: str = ...,
+    depth_normalize: bool = ...,
     return_info: Literal[False] = ...,
     chunk_vertices: int = ...,
     workers: int = ...,
@@ -237,6 +292,8 @@ def measure_intensity(  # the types are those of the overloads above
     normalize="mean",
     convention="paper",
     positive_only=None,
+    region="inside",
+    depth_normalize=False,
     return_info=False,
     chunk_vertices=4096,
     workers=1,
@@ -273,15 +330,25 @@ def measure_intensity(  # the types are those of the overloads above
     background : "auto", "median_inside", "median_outside", "none" or float
         Subtracted before averaging; negative values are clamped to 0.  ``"auto"``: the
         convention's (``"median_inside"`` for ``"paper"``, ``"median_outside"`` for
-        ``"u-signal3d"``).  See :data:`BACKGROUND_MODES`.
-    normalize : "mean" or "none"
-        ``"mean"`` divides by the mean over vertices, so that the result has mean exactly 1.
+        ``"u-signal3d"`` and for ``region="outside"`` or ``"all"``).  See
+        :data:`BACKGROUND_MODES`.
+    normalize : "mean", "inside_mean" or "none"
+        ``"mean"`` divides by the mean over vertices, so that the result has mean exactly 1;
+        ``"inside_mean"`` by the mean of the same (background-corrected, depth-normalised if
+        asked, negatives as 0) values over the cell's voxels (u-signal3D's
+        normInsideBackground); see :data:`NORMALIZE_MODES`.
     convention : {"paper", "u-signal3d"}
         See above and :data:`INTENSITY_CONVENTIONS`.
     positive_only : bool, optional
         Average only the voxels above 0 after background removal (default: the convention's,
         True for ``"u-signal3d"``).  A vertex whose cell voxels in reach are all at or below
         the background then gets 0.
+    region : {"inside", "outside", "all"}
+        The voxels averaged: the cell's (default), those outside the mask (a second channel
+        around the cell; needs ``mask``) or all of them; see :data:`REGIONS`.
+    depth_normalize : bool
+        Divide every voxel of the region by the mean of the region's voxels at the same
+        distance from the mask's surface before averaging (:func:`depth_normalize`).
     return_info : bool
         Deprecated: use :func:`measure_intensity_result`.  Returns ``(values, info)``.
     chunk_vertices : int
@@ -341,6 +408,8 @@ def measure_intensity_result(
     normalize: str | None = "mean",
     convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
     chunk_vertices: int = 4096,
     workers: int = 1,
 ) -> IntensityResult:
@@ -372,19 +441,20 @@ def _measure(
     normalize,
     convention,
     positive_only,
+    region,
+    depth_normalize,
     chunk_vertices,
     workers,
     stacklevel: int = 3,  # warnings point at the caller of the public function
 ) -> IntensityResult:
-    if convention not in INTENSITY_CONVENTIONS:
-        raise ValueError(
-            f"convention must be one of {list(INTENSITY_CONVENTIONS)}, got {convention!r}"
-        )
-    bg_mode = _background_mode(background, convention)
+    _check_mode(convention, region, depth_normalize, normalize)
+    bg_mode = _background_mode(background, convention, region)
     if positive_only is None:
         positive_only = convention == "u-signal3d"
     elif not isinstance(positive_only, (bool, np.bool_)):
         raise ValueError(f"positive_only must be True, False or None, got {positive_only!r}")
+    if region == "outside" and mask is None:
+        raise ValueError("region='outside' needs the cell mask (mask=): outside of what?")
     img, msk, verts, vox, r = _checked(
         image, mesh, mask, voxel_size_um, sampling_radius_um, normalize
     )
@@ -394,44 +464,174 @@ def _measure(
         img, msk, verts, vox, r_px = _u_signal3d_grid(img, msk, verts, vox, r)
         reach = float(r_px)
     bg = _background(img, msk, bg_mode, background)
+    sample = _region_mask(msk, region)
+    values, n_dark = None, 0
+    if depth_normalize:
+        values, n_dark = _depth_normalized(img - bg, msk, sample, vox)
     sums, counts, n_in_reach = _ball_sums(
-        img, msk, verts, vox, reach, bg, int(chunk_vertices), bool(positive_only)
+        img, sample, verts, vox, reach, bg, int(chunk_vertices), bool(positive_only), values
     )
-    reached = n_in_reach > 0
-    n = len(verts)
-    n_unreached = int(n - reached.sum())
-    if not reached.any():
-        raise ValueError(
-            f"no mask voxel lies within {r} um of any vertex: the mesh and the mask/image do not"
-            " overlap; check voxel_size_um or raise sampling_radius_um"
-        )
-    out = np.zeros(n)
-    used = counts > 0  # positive_only: the reached vertices without a voxel above 0 get 0
-    out[used] = sums[used] / counts[used]
+    out, n_unreached, used = _vertex_means(sums, counts, n_in_reach, verts, r, workers)
     if n_unreached:
-        near = cKDTree(verts[reached]).query(verts[~reached], workers=workers)[1]
-        out[~reached] = out[reached][near]
+        what = {"inside": "cell voxel", "outside": "voxel outside the cell", "all": "voxel"}
         warnings.warn(
-            f"{n_unreached} of {n} vertices had no cell voxel within {r} um; they took the value"
-            " of the nearest measured vertex (raise sampling_radius_um if this is many)",
+            f"{n_unreached} of {len(verts)} vertices had no {what[region]} within {r} um; they"
+            " took the value of the nearest measured vertex (raise sampling_radius_um if this"
+            " is many)",
             UnreachedVerticesWarning,
             stacklevel=stacklevel,
         )
-    out, scale = _normalized(out, normalize)
+    if normalize == "inside_mean":
+        scale = _inside_mean(img, msk, bg, values, bool(positive_only))
+        out = out / scale
+    else:
+        out, scale = _normalized(out, normalize)
     info = IntensityInfo(
         n_unreached=n_unreached,
         background=bg,
         scale=scale,
         mean_voxels_per_vertex=float(counts[used].mean()) if used.any() else 0.0,
         sampling_radius_um=r,
-        n_vertices=n,
+        n_vertices=len(verts),
         convention=convention,
         background_mode=bg_mode,
         positive_only=bool(positive_only),
         sampling_radius_px=r_px,
-        n_zero=int((reached & ~used).sum()),
+        n_zero=int(((n_in_reach > 0) & ~used).sum()),
+        region=region,
+        depth_normalize=bool(depth_normalize),
+        normalize="none" if normalize is None else str(normalize),
+        n_dark_shells=n_dark,
     )
     return IntensityResult(out, info)
+
+
+def _check_mode(convention, region, depth_normalize, normalize) -> None:
+    """The convention, region, depth normalisation and normalisation, or a clear error."""
+    if convention not in INTENSITY_CONVENTIONS:
+        raise ValueError(
+            f"convention must be one of {list(INTENSITY_CONVENTIONS)}, got {convention!r}"
+        )
+    if region not in REGIONS:
+        raise ValueError(f"region must be one of {list(REGIONS)}, got {region!r}")
+    if not isinstance(depth_normalize, (bool, np.bool_)):
+        raise ValueError(f"depth_normalize must be True or False, got {depth_normalize!r}")
+    if normalize is not None and normalize not in NORMALIZE_MODES:
+        raise ValueError(f"normalize must be one of {list(NORMALIZE_MODES)}, got {normalize!r}")
+
+
+def _region_mask(cell: np.ndarray, region: str) -> np.ndarray:
+    if region == "inside":
+        return cell
+    if region == "outside":
+        if cell.all():
+            raise ValueError(
+                "region='outside' needs voxels outside the cell, but the mask covers the whole"
+                " image; pass the cell mask"
+            )
+        return ~cell
+    return np.ones(cell.shape, dtype=bool)
+
+
+def _vertex_means(sums, counts, n_in_reach, verts, r: float, workers: int):
+    """Per-vertex means; unreached vertices take their nearest measured neighbour's value.
+
+    Returns (values, number unreached, which vertices averaged at least one voxel)."""
+    reached = n_in_reach > 0
+    if not reached.any():
+        raise ValueError(
+            f"no voxel of the region lies within {r} um of any vertex: the mesh and the"
+            " mask/image do not overlap; check voxel_size_um or raise sampling_radius_um"
+        )
+    out = np.zeros(len(verts))
+    used = counts > 0  # positive_only: the reached vertices without a voxel above 0 get 0
+    out[used] = sums[used] / counts[used]
+    n_unreached = int(len(verts) - reached.sum())
+    if n_unreached:
+        near = cKDTree(verts[reached]).query(verts[~reached], workers=workers)[1]
+        out[~reached] = out[reached][near]
+    return out, n_unreached, used
+
+
+def _inside_mean(img, cell, bg: float, values, positive_only: bool) -> float:
+    """``normalize="inside_mean"``: the mean over the cell's voxels of what is averaged."""
+    v = values[cell] if values is not None else np.asarray(img[cell], np.float64) - bg
+    v = np.clip(v, 0, None)
+    if positive_only:
+        v = v[v > 0]
+    m = float(v.mean()) if v.size else 0.0
+    if not m > 0:
+        raise ValueError(
+            "normalize='inside_mean': the cell's mean intensity is 0 after background removal;"
+            " it cannot be divided by (use another background, or normalize='mean')"
+        )
+    return m
+
+
+def depth_normalize(
+    image: npt.ArrayLike,
+    mask: npt.ArrayLike,
+    *,
+    voxel_size_um: npt.ArrayLike = (1.0, 1.0, 1.0),
+    region: str = "inside",
+) -> np.ndarray:
+    """Every voxel divided by the mean of the voxels at the same distance from the surface.
+
+    The distance of a voxel inside the mask is its Euclidean distance (micrometres) to the
+    nearest voxel outside; of a voxel outside, to the nearest voxel inside.  Voxels of
+    ``region`` at one distance form a shell; each is divided by its shell's mean, so an
+    intensity that only depends on depth (a cytosolic background fading into the cell,
+    uneven penetration) becomes 1 everywhere, and what remains is the variation along the
+    surface, as u-signal3D's depthNormalize (Driscoll et al. 2019,
+    doi:10.1038/s41592-019-0539-z).  A shell whose mean is not above 0 gets 0.
+
+    Parameters
+    ----------
+    image : (Z, Y, X) array
+        Background-corrected intensities.
+    mask : (Z, Y, X) bool
+        The cell.
+    voxel_size_um : (dz, dy, dx)
+        Micrometres (default unit voxels).
+    region : {"inside", "outside", "all"}
+        The voxels normalised; the others are 0.
+
+    Returns
+    -------
+    (Z, Y, X) float64
+    """
+    img = np.asarray(image, dtype=np.float64)
+    cell = np.asarray(mask, dtype=bool)
+    if img.shape != cell.shape or img.ndim != 3:
+        raise ValueError(
+            f"image {img.shape} and mask {cell.shape} must be 3D stacks of the same shape"
+        )
+    if region not in REGIONS:
+        raise ValueError(f"region must be one of {list(REGIONS)}, got {region!r}")
+    vox = np.asarray(check_voxel_size(voxel_size_um))
+    return _depth_normalized(img, cell, _region_mask(cell, region), vox)[0]
+
+
+def _depth_normalized(img: np.ndarray, cell: np.ndarray, sample: np.ndarray, vox: np.ndarray):
+    """(the depth-normalised image, 0 off ``sample``; the number of dark shells)."""
+    from scipy import ndimage as ndi
+
+    dist = np.zeros(img.shape)
+    if cell.any() and not cell.all():
+        dist = ndi.distance_transform_edt(cell, sampling=vox)
+        dist -= ndi.distance_transform_edt(~cell, sampling=vox)  # negative outside
+    # one shell per distance (rounded: equal distances from different offsets may differ
+    # by round-off)
+    keys, shell = np.unique(np.round(dist[sample], 9), return_inverse=True)
+    vals = np.asarray(img[sample], dtype=np.float64)
+    means = np.bincount(shell, weights=vals, minlength=len(keys)) / np.bincount(
+        shell, minlength=len(keys)
+    )
+    ok = means > 0
+    factor = np.where(ok, 1.0 / np.where(ok, means, 1.0), 0.0)
+    out = np.zeros(img.shape)
+    out[sample] = vals * factor[shell]
+    return out, int((~ok).sum())
 
 
 def _u_signal3d_grid(img, msk, verts, vox, r: float):
@@ -515,16 +715,17 @@ def _checked(image, mesh, mask, voxel_size_um, sampling_radius_um, normalize):
             f" image (0..{extent.round(2).tolist()} um); check voxel_size_um and that the mesh"
             " belongs to this image"
         )
-    if normalize not in ("mean", "none", None):
-        raise ValueError(f"normalize must be 'mean' or 'none', got {normalize!r}")
     return img, msk, verts, vox, r
 
 
-def _ball_sums(img, msk, verts, vox, r: float, bg: float, chunk: int, positive_only: bool = False):
+def _ball_sums(
+    img, msk, verts, vox, r: float, bg: float, chunk: int, positive_only: bool = False, values=None
+):
     """Per vertex: sum and count of the background-corrected mask voxels within ``r``.
 
-    Returns ``sums``, ``counts`` (of the voxels averaged: with ``positive_only`` only those
-    above 0) and ``n_in_reach`` (every mask voxel within ``r``).
+    ``values``, when given, replaces ``img - bg`` (a depth-normalised image).  Returns
+    ``sums``, ``counts`` (of the voxels averaged: with ``positive_only`` only those above 0)
+    and ``n_in_reach`` (every mask voxel within ``r``).
     """
     # Only mask voxels inside the padded bounding box of the mesh can be in reach.
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -533,7 +734,10 @@ def _ball_sums(img, msk, verts, vox, r: float, bg: float, chunk: int, positive_o
     i1 = np.minimum(np.ceil(hi / vox).astype(int) + pad + 1, img.shape)
     box = tuple(slice(a, b) for a, b in zip(i0, i1))
     idx = np.nonzero(msk[box] & _near_surface(verts, r, vox, i0, i1))
-    vals = np.clip(img[box][idx].astype(np.float64) - bg, 0, None)
+    if values is None:
+        vals = np.clip(img[box][idx].astype(np.float64) - bg, 0, None)
+    else:
+        vals = np.clip(values[box][idx], 0, None)
     weight = (vals > 0).astype(np.float64) if positive_only else np.ones(len(vals))
     pts = (np.stack(idx, axis=1) + i0) * vox
     n = len(verts)

@@ -19,8 +19,8 @@ from typing import Any, ClassVar, Self, TypeVar
 
 import numpy as np
 
-from napari_usignal3d.imaging.deconvolution import RL_ITERATIONS, WIENER_W
 from napari_usignal3d.imaging.cell_segmenters import MODE_DEFAULTS, check_mode_options
+from napari_usignal3d.imaging.deconvolution import RL_ITERATIONS, WIENER_W
 from napari_usignal3d.imaging.segmentation import SEGMENTATION_MODES
 from napari_usignal3d.mesh.remeshing import SMOOTHING_ITERATIONS
 

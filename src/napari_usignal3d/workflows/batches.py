@@ -165,6 +165,11 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    bleach_correction : {None, "ratio", "exponential", "histogram"}
+        Image inputs with a T axis: correct the measured channels for photobleaching before
+        measuring, fitted on every time point of the file
+        (:func:`napari_usignal3d.bleach_correction`); each cell's ``complete.json`` records
+        the fit.  An image with one time point is left as it is.
     """
 
     max_level: int = 30
@@ -180,6 +185,7 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    bleach_correction: str | None = None
 
     def __post_init__(self) -> None:
         self.max_level = int(self.max_level)
@@ -209,6 +215,14 @@ class BatchParams:
         self.surface_options = _surface_options(self.surface_options)
         self.intensity_options = dict(self.intensity_options or {})
         _check_convention(self.intensity_convention, self.intensity_options)
+        if self.bleach_correction is not None:
+            from napari_usignal3d.imaging.bleach import BLEACH_METHODS
+
+            if self.bleach_correction not in BLEACH_METHODS:
+                raise ValueError(
+                    f"bleach_correction must be one of {list(BLEACH_METHODS)} or None, got"
+                    f" {self.bleach_correction!r}"
+                )
         if self.axis_order is not None and self.axis_order not in AXIS_ORDERS:
             raise ValueError(
                 f"axis_order must be one of {AXIS_ORDERS} or None, got {self.axis_order!r}"
@@ -234,8 +248,9 @@ class BatchParams:
         for k in ("signal", "channel", "voxel_size_um"):
             if d[k] is not None:
                 d[k] = list(d[k])
-        if d["axis_order"] is None:  # absent, as in earlier versions' parameter records
-            del d["axis_order"]
+        for k in ("axis_order", "bleach_correction"):
+            if d[k] is None:  # absent, as in earlier versions' parameter records
+                del d[k]
         return d
 
     def key(self) -> str:
@@ -258,6 +273,12 @@ def _check_convention(convention, intensity_options: dict) -> None:
         raise ValueError(
             "give the intensity convention once, as intensity_convention=, not in intensity_options"
         )
+    from napari_usignal3d.imaging.intensity import _background_mode, _check_mode
+
+    o = intensity_options
+    region = o.get("region", "inside")
+    _check_mode(convention, region, o.get("depth_normalize", False), o.get("normalize", "mean"))
+    _background_mode(o.get("background", "auto"), convention, region)
 
 
 def _surface_options(options) -> dict:
@@ -713,6 +734,7 @@ def _image_signals(task: CellTask, params: BatchParams):
             convention=params.intensity_convention,
             **params.intensity_options,
         ),
+        bleach_correction=params.bleach_correction,
     )
 
 

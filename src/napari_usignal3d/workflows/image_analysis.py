@@ -27,7 +27,7 @@ from napari_usignal3d.mesh.container import Mesh
 if TYPE_CHECKING:  # the basis module is imported when a basis is computed
     from napari_usignal3d.harmonics.basis import Basis
 
-__all__ = ["analyze_image", "ImageAnalysis", "batch_image_signals"]
+__all__ = ["analyze_image", "ImageAnalysis", "batch_image_signals", "bleach_corrected"]
 
 
 @dataclass
@@ -180,6 +180,9 @@ def analyze_image(
     normalize: str | None = "mean",
     intensity_convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
+    bleach_correction: str | None = None,
     refine_for_max_level: bool = False,
     cache=None,
     progress: Callable[[str, float], None] | None = None,
@@ -205,8 +208,18 @@ def analyze_image(
     laplacian : {"cotan", "robust"}
     eigensolver : str
         ``method`` of :func:`napari_usignal3d.compute_basis`.
-    sampling_radius_um, background, normalize, positive_only
-        See :func:`napari_usignal3d.measure_intensity`.
+    sampling_radius_um, background, normalize, positive_only, region, depth_normalize
+        See :func:`napari_usignal3d.measure_intensity`: ``region="outside"`` measures a
+        channel outside the cell (e.g. a matrix around it), ``depth_normalize=True`` divides
+        every voxel by the mean at its distance from the surface, ``normalize="inside_mean"``
+        divides by the cell's mean.
+    bleach_correction : {None, "ratio", "exponential", "histogram"}
+        Time-lapse inputs (an ImageData or a path with a T axis): correct the measured
+        channels for photobleaching before measuring (:func:`napari_usignal3d.bleach_correction`,
+        fitted on every time point of each channel); the fit is in
+        ``info["bleach_correction"]``.  With ``normalize="mean"`` or ``"inside_mean"`` a
+        ratio or exponential correction (a factor per time point) changes no value: it
+        matters for ``normalize="none"``; histogram matching changes the values' spread.
     intensity_convention : {"paper", "u-signal3d"}
         ``convention`` of :func:`napari_usignal3d.measure_intensity`: ``"paper"`` (default)
         subtracts the median inside the cell and averages the cell's voxels in a physical
@@ -238,6 +251,8 @@ def analyze_image(
             progress(stage, frac)
 
     t0 = time.perf_counter()
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image, voxel_size_um=voxel_size_um)
     stack, vox, file_names = _as_channels(image, voxel_size_um, time_point)
     seg_c = _channel_list(stack.shape[0], segmentation_channel)[0]
     chans = _channel_list(stack.shape[0], channels)
@@ -245,6 +260,14 @@ def analyze_image(
     for bad in ("image", "voxel_size_um", "channel", "time_point", "return_info"):
         if bad in surface_options:
             raise ValueError(f"{bad}= is set by analyze_image itself; do not pass it")
+    bleach: dict = {}
+    if bleach_correction is not None:
+        if not isinstance(image, ImageData):
+            raise ValueError(
+                "bleach_correction needs the whole time-lapse: pass the file path or"
+                " us.read_image(path) with time_point=, not one stack as an array"
+            )
+        stack, bleach = bleach_corrected(image, stack, chans, time_point or 0, bleach_correction)
 
     report("surface", 0.0)
     surf = surface_from_image(stack[seg_c], voxel_size_um=vox, **surface_options)
@@ -265,6 +288,8 @@ def analyze_image(
         normalize=normalize,
         convention=intensity_convention,
         positive_only=positive_only,
+        region=region,
+        depth_normalize=depth_normalize,
     )
     intensities = {name: r.values for name, r in measured.items()}
     t_int = time.perf_counter() - t
@@ -299,13 +324,14 @@ def analyze_image(
         "eigensolver": eigensolver,
         "sampling_radius_um": float(sampling_radius_um),
         **_intensity_record(next(iter(measured.values())).info, background),
-        "normalize": normalize,
+        "bleach_correction": bleach_correction,
         "refine_for_max_level": bool(refine_for_max_level),
         **_surface_record(surface_options),
     }
     info = {
         "surface": sinfo,
         "intensity": {name: r.info.to_dict() for name, r in measured.items()},
+        "bleach_correction": {names[chans.index(c)]: rec for c, rec in bleach.items()},
         "seconds": seconds,
         "resolved_level": basis.resolution.resolved_level,
     }
@@ -318,7 +344,43 @@ def _intensity_record(info, background) -> dict:
         "intensity_convention": info.convention,
         "background": background if info.background_mode == "value" else info.background_mode,
         "positive_only": info.positive_only,
+        "normalize": info.normalize,
+        "region": info.region,
+        "depth_normalize": info.depth_normalize,
     }
+
+
+class _Frames(Sequence):
+    """The time points of one channel of an image, read one at a time (no copy of all)."""
+
+    def __init__(self, image: ImageData, channel: int | None) -> None:
+        self.image, self.channel = image, channel
+
+    def __len__(self) -> int:
+        return self.image.n_timepoints
+
+    def __getitem__(self, i):  # a Sequence's: an int here
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return self.image.stack(time_point=int(i), channel=self.channel)
+
+
+def bleach_corrected(
+    image: ImageData, stack: np.ndarray, chans: Sequence[int], time_point: int, method: str
+) -> tuple[np.ndarray, dict[int, dict]]:
+    """``stack`` (one time point, (C, Z, Y, X)) with the channels ``chans`` corrected for
+    bleaching, fitted on every time point of ``image``; and the fits by channel."""
+    from napari_usignal3d.imaging.bleach import bleach_correction as fit
+
+    n_t = image.n_timepoints
+    t = int(time_point) % n_t
+    out = stack.astype(np.float32, copy=True)
+    records = {}
+    for c in dict.fromkeys(int(x) % stack.shape[0] for x in chans):
+        bc = fit(_Frames(image, c if image.n_channels > 1 else None), method)
+        out[c] = bc.correct(stack[c], t)
+        records[c] = {**bc.to_dict(), "time_point": t, "factor": float(bc.factors[t])}
+    return out, records
 
 
 def _channel_names(chans: list[int], channel_names, file_names, n_channels: int) -> list[str]:
@@ -403,11 +465,13 @@ def batch_image_signals(
     sampling_radius_um: float = 1.0,
     surface_options: dict | None = None,
     measure: Callable | None = None,
+    bleach_correction: str | None = None,
 ) -> tuple[Mesh, dict[int, np.ndarray], dict]:
     """Surface and per-channel intensities of one image file (used by the batch runner).
 
     ``measure`` replaces :func:`~napari_usignal3d.imaging.intensity.measure_intensity_result`
-    (same arguments, returns an ``IntensityResult``).
+    (same arguments, returns an ``IntensityResult``).  ``bleach_correction`` corrects the
+    measured channels of a time-lapse (fitted on all its time points) before measuring.
 
     Returns
     -------
@@ -423,6 +487,9 @@ def batch_image_signals(
     else:
         seg_c = _channel_list(stack.shape[0], surface_channel)[0]
     surf = surface_from_image(stack[seg_c], voxel_size_um=vox, **dict(surface_options or {}))
+    bleach: dict = {}
+    if bleach_correction is not None:
+        stack, bleach = bleach_corrected(img, stack, chans, frame or 0, bleach_correction)
     measured = _measure_channels(
         stack,
         {f"c{c}": c for c in chans},
@@ -437,7 +504,10 @@ def batch_image_signals(
         "voxel_size_source": img.voxel_size_source,
         "surface_channel": int(seg_c),
         "n_unreached": {int(c): measured[f"c{c}"].info.n_unreached for c in chans},
+        "intensity": {int(c): measured[f"c{c}"].info.to_dict() for c in chans},
         "surface": json.loads(json.dumps(surf.info, default=json_default)),
     }
+    if bleach_correction is not None:
+        info["bleach_correction"] = {int(c): rec for c, rec in bleach.items()}
     signals = {int(c): measured[f"c{c}"].values for c in chans}
     return surf.mesh, signals, info

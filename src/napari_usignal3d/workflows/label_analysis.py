@@ -713,16 +713,22 @@ def _intensity_record(options: dict) -> dict:
 def _check_intensity(options: dict) -> None:
     """The intensity options refused now, not once per label (the same checks as
     :func:`napari_usignal3d.measure_intensity`)."""
-    from napari_usignal3d.imaging.intensity import INTENSITY_CONVENTIONS, _background_mode
+    from napari_usignal3d.imaging.intensity import (
+        INTENSITY_CONVENTIONS,
+        _background_mode,
+        _check_mode,
+    )
 
     if options["convention"] not in INTENSITY_CONVENTIONS:
         raise ValueError(
             f"intensity_convention must be one of {list(INTENSITY_CONVENTIONS)}, got"
             f" {options['convention']!r}"
         )
-    _background_mode(options["background"], options["convention"])
-    if options["normalize"] not in ("mean", "none", None):
-        raise ValueError(f"normalize must be 'mean' or 'none', got {options['normalize']!r}")
+    region = options.get("region", "inside")
+    _check_mode(
+        options["convention"], region, options.get("depth_normalize", False), options["normalize"]
+    )
+    _background_mode(options["background"], options["convention"], region)
 
 
 def _plan(objects, min_voxels: int, exclude_border: bool):
@@ -791,6 +797,8 @@ def analyze_labels(
     normalize: str | None = "mean",
     intensity_convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
     cache=None,
     workers: int | None = None,
     client=None,
@@ -835,8 +843,9 @@ def analyze_labels(
         whose surface cotan refuses gets the robust Laplacian, with a warning).
     eigensolver : str
         ``method`` of :func:`napari_usignal3d.compute_basis`.
-    sampling_radius_um, background, normalize, positive_only
-        See :func:`napari_usignal3d.measure_intensity`.
+    sampling_radius_um, background, normalize, positive_only, region, depth_normalize
+        See :func:`napari_usignal3d.measure_intensity` (``region="outside"``: the voxels of the
+        label's cut-out outside the label).
     intensity_convention : {"paper", "u-signal3d"}
         ``convention`` of :func:`napari_usignal3d.measure_intensity`, applied on each label's
         cut-out.  With ``"paper"`` (default) a label's numbers equal the single-object path
@@ -914,6 +923,8 @@ def analyze_labels(
         "normalize": normalize,
         "convention": intensity_convention,
         "positive_only": positive_only,
+        "region": region,
+        "depth_normalize": bool(depth_normalize),
     }
     _check_intensity(intensity_options)
     params = {

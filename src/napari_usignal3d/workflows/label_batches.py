@@ -242,6 +242,13 @@ def label_signals(task, params):
         chans = [c for c in range(stack.shape[0]) if c != lc]
     if not chans:
         raise ValueError(f"{task.file}: no channel left to measure besides the labels channel")
+    bleach: dict = {}
+    if params.bleach_correction is not None:
+        from napari_usignal3d.workflows.image_analysis import bleach_corrected
+
+        stack, bleach = bleach_corrected(
+            img, stack, chans, task.frame or 0, params.bleach_correction
+        )
     ob = next((o for o in label_objects(labels) if o.label == task.label), None)
     if ob is None:
         raise ValueError(f"label {task.label} does not occur in the label image")
@@ -271,8 +278,11 @@ def label_signals(task, params):
         "n_voxels": ob.n_voxels,
         "channels": chans,
         "n_unreached": {c: measured[f"c{c}"].info.n_unreached for c in chans},
+        "intensity": {c: measured[f"c{c}"].info.to_dict() for c in chans},
         "surface": json.loads(json.dumps(sinfo["surface"], default=json_default)),
     }
+    if params.bleach_correction is not None:
+        info["bleach_correction"] = bleach
     return mesh, {c: measured[f"c{c}"].values for c in chans}, info
 
 
