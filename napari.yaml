@@ -79,7 +79,7 @@ contributions:
       display_name: Results table
   readers:
     - command: napari-usignal3d.get_mesh_reader
-      filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtu", "*.mat"]
+      filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtu", "*.dae", "*.mat"]
       accepts_directories: false
     - command: napari-usignal3d.get_spectrum_reader
       filename_patterns: ["*.csv"]

@@ -54,7 +54,7 @@ LAPLACIANS = ("cotan", "robust", "auto")
 # mesh.io.AXIS_ORDERS, spelled out for the same reason
 AXIS_ORDERS = ("xyz", "zyx")
 _MESH_HELP = (
-    "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu, columns (x, y, z) um; or a u-shape3D"
+    "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu/.dae, columns (x, y, z) um; or a u-shape3D"
     " surface_<c>_<t>.mat (with --voxel-size)"
 )
 _LAPLACIAN_HELP = (
@@ -85,19 +85,25 @@ def _add_mesh_input(p) -> None:
         help="column order of the file (default: what the file declares, else xyz; zyx for"
         " dumps of napari Surface data)",
     )
-    _add_voxel_size(p, ".mat surfaces: pixel size of the isotropic image in um (1 or 3 numbers)")
+    _add_voxel_size(
+        p,
+        ".mat surfaces (and .dae files in pixels): pixel size of their image in um (1 or 3"
+        " numbers)",
+    )
 
 
 def _load_input(args, validate: str):
     """The mesh of a ``mesh`` argument, read with ``--axis-order`` and ``--voxel-size``."""
+    from napari_usignal3d.mesh.collada import COLLADA_EXTENSION
     from napari_usignal3d.mesh.io import load_mesh
     from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION
 
     vox = _voxel_size(args.voxel_size)
-    if vox is not None and Path(args.mesh).suffix.lower() != USHAPE3D_EXTENSION:
+    pixels = (USHAPE3D_EXTENSION, COLLADA_EXTENSION)
+    if vox is not None and Path(args.mesh).suffix.lower() not in pixels:
         raise CLIError(
-            f"{args.mesh}: --voxel-size is for u-shape3D .mat surfaces (pixel coordinates);"
-            " mesh files are already in micrometres"
+            f"{args.mesh}: --voxel-size is for u-shape3D .mat and Collada .dae surfaces in"
+            " pixels; other mesh files are already in micrometres"
         )
     return load_mesh(args.mesh, validate=validate, axis_order=args.axis_order, voxel_size_um=vox)
 

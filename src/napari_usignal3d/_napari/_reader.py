@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d._napari import _layers as L
+from napari_usignal3d.mesh.collada import COLLADA_EXTENSION
 from napari_usignal3d.mesh.io import MESH_EXTENSIONS, file_axis_order, load_mesh
 from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION, is_ushape3d_surface
 
@@ -32,12 +33,12 @@ def _single_path(path):
 
 
 def get_mesh_reader(path):
-    """Reader for ``.ply .obj .off .stl .vtk .vtu`` meshes and u-shape3D ``surface_*.mat``
-    files (None for other files)."""
+    """Reader for ``.ply .obj .off .stl .vtk .vtu .dae`` meshes and u-shape3D
+    ``surface_*.mat`` files (None for other files)."""
     p = _single_path(path)
     if p is None:
         return None
-    if Path(p).suffix.lower() in MESH_EXTENSIONS:
+    if Path(p).suffix.lower() in (*MESH_EXTENSIONS, COLLADA_EXTENSION):
         return read_mesh
     if Path(p).suffix.lower() == USHAPE3D_EXTENSION and is_ushape3d_surface(p):
         return read_ushape3d

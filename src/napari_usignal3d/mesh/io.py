@@ -1,4 +1,4 @@
-"""Reading and writing meshes with per-vertex values (PLY, OBJ, OFF, STL, VTK, VTU; .mat).
+"""Reading and writing meshes with per-vertex values (PLY, OBJ, OFF, STL, VTK, VTU; .mat, .dae).
 
 Axis order: in files, x is x.  The columns of PLY, OBJ, OFF, STL, VTK and VTU files are (x, y, z)
 micrometres, as every other tool writes and reads them; arrays in memory follow napari,
@@ -14,7 +14,9 @@ characters to ``_``) with the original names in a header comment; VTK legacy nam
 %-encoded as VTK itself does; VTU names are XML-escaped.
 
 u-shape3D ``surface_<channel>_<frame>.mat`` files (pixel coordinates) are read with
-``voxel_size_um`` (see :mod:`napari_usignal3d.mesh.ushape3d`).
+``voxel_size_um`` (see :mod:`napari_usignal3d.mesh.ushape3d`).  Collada ``.dae`` files (u-signal3D's
+readDaeFile mode) are read with pycollada (:mod:`napari_usignal3d.mesh.collada`), in
+micrometres or, with ``voxel_size_um``, in pixels.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy.typing as npt
 
 from napari_usignal3d.atomic_files import atomic_path
 from napari_usignal3d.mesh import formats
+from napari_usignal3d.mesh.collada import COLLADA_EXTENSION, read_collada
 from napari_usignal3d.mesh.container import Mesh, MeshError
 from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION, read_ushape3d_surface
 from napari_usignal3d.warning_types import AxisOrderWarning, FileFormatWarning
@@ -45,7 +48,7 @@ __all__ = [
 ]
 
 MESH_EXTENSIONS = (".ply", ".obj", ".off", ".stl", ".vtk", ".vtu")
-READ_EXTENSIONS = MESH_EXTENSIONS + (USHAPE3D_EXTENSION,)
+READ_EXTENSIONS = MESH_EXTENSIONS + (USHAPE3D_EXTENSION, COLLADA_EXTENSION)
 AXIS_ORDERS = ("xyz", "zyx")
 
 _MARKER = "napari-usignal3d axis_order={}"
@@ -238,6 +241,8 @@ def _read_raw(path: Path, ext: str) -> tuple[formats.RawMesh, str | None]:
     if ext == ".off":
         raw = formats.read_off(path)
         return raw, _marker_in(path, ext, raw.comments)
+    if ext == COLLADA_EXTENSION:
+        return read_collada(path), None
     return _read_meshio(path, ext), _marker_in(path, ext, None)
 
 
@@ -253,8 +258,9 @@ def load_mesh(
     Parameters
     ----------
     path : str or Path
-        ``.ply``, ``.obj``, ``.off``, ``.stl``, ``.vtk`` or ``.vtu`` (columns (x, y, z)
-        micrometres, as every tool writes them), or a u-shape3D ``surface_<c>_<t>.mat``.
+        ``.ply``, ``.obj``, ``.off``, ``.stl``, ``.vtk``, ``.vtu`` or Collada ``.dae``
+        (columns (x, y, z) micrometres, as every tool writes them; ``.dae`` needs pycollada),
+        or a u-shape3D ``surface_<c>_<t>.mat``.
     validate : {"strict", "manifold", "none"}
         Passed to :class:`Mesh`.  Whatever the choice, the faces are re-oriented when they are
         inconsistent or point inward (with a warning and a line in ``mesh.report.fixes``).
@@ -264,9 +270,11 @@ def load_mesh(
         columns hold napari order (dumps of napari Surface data); a file that declares its
         order is read in that order, with a warning when it differs from this argument.
     voxel_size_um : float or (dz, dy, dx), optional
-        ``.mat`` surfaces only (required there): the pixel size of the isotropic image the
+        ``.mat`` surfaces (required there): the pixel size of the isotropic image the
         surface was made from.  An ``intensity_<c>_<t>.mat`` beside the file gives the field
-        ``"intensity"``.
+        ``"intensity"``.  ``.dae`` files: their coordinates are pixels of an image with this
+        voxel size (u-signal3D's readDaeFile meshes lie on its image grid); default: they are
+        micrometres.
 
     Returns
     -------
@@ -293,12 +301,16 @@ def load_mesh(
     if ext == USHAPE3D_EXTENSION:
         verts, faces, values = _load_ushape3d(path, axis_order, voxel_size_um)
     else:
-        if voxel_size_um is not None:
+        if voxel_size_um is not None and ext != COLLADA_EXTENSION:
             raise ValueError(
-                f"{path}: voxel_size_um is for u-shape3D .mat surfaces (pixel coordinates);"
-                f" {ext} files are already in micrometres"
+                f"{path}: voxel_size_um is for u-shape3D .mat and Collada .dae surfaces (pixel"
+                f" coordinates); {ext} files are already in micrometres"
             )
         verts, faces, values = _load_file(path, ext, axis_order)
+        if voxel_size_um is not None:
+            from napari_usignal3d.imaging.io import check_voxel_size
+
+            verts = verts * np.asarray(check_voxel_size(voxel_size_um))
     if len(faces) == 0:
         raise MeshReadError(f"{path}: the file holds no triangles")
     try:

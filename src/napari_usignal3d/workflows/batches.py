@@ -57,6 +57,7 @@ from napari_usignal3d.atomic_files import (
     atomic_path,
     write_json,
 )
+from napari_usignal3d.mesh.collada import COLLADA_EXTENSION
 from napari_usignal3d.mesh.io import AXIS_ORDERS, MESH_EXTENSIONS
 from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION, is_ushape3d_surface
 from napari_usignal3d.warning_types import MissingDependencyWarning
@@ -330,7 +331,7 @@ class CellTask:
 
 def _kind(path: Path) -> str | None:
     ext = path.suffix.lower()
-    if ext in MESH_EXTENSIONS or is_ushape3d_surface(path):
+    if ext in MESH_EXTENSIONS or ext == COLLADA_EXTENSION or is_ushape3d_surface(path):
         return "mesh"
     if ext in IMAGE_EXTENSIONS:
         return "image"
