@@ -259,14 +259,34 @@ def _add_batch(sub) -> None:
     )
     p.add_argument(
         "--normalize",
-        choices=["mean", "none"],
-        help="image inputs: divide the intensities by their mean (default) or not",
+        choices=list(NORMALIZE_MODES),
+        help="image inputs: divide the intensities by their mean over the vertices (mean,"
+        " default), by the cell's mean (inside_mean) or not (none)",
+    )
+    p.add_argument(
+        "--region",
+        choices=list(REGIONS),
+        help="image inputs: voxels averaged: inside the cell (default), outside it (a second"
+        " channel around the cell) or all",
+    )
+    p.add_argument(
+        "--depth-normalize",
+        action="store_true",
+        help="image inputs: divide every voxel by the mean at its distance from the cell"
+        " surface first (u-signal3D's intensityInsideDepthNormal)",
+    )
+    p.add_argument(
+        "--bleach-correction",
+        choices=list(BLEACH_METHODS),
+        help="image time-lapses: correct the measured channels for photobleaching (simple"
+        " ratio, exponential fit or histogram matching) before measuring",
     )
     p.add_argument(
         "--target-vertices",
         type=_positive_int,
         help="image inputs: vertex count of the surface mesh (default: as segmented)",
     )
+    _add_segmentation_options(p)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument(
         "--conditions",
@@ -293,6 +313,121 @@ def _add_batch(sub) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_label_options(p)
+
+
+# imaging.segmentation.SEGMENTATION_MODES, spelled out (the CLI imports no science module
+# to start); "mask" is --labels
+SEGMENTATION_MODES = (
+    "otsu",
+    "two_level",
+    "threshold",
+    "three_level",
+    "surface_filter",
+    "active_contour",
+    "otsu_multicell",
+)
+# imaging.intensity.REGIONS / NORMALIZE_MODES and imaging.bleach.BLEACH_METHODS
+REGIONS = ("inside", "outside", "all")
+NORMALIZE_MODES = ("mean", "inside_mean", "none")
+BLEACH_METHODS = ("ratio", "exponential", "histogram")
+
+
+def _add_segmentation_options(p) -> None:
+    """Image inputs: the segmentation mode and its options (SegmentationParams)."""
+    g = p.add_argument_group(
+        "segmentation (image inputs)", "see docs/segmentation.md for every mode and option"
+    )
+    g.add_argument(
+        "--mode",
+        choices=list(SEGMENTATION_MODES),
+        help="segmentation mode (default otsu); otsu_multicell meshes one cell of a field"
+        " (--multicell-index; every cell: `usignal3d label-cells`, then --labels)",
+    )
+    g.add_argument("--threshold", type=float, help="--mode threshold: intensity (image units)")
+    g.add_argument("--threshold-scale", type=float, help="factor on the Otsu threshold")
+    g.add_argument(
+        "--smoothing-sigma", type=float, help="Gaussian sigma in pixels before segmenting"
+    )
+    g.add_argument(
+        "--filter-scales",
+        type=float,
+        nargs="+",
+        metavar="PX",
+        help="three_level/surface_filter: surface-filter sigmas in pixels (default 1.5 2 4)",
+    )
+    g.add_argument(
+        "--filter-n-std",
+        type=float,
+        help="three_level/surface_filter: threshold at mean + N SD of the response (default 2)",
+    )
+    g.add_argument(
+        "--contour-method",
+        choices=["chan_vese", "geodesic"],
+        help="active_contour: Chan-Vese (default) or geodesic",
+    )
+    g.add_argument(
+        "--contour-iterations", type=_positive_int, help="active_contour: steps (default 150)"
+    )
+    g.add_argument(
+        "--multicell-index",
+        type=_positive_int,
+        help="otsu_multicell: which cell by total brightness (default 1, the brightest)",
+    )
+    g.add_argument(
+        "--multicell-min-volume",
+        type=float,
+        metavar="UM3",
+        help="otsu_multicell: smallest cell in um^3 (default 1000)",
+    )
+    g.add_argument(
+        "--segmentation-option",
+        action="append",
+        metavar="NAME=VALUE",
+        help="any other field of SegmentationParams, e.g. inside_erode_px=4 (repeatable)",
+    )
+
+
+_SEGMENTATION_FLAGS = {
+    "mode": "mode",
+    "threshold": "threshold",
+    "threshold_scale": "threshold_scale",
+    "smoothing_sigma": "smoothing_sigma_px",
+    "filter_scales": "filter_scales_px",
+    "filter_n_std": "filter_n_std",
+    "contour_method": "contour_method",
+    "contour_iterations": "contour_iterations",
+    "multicell_index": "multicell_index",
+    "multicell_min_volume": "multicell_min_volume_um3",
+}
+
+
+def _option_value(text: str):
+    """``--segmentation-option`` values: numbers, booleans, lists of numbers or words."""
+    import ast
+
+    try:
+        v = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        low = text.strip().lower()
+        return {"true": True, "false": False}.get(low, text.strip())
+    return tuple(v) if isinstance(v, list) else v
+
+
+def _segmentation_options(args) -> dict:
+    """The surface keywords of the segmentation flags (checked by BatchParams)."""
+    out = {}
+    for flag, key in _SEGMENTATION_FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            out[key] = tuple(value) if isinstance(value, list) else value
+    for item in getattr(args, "segmentation_option", None) or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise CLIError(f"--segmentation-option takes NAME=VALUE, got {item!r}")
+        out[name.strip()] = _option_value(value)
+    if out.get("mode") == "threshold" and "threshold" not in out:
+        raise CLIError("--mode threshold needs --threshold (an intensity in image units)")
+    return out
 
 
 def _add_label_options(p) -> None:
@@ -366,10 +501,19 @@ def _batch_params(args) -> dict:
             intensity["background"] = args.background
     if args.normalize is not None:
         intensity["normalize"] = args.normalize
+    if args.region is not None:
+        intensity["region"] = args.region
+    if args.depth_normalize:
+        intensity["depth_normalize"] = True
     if intensity:
         params["intensity_options"] = intensity
+    if args.bleach_correction is not None:
+        params["bleach_correction"] = args.bleach_correction
+    surface = _segmentation_options(args)
     if args.target_vertices is not None:
-        params["surface_options"] = {"target_vertices": args.target_vertices}
+        surface["target_vertices"] = args.target_vertices
+    if surface:
+        params["surface_options"] = surface
     return params
 
 
@@ -406,6 +550,79 @@ def _cmd_batch(args) -> int:
     if res.n_failed:
         print(f"see {res.output_dir / 'errors.json'} for the failed cells", file=sys.stderr)
     return 1 if res.n_failed else 0
+
+
+# -- label-cells ----------------------------------------------------------------------------
+def _add_label_cells(sub) -> None:
+    p = sub.add_parser(
+        "label-cells",
+        help="every cell of an image as a label image (otsu_multicell), for batch --labels",
+        description="Otsu on the smoothed image, connected components of at least"
+        " --multicell-min-volume um^3, each cell refined with its own Otsu threshold; label 1"
+        " is the brightest cell (of each time point). Then: usignal3d batch IMAGE --labels"
+        " LABELS.tif",
+    )
+    p.add_argument("image", help="3D or 4D (time-lapse) TIFF")
+    p.add_argument("-o", "--output", required=True, help="label image (.tif)")
+    p.add_argument("--channel", type=int, default=0, help="channel to segment (default 0)")
+    _add_voxel_size(p, "voxel size in um when the file lacks it (DZ DY DX, or one number)")
+    p.add_argument("--threshold-scale", type=float, default=1.0, help="factor on Otsu")
+    p.add_argument(
+        "--smoothing-sigma", type=float, default=0.0, help="Gaussian sigma in pixels first"
+    )
+    p.add_argument(
+        "--multicell-min-volume",
+        type=float,
+        default=1000.0,
+        metavar="UM3",
+        help="smallest cell in um^3 (default 1000)",
+    )
+    p.add_argument(
+        "--keep-border", action="store_true", help="keep cells that touch the image border"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+
+
+def _cmd_label_cells(args) -> int:
+    import numpy as np
+    import tifffile
+
+    from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.imaging.cell_segmenters import label_cells
+    from napari_usignal3d.imaging.io import read_image
+
+    out = _output_path(args.output, [args.image], (".tif", ".tiff"), args.overwrite)
+    img = read_image(args.image, voxel_size_um=_voxel_size(args.voxel_size))
+    if img.voxel_size_um is None:
+        raise CLIError(f"{args.image} holds no voxel size: pass --voxel-size DZ DY DX")
+    if "Z" not in img.axes:
+        raise CLIError(f"{args.image}: the image has axes {img.axes!r} (no Z); it must be 3D")
+    stacks = []
+    for t in range(img.n_timepoints):
+        channel = args.channel if img.n_channels > 1 else None
+        stacks.append(
+            label_cells(
+                img.stack(time_point=t, channel=channel),
+                img.voxel_size_um,
+                threshold_scale=args.threshold_scale,
+                smoothing_sigma_px=args.smoothing_sigma,
+                multicell_min_volume_um3=args.multicell_min_volume,
+                multicell_exclude_border=not args.keep_border,
+            )
+        )
+    labels = np.stack(stacks) if "T" in img.axes else stacks[0]
+    if labels.max() > np.iinfo(np.uint16).max:
+        raise CLIError(f"{labels.max()} cells: more than a 16-bit label image holds")
+    dz, dy, dx = img.voxel_size_um
+    meta = {"axes": "TZYX" if labels.ndim == 4 else "ZYX", "spacing": dz, "unit": "um"}
+    with atomic_path(out, overwrite=args.overwrite) as tmp:
+        tifffile.imwrite(
+            tmp, labels.astype(np.uint16), imagej=True, metadata=meta, resolution=(1 / dx, 1 / dy)
+        )
+    n = [int(s.max()) for s in stacks]
+    found = f"{n[0]} cells" if len(n) == 1 else f"{min(n)}-{max(n)} cells per time point"
+    print(f"{out}: {found} (label 1 = the brightest)")
+    return 0
 
 
 # -- plot -----------------------------------------------------------------------------------
@@ -567,6 +784,7 @@ COMMANDS: dict[str, tuple[Callable, Callable]] = {
     "check": (_add_check, _cmd_check),
     "repair": (_add_repair, _cmd_repair),
     "batch": (_add_batch, _cmd_batch),
+    "label-cells": (_add_label_cells, _cmd_label_cells),
     "plot": (_add_plot, _cmd_plot),
     "validate": (_add_validate, _cmd_validate),
 }

@@ -5,17 +5,21 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from magicgui.widgets import ComboBox, FloatSpinBox, LineEdit, PushButton
+from magicgui.widgets import CheckBox, ComboBox, FloatSpinBox, LineEdit, PushButton
 from napari.layers import Image, Labels, Surface
 from qtpy.QtCore import Qt
 from qtpy.QtWidgets import QHBoxLayout, QWidget
 
 from napari_usignal3d._napari import _layers as L
 from napari_usignal3d._napari._base import PluginWidget, ask, world_offset
+from napari_usignal3d.imaging.bleach import BLEACH_METHODS
 from napari_usignal3d.imaging.intensity import (
     BACKGROUND_MODES,
+    DEPTH_NORMALIZE_HELP,
     INTENSITY_CONVENTIONS,
+    NORMALIZE_MODES,
     POSITIVE_ONLY_HELP,
+    REGIONS,
     measure_intensity,
     measure_intensity_result,
 )
@@ -48,15 +52,35 @@ class MeasureIntensityWidget(PluginWidget):
             choices=[("convention's default", None), ("on", True), ("off", False)],
             value=None,
         )
-        self.normalize = ComboBox(label="normalise", choices=["mean", "none"])
+        self.normalize = ComboBox(label="normalise", choices=list(NORMALIZE_MODES))
+        self.region = ComboBox(label="region", choices=list(REGIONS), value="inside")
+        self.depth_normalize = CheckBox(label="depth-normalise", value=False)
+        self.bleach = ComboBox(
+            label="bleach correction", choices=["none", *BLEACH_METHODS], value="none"
+        )
         self.signal_name = LineEdit(label="signal name", value="")
         self.time_points = ComboBox(label="time points", choices=["current", "all"])
         self.form.extend(
-            [self.surface, self.image, self.mask, self.radius, self.signal_name, self.time_points]
+            [
+                self.surface,
+                self.image,
+                self.mask,
+                self.radius,
+                self.signal_name,
+                self.time_points,
+                self.bleach,
+            ]
         )
         self.add_section(
             "Options",
-            [self.convention, self.background, self.positive_only, self.normalize],
+            [
+                self.convention,
+                self.background,
+                self.positive_only,
+                self.normalize,
+                self.region,
+                self.depth_normalize,
+            ],
             collapsed=True,
         )
 
@@ -101,6 +125,7 @@ class MeasureIntensityWidget(PluginWidget):
         self.tip(self.delete_button, "Remove the chosen signal from the surface (asks first).")
         self.visible_time_points()
         self.surface.changed.connect(self.visible_time_points)
+        self.image.changed.connect(self.visible_time_points)
 
     def _choice_tips(self) -> None:
         """Tooltips naming what each convention, background rule and flag does differently."""
@@ -112,10 +137,23 @@ class MeasureIntensityWidget(PluginWidget):
         )
         self.tip(self.background, " ".join(f"{k}: {v}" for k, v in BACKGROUND_MODES.items()))
         self.tip(self.positive_only, POSITIVE_ONLY_HELP)
+        self.tip(self.region, " ".join(f"{k}: {v}" for k, v in REGIONS.items()))
+        self.tip(self.depth_normalize, DEPTH_NORMALIZE_HELP)
+        self.tip(
+            self.bleach,
+            "Time-lapse images: correct each time point for photobleaching before measuring,"
+            " fitted on all time points of the image. "
+            + " ".join(f"{k}: {v}" for k, v in BLEACH_METHODS.items())
+            + " With normalise 'mean' or 'inside_mean' a ratio or exponential correction"
+            " changes no value (it is one factor per time point).",
+        )
         # each item of the drop-down lists explains itself too (hover in the open list)
         for box, texts in (
             (self.convention, INTENSITY_CONVENTIONS),
             (self.background, BACKGROUND_MODES),
+            (self.region, REGIONS),
+            (self.normalize, NORMALIZE_MODES),
+            (self.bleach, BLEACH_METHODS),
         ):
             native = box.native
             for i in range(native.count()):
@@ -131,11 +169,15 @@ class MeasureIntensityWidget(PluginWidget):
             "normalize": self.normalize.value,
             "convention": self.convention.value,
             "positive_only": self.positive_only.value,
+            "region": self.region.value,
+            "depth_normalize": bool(self.depth_normalize.value),
         }
 
     def visible_time_points(self, *_) -> None:
         lay = self.surface.value
         self.time_points.visible = lay is not None and L.is_timelapse(lay)
+        image = self.image.value
+        self.bleach.visible = image is not None and image.ndim == 4
 
     def gui_names(self) -> dict[str, str]:
         return {
@@ -213,13 +255,22 @@ class MeasureIntensityWidget(PluginWidget):
         mdata = None if mask_layer is None else mask_layer.data
         opts = self.intensity_options()
         name = self.signal_name.value.strip() or image.name
+        bleach = self.bleach.value if image.ndim == 4 else "none"
 
         def work(report):
             out = []
+            bc = None
+            if bleach != "none":
+                from napari_usignal3d.imaging.bleach import bleach_correction
+
+                report(0, len(frames), "bleach correction")
+                bc = bleach_correction(img, bleach)
             for i, fr in enumerate(frames):
                 report(i, len(frames), "intensity" if fr.t is None else f"time point {fr.t}")
                 t = fr.t
                 a = np.asarray(img if img.ndim == 3 else img[t or 0])
+                if bc is not None:
+                    a = bc.correct(a, t or 0)
                 m = (
                     None
                     if mdata is None
@@ -228,19 +279,25 @@ class MeasureIntensityWidget(PluginWidget):
                 mesh = Mesh(fr.mesh.vertices * shift[0] + shift[1], fr.mesh.faces, validate="none")
                 res = measure_intensity_result(a, mesh, m, voxel_size_um=voxel, **opts)
                 out.append((fr, res.values, res.info))
-            return out
+            return out, bc
 
         self.task.start(
             work, lambda out: self._store(surf, name, out), desc="intensity", total=len(frames)
         )
 
-    def _store(self, surf, name: str, out) -> str:
+    def _store(self, surf, name: str, result) -> str:
         # unreached vertices: the core's own warning, shown as a notification by the runner
+        out, bc = result
         how = L.state(surf).setdefault("intensity", {})
         for fr, values, info in out:
             rows = None if fr.t is None else fr.vertex_slice
             L.set_signal(surf, name, np.asarray(values, float), rows=rows)
-            how.setdefault(name, {})[-1 if fr.t is None else fr.t] = info.to_dict()
+            rec = info.to_dict()
+            if bc is not None:
+                t = fr.t or 0
+                rec["bleach_correction"] = {**bc.to_dict(), "factor": float(bc.factors[t])}
+            how.setdefault(name, {})[-1 if fr.t is None else fr.t] = rec
         self.shown.user_picked = False
         self.shown.reset_choices()  # follows the new signal, which the surface shows now
-        return f"signal {name!r} stored on {surf.name!r}"
+        done = f"signal {name!r} stored on {surf.name!r}"
+        return done if bc is None else f"{done}; {bc.summary()}"

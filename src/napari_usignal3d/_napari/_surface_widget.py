@@ -25,6 +25,7 @@ from napari_usignal3d._napari._labels_run import (
     pick_callback,
     start_all_labels,
 )
+from napari_usignal3d._napari._mode_options import MODE_TIP, MODES, ModeOptions
 from napari_usignal3d.imaging.params import (
     DeconvolutionParams,
     MeshingParams,
@@ -171,9 +172,8 @@ class SurfaceFromImageWidget(PluginWidget):
         self.image = self._layer_combo(Image, "image")
         self.mask = self._layer_combo(Labels, "mask (Labels)", nullable=True)
         self._label_fields()
-        self.mode = ComboBox(
-            label="segmentation", choices=["otsu", "two_level", "threshold", "mask"], value="otsu"
-        )
+        self.mode = ComboBox(label="segmentation", choices=list(MODES), value="otsu")
+        self.mode_options = ModeOptions()
         self.threshold = FloatSpinBox(
             label="threshold (image units)", value=0.5, min=0.0, max=1e9, step=0.05
         )
@@ -210,6 +210,7 @@ class SurfaceFromImageWidget(PluginWidget):
                 self.time_points,
             ]
         )
+        self.add_section("Mode options", self.mode_options.fields, collapsed=False)
         self.add_section(
             "Pre-processing",
             [
@@ -284,11 +285,8 @@ class SurfaceFromImageWidget(PluginWidget):
             "A 3D (Z, Y, X) or time-lapse (T, Z, Y, X) single-channel image;"
             " its layer scale is the voxel size in micrometres.",
         )
-        self.tip(
-            self.mode,
-            "otsu: global Otsu threshold; two_level: u-shape3D's inside + cell images;"
-            " threshold: your value; mask: a Labels layer.",
-        )
+        self.tip(self.mode, MODE_TIP)
+        self.mode_options.tooltips(self.tip)
         self.tip(
             self.threshold,
             "(image units; range and Otsu value below)",
@@ -355,7 +353,10 @@ class SurfaceFromImageWidget(PluginWidget):
         masked = self.mode.value == "mask"
         self.mask.visible = masked
         self.label.visible = self.pick_label.visible = masked
-        self.sections["All labels"].setVisible(masked)
+        has_options = self.mode_options.show(self.mode.value)
+        self.sections["Mode options"].setVisible(has_options)
+        all_cells = self.mode_options.all_cells(self.mode.value)
+        self.sections["All labels"].setVisible(masked or all_cells)
         self.smoothing.visible = not masked  # mask mode does not read the image's values
         dec = self.deconvolution.value
         self.psf.visible = dec != "none"
@@ -515,6 +516,7 @@ class SurfaceFromImageWidget(PluginWidget):
         }
         if self.mode.value == "threshold":
             kw["threshold"] = float(self.threshold.value)
+        kw.update(self.mode_options.keywords(self.mode.value))
         if self.target_vertices.value:
             kw["target_vertices"] = int(self.target_vertices.value)
         if self.deconvolution.value != "none":
@@ -544,6 +546,9 @@ class SurfaceFromImageWidget(PluginWidget):
             kw["psf_voxel_size_um"] = tuple(float(x) for x in psf.scale[-3:])
         mask_layer = self.mask.value
         self._label_name = None
+        if self.mode_options.all_cells(kw["mode"]):
+            self._start_all_cells(image, ts, kw)
+            return
         if kw["mode"] == "mask":
             if mask_layer is None:
                 raise ValueError("segmentation 'mask' needs a Labels layer as mask")
@@ -587,6 +592,43 @@ class SurfaceFromImageWidget(PluginWidget):
             total=len(ts),
             process=True,
         )
+
+    def _start_all_cells(self, image, ts: list, kw: dict) -> None:
+        """otsu_multicell, all cells: a Labels layer of every cell (label 1 = the brightest),
+        then the all-labels analysis of it."""
+        from napari_usignal3d.imaging.cell_segmenters import label_cells
+
+        if len(ts) != 1:
+            raise ValueError(
+                "'all' cells analyses one time point at a time: set 'time points' to 'current'"
+            )
+        t = ts[0]
+        options = self.label_options(kw)
+        keep = ("threshold_scale", "smoothing_sigma_px", "multicell_sigma_px")
+        cell_kw = {k: v for k, v in kw.items() if k in keep or k.startswith("multicell_")}
+        voxel = tuple(float(s) for s in image.scale[-3:])
+        data = np.asarray(image.data if t is None else image.data[t])
+
+        def work(report):
+            report(0, 1, "finding the cells")
+            return label_cells(data, voxel, **cell_kw)
+
+        def add(labels: np.ndarray) -> str:
+            from napari.layers import Labels as LabelsLayer
+
+            lay = LabelsLayer(
+                labels,
+                name=f"{image.name} cells",
+                scale=image.scale[-3:],
+                translate=image.translate[-3:],
+                opacity=0.4,
+            )
+            self.viewer.add_layer(lay)
+            self.reset_choices()
+            start_all_labels(self, image, lay, t, options=options)
+            return f"{int(labels.max())} cells found; analysing each"
+
+        self.task.start(work, add, desc="cells", total=1, process=True)
 
     def _which_labels(self, mask_layer) -> int | str | None:
         """The chooser's answer for a run: a label, ``ALL``, ``"as is"`` (the layer holds one

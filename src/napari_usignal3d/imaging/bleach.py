@@ -232,7 +232,9 @@ def bleach_correction(
     """
     if method not in BLEACH_METHODS:
         raise ValueError(f"bleach correction must be one of {list(BLEACH_METHODS)}, got {method!r}")
-    frames = timelapse if isinstance(timelapse, Sequence) else np.asarray(timelapse)
+    # indexed one time point at a time (a dask array or a lazy sequence is never loaded whole)
+    indexable = hasattr(timelapse, "__getitem__") and hasattr(timelapse, "__len__")
+    frames = timelapse if indexable else np.asarray(timelapse)
     n = len(frames)
     if n == 0:
         raise ValueError("the time-lapse has no time point")

@@ -169,7 +169,7 @@ class BatchParams:
     bleach_correction : {None, "ratio", "exponential", "histogram"}
         Image inputs with a T axis: correct the measured channels for photobleaching before
         measuring, fitted on every time point of the file
-        (:func:`napari_usignal3d.bleach_correction`); each cell's ``complete.json`` records
+        (:func:`napari_usignal3d.bleach_correction`); each cell's ``params.json`` records
         the fit.  An image with one time point is left as it is.
     """
 
