@@ -1,6 +1,6 @@
 """The segmentation modes of u-signal3D beyond Otsu and two-level, and the multi-cell labelling.
 
-Each ``_<mode>`` function takes the pre-processed stack (rescaled to [0, 1]) and returns what
+Each mode's function takes the pre-processed stack (rescaled to [0, 1]) and returns what
 :func:`napari_usignal3d.imaging.segmentation.segment` needs: the cell mask, the surface image
 (cropped), its box, the component count, the threshold and the iso-level.
 
@@ -8,7 +8,7 @@ Each ``_<mode>`` function takes the pre-processed stack (rescaled to [0, 1]) and
   a dim interior: the maximum of a smooth "inside" image, the normalised image and the
   normalised surface-filter response, surface at 0.999.
 - ``"surface_filter"``: the surface-filter response alone (:func:`.sheet_filter`), above
-  mean + ``filter_n_std`` standard deviations; the surface runs along the middle of that band.
+  mean + ``filter_n_std`` standard deviations; the surface runs along the ridge of that band.
 - ``"active_contour"``: a morphological active contour (Chan-Vese or geodesic) started from
   the Otsu mask.
 - ``"otsu_multicell"``: Otsu on the smoothed image, connected components above a minimum
@@ -170,9 +170,9 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
     """``mode="surface_filter"``: the band where the response exceeds mean + n SD.
 
     The band's largest component, holes filled, is the cell.  Where the band encloses an
-    interior (a membrane or cortex label), the surface runs along the middle of the band
-    (equal distance to the interior and to the outside), i.e. along the sheet; a band that
-    encloses nothing is meshed at its outer boundary.
+    interior (a membrane or cortex label), the surface runs along the band's ridge, where the
+    response peaks (a watershed of the response from the interior and the outside), i.e.
+    along the sheet; a band that encloses nothing is meshed at its outer boundary.
     """
     from napari_usignal3d.imaging.segmentation import (
         _cell_and_surface,
@@ -195,9 +195,20 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
     if not interior.any():
         mask, surf, box, n2 = _cell_and_surface(band, resp, thr, margin=2)
         return mask, surf, box, n, thr, thr
-    d_out = ndi.distance_transform_edt(solid, sampling=vox)
-    d_in = ndi.distance_transform_edt(~interior, sampling=vox)
-    mid = (0.5 * (d_out - d_in)).astype(np.float32)
+    # the band is split along its ridge: the interior and the outside flood the response
+    # from below and meet where it peaks, i.e. on the sheet
+    from skimage.segmentation import watershed
+
+    markers = np.zeros(img.shape, np.int32)
+    markers[interior] = 1
+    markers[~solid] = 2
+    cell = watershed(resp, markers) == 1
+    # signed distance to the cell's boundary (um): zero half-way between its boundary voxels
+    mid = 0.5 * (
+        ndi.distance_transform_edt(cell, sampling=vox)
+        - ndi.distance_transform_edt(~cell, sampling=vox)
+    )
+    mid = mid.astype(np.float32)
     mask, surf, box, _ = _cell_and_surface(mid > 0, mid, 0.0, margin=2)
     return mask, surf, box, n, thr, 0.0
 

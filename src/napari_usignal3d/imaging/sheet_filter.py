@@ -31,7 +31,7 @@ from scipy import ndimage as ndi
 
 from napari_usignal3d.imaging.io import check_voxel_size
 
-__all__ = ["sheet_filter", "FILTER_SCALES_PX"]
+__all__ = ["sheet_filter", "symmetric_eigenvalues", "FILTER_SCALES_PX"]
 
 #: u-shape3D's default scales of the surface filter (pixels of the finest axis)
 FILTER_SCALES_PX = (1.5, 2.0, 4.0)
@@ -68,19 +68,44 @@ def _hessian(image: np.ndarray, sigma_px: float, vox: np.ndarray) -> list[np.nda
     return out
 
 
+def symmetric_eigenvalues(h: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (largest first) of the symmetric 3 x 3 matrices given by their upper
+    triangles ``[h00, h01, h02, h11, h12, h22]``, element-wise, in closed form.
+
+    The trigonometric solution of the characteristic cubic (Smith 1961,
+    doi:10.1145/355578.366316), ~10x faster than a batched ``eigvalsh``; float64 inside.
+    """
+    a00, a01, a02, a11, a12, a22 = (np.asarray(x, dtype=np.float64) for x in h)
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    det = (
+        b00 * (b11 * b22 - a12 * a12)
+        - a01 * (a01 * b22 - a12 * a02)
+        + a02 * (a01 * a12 - b11 * a02)
+    )
+    r = np.clip(det / (2.0 * safe**3), -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    e0 = q + 2.0 * p * np.cos(phi)
+    e2 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    e1 = 3.0 * q - e0 - e2
+    return e0, e1, e2
+
+
 def _negative_magnitude(h: list[np.ndarray]) -> np.ndarray:
     """``sqrt(sum(max(-lambda_i, 0)**2))`` over the Hessian eigenvalues, block by block."""
-    from skimage.feature import hessian_matrix_eigvals
-
     shape = h[0].shape
-    # (n, 1, 1) blocks: scikit-image takes the matrix size from the arrays' dimension
-    flat = [a.reshape(-1, 1, 1) for a in h]
-    out = np.empty(len(flat[0]), dtype=np.float32)
+    flat = [a.reshape(-1) for a in h]
+    out = np.empty(flat[0].size, dtype=np.float32)
     for s in range(0, out.size, _BLOCK):
-        ev = hessian_matrix_eigvals([a[s : s + _BLOCK] for a in flat])
-        np.negative(ev, out=ev)
-        np.clip(ev, 0, None, out=ev)
-        out[s : s + _BLOCK] = np.sqrt((ev * ev).sum(axis=0)).ravel()
+        ev = symmetric_eigenvalues([a[s : s + _BLOCK] for a in flat])
+        total = np.zeros(len(ev[0]))
+        for e in ev:
+            neg = np.minimum(e, 0.0)
+            total += neg * neg
+        out[s : s + _BLOCK] = np.sqrt(total)
     return out.reshape(shape)
 
 
