@@ -5,7 +5,8 @@ Imaris or Blender).  Every triangle, polygon and polylist primitive of the scene
 is read, with the transforms of the scene's nodes applied (a file without a scene: the
 geometries as stored); several geometries become one mesh with several pieces.  Coordinates
 are the file's (x, y, z) columns; the ``<unit>`` and ``<up_axis>`` elements are not applied
-(cell surfaces are exported in micrometres or pixels whatever they say).
+(cell surfaces are exported in micrometres or pixels whatever they say).  pycollada reads the
+coordinates in single precision (7 significant digits).
 """
 
 from __future__ import annotations
