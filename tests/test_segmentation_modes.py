@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _image_helpers import grid_um, sphere_image
 from scipy import ndimage as ndi
 
 import napari_usignal3d as us
+from _image_helpers import grid_um, sphere_image
 from napari_usignal3d.imaging.cell_segmenters import MODE_DEFAULTS, label_cells
 from napari_usignal3d.imaging.sheet_filter import sheet_filter, symmetric_eigenvalues
 
