@@ -424,6 +424,13 @@ def _segmentation_options(args) -> dict:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
             raise CLIError(f"--segmentation-option takes NAME=VALUE, got {item!r}")
+        from napari_usignal3d.imaging.params import SegmentationParams
+
+        fields = sorted(SegmentationParams.keywords())
+        if name.strip() not in fields:
+            raise CLIError(
+                f"--segmentation-option {name.strip()}: no such option; known: {', '.join(fields)}"
+            )
         out[name.strip()] = _option_value(value)
     if out.get("mode") == "threshold" and "threshold" not in out:
         raise CLIError("--mode threshold needs --threshold (an intensity in image units)")
