@@ -47,7 +47,7 @@ def test_batch_flags_become_batch_parameters():
             "outside",
             "--depth-normalize",
             "--normalize",
-            "inside_mean",
+            "none",
             "--bleach-correction",
             "histogram",
             "--target-vertices",
@@ -66,7 +66,7 @@ def test_batch_flags_become_batch_parameters():
     assert params.intensity_options == {
         "region": "outside",
         "depth_normalize": True,
-        "normalize": "inside_mean",
+        "normalize": "none",
     }
     assert params.bleach_correction == "histogram"
 

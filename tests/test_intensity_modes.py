@@ -74,7 +74,7 @@ def _brute(img, cell, mesh, *, region, depth, normalize, bg_mode):
     if normalize == "mean":
         return out / out.mean()
     if normalize == "inside_mean":
-        return out / vals[cell].mean()
+        return out / np.clip(img - bg, 0, None)[cell].mean()
     return out
 
 
@@ -84,7 +84,7 @@ CASES = [
     ("all", False, "none"),
     ("inside", True, "mean"),
     ("outside", True, "none"),
-    ("all", True, "inside_mean"),
+    ("all", True, "mean"),
     ("inside", False, "inside_mean"),
     ("outside", False, "inside_mean"),
 ]
@@ -180,6 +180,8 @@ def test_mode_errors_are_clear(small):
         us.measure_intensity(img, mesh, mask, depth_normalize="yes", **kw)
     with pytest.raises(ValueError, match="inside_mean"):
         us.measure_intensity(np.zeros(SHAPE), mesh, mask, normalize="inside_mean", **kw)
+    with pytest.raises(ValueError, match="after depth_normalize every depth has mean 1"):
+        us.measure_intensity(img, mesh, mask, normalize="inside_mean", depth_normalize=True, **kw)
 
 
 def test_modes_reach_analyze_image_and_its_record(small):

@@ -126,12 +126,12 @@ class ModeOptions:
         any_shown = False
         for w, modes in self.uses.items():
             w.visible = mode in modes
-            any_shown |= w.visible
+            any_shown |= mode in modes
         self._index_visibility()
         return any_shown
 
     def _index_visibility(self) -> None:
-        if self.cells.visible:
+        if not self.cells.native.isHidden():  # shown in its dock (which may be hidden)
             self.multicell_index.visible = self.cells.value == ONE_CELL
 
     def all_cells(self, mode: str) -> bool:

@@ -252,6 +252,7 @@ class SurfaceFromImageWidget(PluginWidget):
         )
         self._tooltips()
         self.mode.changed.connect(self._update_visibility)
+        self.mode_options.cells.changed.connect(self._update_visibility)
         self.deconvolution.changed.connect(self._update_visibility)
         self.image.changed.connect(self._on_image)
         self.threshold.changed.connect(self._on_threshold)

@@ -86,8 +86,9 @@ REGIONS: dict[str, str] = {
 NORMALIZE_MODES: dict[str, str] = {
     "mean": "Divide by the mean over the vertices: the signal has mean 1 (default).",
     "inside_mean": (
-        "Divide by the mean of the same values over the cell's voxels: 2 means twice as bright"
-        " as the cell on average (u-signal3D's normInsideBackground)."
+        "Divide by the cell's mean intensity (background-corrected): 2 means twice as bright as"
+        " the cell on average (u-signal3D's normInsideBackground; not with depth"
+        " normalisation)."
     ),
     "none": "Keep the background-corrected intensities (image units).",
 }
@@ -334,9 +335,9 @@ def measure_intensity(  # the types are those of the overloads above
         :data:`BACKGROUND_MODES`.
     normalize : "mean", "inside_mean" or "none"
         ``"mean"`` divides by the mean over vertices, so that the result has mean exactly 1;
-        ``"inside_mean"`` by the mean of the same (background-corrected, depth-normalised if
-        asked, negatives as 0) values over the cell's voxels (u-signal3D's
-        normInsideBackground); see :data:`NORMALIZE_MODES`.
+        ``"inside_mean"`` by the mean of the background-corrected intensity (negatives as 0)
+        over the cell's voxels (u-signal3D's normInsideBackground; not with
+        ``depth_normalize``); see :data:`NORMALIZE_MODES`.
     convention : {"paper", "u-signal3d"}
         See above and :data:`INTENSITY_CONVENTIONS`.
     positive_only : bool, optional
@@ -482,7 +483,7 @@ def _measure(
             stacklevel=stacklevel,
         )
     if normalize == "inside_mean":
-        scale = _inside_mean(img, msk, bg, values, bool(positive_only))
+        scale = _inside_mean(img, msk, bg, bool(positive_only))
         out = out / scale
     else:
         out, scale = _normalized(out, normalize)
@@ -518,6 +519,12 @@ def _check_mode(convention, region, depth_normalize, normalize) -> None:
         raise ValueError(f"depth_normalize must be True or False, got {depth_normalize!r}")
     if normalize is not None and normalize not in NORMALIZE_MODES:
         raise ValueError(f"normalize must be one of {list(NORMALIZE_MODES)}, got {normalize!r}")
+    if normalize == "inside_mean" and depth_normalize:
+        raise ValueError(
+            "normalize='inside_mean' divides by the cell's mean intensity, but after"
+            " depth_normalize every depth has mean 1 already (in u-signal3D too the division"
+            " has no effect then); use normalize='mean' or 'none' with depth_normalize"
+        )
 
 
 def _region_mask(cell: np.ndarray, region: str) -> np.ndarray:
@@ -553,10 +560,10 @@ def _vertex_means(sums, counts, n_in_reach, verts, r: float, workers: int):
     return out, n_unreached, used
 
 
-def _inside_mean(img, cell, bg: float, values, positive_only: bool) -> float:
-    """``normalize="inside_mean"``: the mean over the cell's voxels of what is averaged."""
-    v = values[cell] if values is not None else np.asarray(img[cell], np.float64) - bg
-    v = np.clip(v, 0, None)
+def _inside_mean(img, cell, bg: float, positive_only: bool) -> float:
+    """``normalize="inside_mean"``: the mean over the cell's voxels of the background-corrected
+    intensity (negatives as 0; with ``positive_only`` of the voxels above 0)."""
+    v = np.clip(np.asarray(img[cell], np.float64) - bg, 0, None)
     if positive_only:
         v = v[v > 0]
     m = float(v.mean()) if v.size else 0.0
