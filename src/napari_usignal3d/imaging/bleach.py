@@ -25,6 +25,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -234,11 +235,11 @@ def bleach_correction(
         raise ValueError(f"bleach correction must be one of {list(BLEACH_METHODS)}, got {method!r}")
     # indexed one time point at a time (a dask array or a lazy sequence is never loaded whole)
     indexable = hasattr(timelapse, "__getitem__") and hasattr(timelapse, "__len__")
-    frames = timelapse if indexable else np.asarray(timelapse)
+    frames: Any = timelapse if indexable else np.asarray(timelapse)
     n = len(frames)
     if n == 0:
         raise ValueError("the time-lapse has no time point")
-    m = None if mask is None else np.asarray(mask)
+    m: Any = None if mask is None else np.asarray(mask)
     per_frame = m is not None and m.ndim == np.asarray(frames[0]).ndim + 1
     means = np.array([_frame_mean(frames[t], m[t] if per_frame else m) for t in range(n)])
     fit: tuple[float, float, float, float] | None = None
