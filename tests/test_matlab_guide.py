@@ -109,6 +109,7 @@ def test_the_names_given_here_exist():
             or kw in us.surface_from_image.__code__.co_varnames
             or kw in us.measure_intensity.__code__.co_varnames
             or kw in us.compute_basis.__code__.co_varnames
+            or kw in us.mean_curvature.__code__.co_varnames
             or kw in ("deconvolution", "psf", "levels", "cmap", "clim", "voxel_size_um")
         )
         assert known, f"{kw}= in the guide is no keyword of the package"
