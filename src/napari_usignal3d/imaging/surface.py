@@ -454,7 +454,9 @@ def surface_from_image(
     **options
         The fields of the parameter objects as keywords, as in earlier versions:
         ``mode``, ``threshold``, ``threshold_scale``, ``label``, ``mask_sigma_px``,
-        ``isotropic``, ``smoothing_sigma_px``, ``gamma`` (:class:`SegmentationParams`);
+        ``isotropic``, ``smoothing_sigma_px``, ``gamma`` and the options of the other modes
+        (``filter_scales_px``, ``inside_erode_px``, ``contour_method``, ``multicell_index``,
+        ...) (:class:`SegmentationParams`);
         ``psf``, ``psf_voxel_size_um``, ``wiener_w``, ``rl_iterations``, ``apodization``
         (:class:`DeconvolutionParams`); ``mesh_smoothing_iterations``,
         ``mesh_smoothing_step_um2``, ``target_vertices``, ``decimation``
