@@ -25,7 +25,7 @@ from .imaging.intensity import (
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -64,6 +64,7 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -97,6 +98,7 @@ __all__ = [
     "BleachCorrection",
     "label_cells",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
@@ -167,6 +169,7 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]

@@ -162,7 +162,7 @@ def three_level(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info: di
     combined = np.maximum(np.maximum(inside, cell), resp)
     np.clip(combined, 0, None, out=combined)
     info.update(otsu=otsu, std=std, filter_threshold=thr)
-    mask, surf, box, n = _cell_and_surface(combined > _LEVEL, combined, _LEVEL, margin=2)
+    mask, surf, box, n = _cell_and_surface(combined > _LEVEL, combined, _LEVEL, 2, info)
     return mask, surf, box, n, otsu, _LEVEL
 
 
@@ -193,7 +193,7 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
         filter_threshold=thr, band_voxels=int(band.sum()), interior_voxels=int(interior.sum())
     )
     if not interior.any():
-        mask, surf, box, n2 = _cell_and_surface(band, resp, thr, margin=2)
+        mask, surf, box, n2 = _cell_and_surface(band, resp, thr, 2, info)
         return mask, surf, box, n, thr, thr
     # the band is split along its ridge: the interior and the outside flood the response
     # from below and meet where it peaks, i.e. on the sheet
@@ -209,7 +209,7 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
         - ndi.distance_transform_edt(~cell, sampling=vox)
     )
     mid = mid.astype(np.float32)
-    mask, surf, box, _ = _cell_and_surface(mid > 0, mid, 0.0, margin=2)
+    mask, surf, box, _ = _cell_and_surface(mid > 0, mid, 0.0, 2, info)
     return mask, surf, box, n, thr, 0.0
 
 
@@ -294,7 +294,7 @@ def active_contour(
         )
     surf = gaussian_smooth(binary.astype(np.float32), _CONTOUR_SIGMA_PX, voxel_size_um=vox)
     info.update(otsu=otsu, contour_voxels_start=int(init.sum()), contour_voxels=int(binary.sum()))
-    mask, s, box, n = _cell_and_surface(binary, surf, 0.5, margin=4)
+    mask, s, box, n = _cell_and_surface(binary, surf, 0.5, 4, info)
     return mask, s, box, n, otsu * threshold_scale, 0.5
 
 
@@ -387,7 +387,7 @@ def otsu_multicell(
     near = _nearest_cell(ranks, vox)
     masked, thr = _one_cell(img, vox, near, ranks, k, o["multicell_dilate_px"], threshold_scale)
     info.update(multicell_chosen=k, cell_threshold=thr)
-    mask, s, box, n_comp = _cell_and_surface(masked > thr, masked, thr, margin=2)
+    mask, s, box, n_comp = _cell_and_surface(masked > thr, masked, thr, 2, info)
     return mask, s, box, n_comp, thr, thr
 
 

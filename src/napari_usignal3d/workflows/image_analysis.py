@@ -63,39 +63,68 @@ class ImageAnalysis:
         return next(iter(self.spectra.values()))
 
     def summary(self) -> dict:
-        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh."""
+        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh:
+        size, ``resolved_level`` and the quality columns (``genus``, ``n_components_removed``,
+        ``sphericity``, ``volume_change_fraction``; see
+        :func:`~napari_usignal3d.imaging.surface.surface_quality`)."""
+        from napari_usignal3d.imaging.surface import surface_quality
+
         out = {name: s.summary() for name, s in self.spectra.items()}
         out["mesh"] = {
             "n_vertices": self.mesh.n_vertices,
             "area_um2": self.mesh.area,
             "volume_um3": self.mesh.volume,
-            "genus": self.mesh.genus,
+            "resolved_level": self.info.get("resolved_level"),
+            **surface_quality(self.mesh, self.info.get("surface") or {}),
         }
         return out
 
     def spectra_frame(self):
-        """One tidy table (pandas) of every channel's spectrum (column ``channel``)."""
+        """One tidy table (pandas) of every channel's spectrum (column ``signal``: the name of
+        the measured channel)."""
         import pandas as pd
 
         frames = []
         for name, s in self.spectra.items():
             df = s.to_frame().drop(columns=["signal"], errors="ignore")
-            df.insert(0, "channel", name)
+            df.insert(0, "signal", name)
             frames.append(df)
         return pd.concat(frames, ignore_index=True)
 
+    def provenance(self) -> dict:
+        """How the spectra were made: the keywords of
+        :func:`~napari_usignal3d.provenance.write_provenance` for the tables written."""
+        p = self.parameters
+        return {
+            "mask": self._mask_name(),
+            "intensity_convention": p.get("intensity_convention"),
+            "sampling_radius_um": p.get("sampling_radius_um"),
+            "max_level": p.get("max_level"),
+            "voxel_size_um": p.get("voxel_size_um"),
+            "laplacian": p.get("laplacian"),
+            "background": p.get("background"),
+            "normalize": p.get("normalize"),
+            "resolved_level": self.info.get("resolved_level"),
+        }
+
+    def _mask_name(self) -> str:
+        return "segmented cell"
+
     def save(self, folder: str | os.PathLike, *, overwrite: bool = False) -> dict[str, Path]:
-        """Write ``mesh.ply`` (with values), ``spectrum.csv`` and ``parameters.json``.
+        """Write ``mesh.ply`` (with values), ``spectrum.csv`` (with its provenance sidecar
+        ``spectrum.csv.json``) and ``parameters.json``.
 
         Every file is written atomically; existing files are refused unless ``overwrite``.
         Returns the paths by kind.
         """
         from napari_usignal3d.mesh.io import save_mesh
+        from napari_usignal3d.provenance import provenance_path, write_provenance
 
         folder = Path(folder)
         paths = {
             "mesh": folder / "mesh.ply",
             "spectrum": folder / "spectrum.csv",
+            "provenance": provenance_path(folder / "spectrum.csv"),
             "parameters": folder / "parameters.json",
         }
         if not overwrite:
@@ -110,6 +139,10 @@ class ImageAnalysis:
         save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
         with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
             self.spectra_frame().to_csv(tmp, index=False)
+        write_provenance(
+            paths["spectrum"], kind="spectra of one cell", parameters_file="parameters.json",
+            **self.provenance(),
+        )  # fmt: skip
         record = {
             "package": "napari-usignal3d",
             "version": __version__,
@@ -333,7 +366,8 @@ def analyze_image(
         "intensity": {name: r.info.to_dict() for name, r in measured.items()},
         "bleach_correction": {names[chans.index(c)]: rec for c, rec in bleach.items()},
         "seconds": seconds,
-        "resolved_level": basis.resolution.resolved_level,
+        # of the spectra, as their summaries give it (the mesh may resolve higher levels)
+        "resolved_level": min(basis.resolution.resolved_level, int(max_level)),
     }
     return ImageAnalysis(mesh, surf.mask, intensities, basis, spectra, params, info)
 
@@ -466,11 +500,13 @@ def batch_image_signals(
     surface_options: dict | None = None,
     measure: Callable | None = None,
     bleach_correction: str | None = None,
+    axes: str | None = None,
 ) -> tuple[Mesh, dict[int, np.ndarray], dict]:
     """Surface and per-channel intensities of one image file (used by the batch runner).
 
     ``measure`` replaces :func:`~napari_usignal3d.imaging.intensity.measure_intensity_result`
-    (same arguments, returns an ``IntensityResult``).  ``bleach_correction`` corrects the
+    (same arguments, returns an ``IntensityResult``); ``axes`` is that of
+    :func:`~napari_usignal3d.imaging.io.read_image`.  ``bleach_correction`` corrects the
     measured channels of a time-lapse (fitted on all its time points) before measuring.
 
     Returns
@@ -479,7 +515,7 @@ def batch_image_signals(
     signals : dict of channel index to normalised per-vertex intensities
     info : dict (JSON-serialisable): surface diagnostics, voxel size, unreached counts
     """
-    img = read_image(path, voxel_size_um=voxel_size_um)
+    img = read_image(path, voxel_size_um=voxel_size_um, axes=axes)
     stack, vox, _ = _as_channels(img, voxel_size_um, frame)
     chans = _channel_list(stack.shape[0], channels)
     if surface_channel is None:
