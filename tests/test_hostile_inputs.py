@@ -398,6 +398,23 @@ def test_a_vtu_with_a_dtd_is_a_clear_error(bumpy, tmp_path):
     assert "declares a DTD" in str(e.value) and "ReadError: )" not in str(e.value)
 
 
+def test_a_collada_file_with_a_dtd_is_refused_before_it_is_parsed(tmp_path):
+    """An external entity would have lxml read another file into the mesh (XXE)."""
+    trimesh = pytest.importorskip("trimesh")
+    pytest.importorskip("collada")
+    (tmp_path / "secret.txt").write_text("0 0 0 1 0 0 0 1 0")
+    path = tmp_path / "cell.dae"
+    trimesh.creation.icosphere(subdivisions=1).export(path)
+    text = path.read_text()
+    i = text.index("<COLLADA")
+    dtd = f'<!DOCTYPE COLLADA [ <!ENTITY s SYSTEM "file://{tmp_path}/secret.txt"> ]>\n'
+    path.write_text(text[:i] + dtd + text[i:])
+    with pytest.raises(
+        us.MeshReadError, match="cell.dae: cannot read mesh file: it declares a DTD"
+    ):
+        us.load_mesh(path)
+
+
 def test_a_reader_error_without_a_reason_still_says_what_it_is(tmp_path):
     p = tmp_path / "odd.vtu"
     p.write_text('<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid">\n')  # cut off

@@ -41,6 +41,7 @@ __all__ = [
     "read_obj",
     "check_stl",
     "check_vtu",
+    "refuse_dtd",
 ]
 
 MAX_HEADER_BYTES = 1 << 20  # a PLY header is a few hundred bytes; anything bigger is not one
@@ -637,6 +638,25 @@ def check_stl(path: str | os.PathLike) -> None:
         )
 
 
+def refuse_dtd(path: str | os.PathLike, who: str) -> bytes:
+    """Refuse an XML mesh file (VTU, Collada) with a document type declaration; returns the
+    first 64 kB.  Neither format has one: it could only define entities -- an expansion bomb,
+    or an external entity that reads another file -- and the XML readers report it badly.
+
+    Raises
+    ------
+    FormatError
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    if re.search(rb"<!(DOCTYPE|ENTITY)", head):
+        raise FormatError(
+            f"it declares a DTD (<!DOCTYPE ...>), which {who} never have and this reader"
+            " does not expand; remove the declaration"
+        )
+    return head
+
+
 def check_vtu(path: str | os.PathLike, max_bytes: int) -> None:
     """Refuse a VTU file with a DTD, or one whose declared size exceeds ``max_bytes``.
 
@@ -649,13 +669,7 @@ def check_vtu(path: str | os.PathLike, max_bytes: int) -> None:
     ------
     FormatError
     """
-    with open(path, "rb") as fh:
-        head = fh.read(1 << 16)
-    if re.search(rb"<!(DOCTYPE|ENTITY)", head):
-        raise FormatError(
-            "it declares a DTD (<!DOCTYPE ...>), which VTU files written by VTK, ParaView or"
-            " meshio never have and this reader does not expand; remove the declaration"
-        )
+    head = refuse_dtd(path, "VTU files written by VTK, ParaView or meshio")
     points = sum(int(n) for n in re.findall(rb'NumberOfPoints="(\d+)"', head))
     cells = sum(int(n) for n in re.findall(rb'NumberOfCells="(\d+)"', head))
     need = points * 3 * 8 + cells * (3 * 8 + 8 + 1)  # coordinates, triangles, offsets, types
