@@ -59,6 +59,10 @@ _MESH_HELP = (
     "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu, columns (x, y, z) um; or a u-shape3D"
     " surface_<c>_<t>.mat (with --voxel-size)"
 )
+_MAX_LEVEL_HELP = (
+    "highest frequency level of the spectrum: (L+1)^2 eigenpairs; 30-50 for cells, the"
+    " resolution guard warns when the mesh is too coarse for it"
+)
 _LAPLACIAN_HELP = (
     "cotan (default), robust (tufted: accepts non-manifold meshes and small holes, with a"
     " warning per defect) or auto (robust exactly when cotan refuses the mesh)"
@@ -87,7 +91,11 @@ def _add_mesh_input(p) -> None:
         help="column order of the file (default: what the file declares, else xyz; zyx for"
         " dumps of napari Surface data)",
     )
-    _add_voxel_size(p, ".mat surfaces: pixel size of the isotropic image in um (1 or 3 numbers)")
+    _add_voxel_size(
+        p,
+        ".mat surfaces: pixel size of the isotropic image in um, 1 or 3 numbers (default: none;"
+        " mesh files are in um already)",
+    )
 
 
 def _load_input(args, validate: str):
@@ -95,6 +103,7 @@ def _load_input(args, validate: str):
     from napari_usignal3d.mesh.io import load_mesh
     from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION
 
+    _refuse_image_as_mesh(args.mesh)
     vox = _voxel_size(args.voxel_size)
     if vox is not None and Path(args.mesh).suffix.lower() != USHAPE3D_EXTENSION:
         raise CLIError(
@@ -104,12 +113,25 @@ def _load_input(args, validate: str):
     return load_mesh(args.mesh, validate=validate, axis_order=args.axis_order, voxel_size_um=vox)
 
 
+# workflows.batches.IMAGE_EXTENSIONS, spelled out (import time)
+IMAGE_EXTENSIONS = (".tif", ".tiff")
+
+
+def _refuse_image_as_mesh(path: str) -> None:
+    """A mesh command given an image: name the command that takes images."""
+    if Path(path).suffix.lower() in IMAGE_EXTENSIONS:
+        raise CLIError(
+            f"{path} is an image, not a mesh file; `usignal3d analyze {path} -o FOLDER`"
+            " segments it and computes its spectrum (`usignal3d batch` for many images)"
+        )
+
+
 # -- spectrum -------------------------------------------------------------------------------
 def _add_spectrum(sub) -> None:
     p = sub.add_parser("spectrum", help="energy spectrum of a per-vertex signal on a mesh file")
     _add_mesh_input(p)
     p.add_argument("--signal", help="name of the per-vertex field (default: the only one)")
-    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument("--cache", help="folder for cached bases (default: no cache)")
     p.add_argument(
@@ -186,11 +208,213 @@ def _cmd_spectrum(args) -> int:
     return 0
 
 
+# -- analyze --------------------------------------------------------------------------------
+# the segmentation modes of one cell in an image (imaging.segmentation; "mask" takes a label
+# image: `usignal3d batch --labels`)
+_ANALYZE_MODES = ("otsu", "two_level", "threshold")
+
+
+def _add_analyze(sub) -> None:
+    p = sub.add_parser(
+        "analyze",
+        help="one cell in a 3D image: surface, intensities, basis, spectrum, figure, tables",
+        description="Segments one channel into a closed surface mesh, measures the other"
+        " channels at every vertex, computes the cellular harmonics and the spectrum of each"
+        " measured channel, and writes them into one folder: mesh.ply (surface with the"
+        " intensities), basis.npz, spectrum.csv, summary.csv, parameters.json, spectrum.png."
+        " Many images: usignal3d batch.",
+    )
+    p.add_argument("image", help="3D TIFF (ZYX, CZYX, or a time-lapse with --time-point)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    _add_voxel_size(
+        p,
+        "voxel size in um, DZ DY DX or one number when isotropic (default: the file's; a file"
+        " without one needs it)",
+    )
+    p.add_argument("--surface-channel", type=_whole_number(0), default=0, help="channel to segment")
+    p.add_argument(
+        "--channel",
+        type=_whole_number(0),
+        action="append",
+        help="channel to measure (repeatable; default: every channel)",
+    )
+    p.add_argument(
+        "--channel-name",
+        action="append",
+        metavar="NAME",
+        help="name of each measured channel, in --channel order (repeatable; default: the"
+        " file's names, else c0, c1, ...)",
+    )
+    p.add_argument(
+        "--time-point",
+        type=_whole_number(0),
+        help="time point of a time-lapse (no default: required for one; every time point:"
+        " usignal3d batch)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=_ANALYZE_MODES,
+        default="otsu",
+        help="segmentation: otsu, two_level (u-shape3D's, for a dim cytoplasm) or threshold"
+        " (with --threshold)",
+    )
+    p.add_argument(
+        "--threshold", type=float, help="--mode threshold: intensity in image units (no default)"
+    )
+    p.add_argument(
+        "--target-vertices",
+        type=_positive_int,
+        help="vertex count of the surface mesh (default: as segmented)",
+    )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the mesh until it resolves --max-level (default: warn only)",
+    )
+    p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
+    p.add_argument(
+        "--sampling-radius",
+        type=float,
+        default=1.0,
+        metavar="UM",
+        help="intensity of a vertex: mean of the cell's voxels within this radius (um)",
+    )
+    p.add_argument(
+        "--intensity-convention",
+        choices=["paper", "u-signal3d"],
+        default="paper",
+        help="'paper' subtracts the median inside the cell; 'u-signal3d' measures as the"
+        " original code (isotropic grid, median outside subtracted)",
+    )
+    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
+    p.add_argument("--cache", help="folder for cached bases (default: no cache)")
+    p.add_argument(
+        "--no-basis", action="store_true", help="do not write basis.npz (8 N (L+1)^2 bytes)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _analyze_options(args) -> dict:
+    """The keywords of analyze_image from the flags, checked before any work."""
+    if args.mode == "threshold" and args.threshold is None:
+        raise CLIError("--mode threshold needs --threshold (an intensity in image units)")
+    if args.threshold is not None and args.mode != "threshold":
+        raise CLIError("--threshold goes with --mode threshold")
+    if args.channel_name and len(args.channel_name) != len(args.channel or []):
+        raise CLIError("give one --channel-name per --channel, in the same order")
+    surface: dict = {"mode": args.mode}
+    if args.threshold is not None:
+        surface["threshold"] = args.threshold
+    if args.target_vertices is not None:
+        surface["target_vertices"] = args.target_vertices
+    return {
+        "segmentation_channel": args.surface_channel,
+        "channels": args.channel,
+        "channel_names": args.channel_name,
+        "time_point": args.time_point,
+        "max_level": args.max_level,
+        "laplacian": args.laplacian,
+        "sampling_radius_um": args.sampling_radius,
+        "intensity_convention": args.intensity_convention,
+        "refine_for_max_level": args.refine,
+        "cache": args.cache,
+        **surface,
+    }
+
+
+def _read_analyze_image(args):
+    from napari_usignal3d.imaging.io import read_image
+
+    path = Path(args.image)
+    if path.suffix.lower() not in IMAGE_EXTENSIONS:
+        raise CLIError(
+            f"{path}: usignal3d analyze takes a TIFF image (.tif, .tiff); a mesh with values"
+            " goes to usignal3d spectrum"
+        )
+    image = read_image(path, voxel_size_um=_voxel_size(args.voxel_size))
+    if image.voxel_size_um is None:
+        raise CLIError(f"{path} holds no voxel size; pass --voxel-size DZ DY DX (um)")
+    if "T" in image.axes:
+        n_t = image.data.shape[image.axes.index("T")]
+        if args.time_point is None:
+            raise CLIError(
+                f"{path} is a time-lapse of {n_t} time points; pick one with --time-point,"
+                " or analyse them all with usignal3d batch"
+            )
+        if args.time_point >= n_t:
+            raise CLIError(f"--time-point {args.time_point}: {path} has {n_t} time points")
+    elif args.time_point is not None:
+        raise CLIError(f"{path} is not a time-lapse (axes {image.axes}); drop --time-point")
+    return image
+
+
+def _stage_bar(enabled: bool):
+    """A progress callback for analyze_image(progress=) and the bar it draws."""
+    from tqdm import tqdm
+
+    # share of the run of each stage, roughly: the basis is most of it
+    spans = {"surface": (0, 25), "intensity": (25, 35), "basis": (35, 98), "spectrum": (98, 100)}
+    bar = tqdm(
+        total=100,
+        desc="analyze",
+        file=sys.stderr,
+        leave=False,
+        disable=not enabled,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
+    )
+
+    def progress(stage: str, frac: float) -> None:
+        lo, hi = spans.get(stage, (bar.n, bar.n))
+        bar.set_description(stage)
+        bar.n = int(lo + (hi - lo) * min(max(frac, 0.0), 1.0))
+        bar.refresh()
+
+    return bar, progress
+
+
+def _cmd_analyze(args) -> int:
+    from napari_usignal3d.workflows.analysis_folder import refuse_existing, write_analysis
+    from napari_usignal3d.workflows.image_analysis import analyze_image
+
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"{out} is a file; -o takes a folder")
+    if not args.overwrite:
+        refuse_existing(out, basis=not args.no_basis)
+    options = _analyze_options(args)
+    image = _read_analyze_image(args)
+    bar, progress = _stage_bar(not args.no_progress)
+    try:
+        result = analyze_image(image, progress=progress, **options)
+    finally:
+        bar.close()
+    paths = write_analysis(result, out, overwrite=args.overwrite, basis=not args.no_basis)
+    mesh = result.mesh
+    print(
+        f"{args.image}: {mesh.n_vertices} vertices, area {mesh.area:.1f} um^2, volume"
+        f" {mesh.volume:.1f} um^3; resolved up to level {result.basis.resolution.resolved_level}"
+    )
+    for name, spec in result.spectra.items():
+        s = spec.summary()
+        print(
+            f"  {name}: peak level {s['peak_level']}, median level {s['median_level']},"
+            f" FWHM {s['fwhm']:.1f} levels"
+        )
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
 # -- demo -----------------------------------------------------------------------------------
 def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the whole pipeline on the built-in sample data")
-    p.add_argument("-o", "--output", default="usignal3d-demo", help="output folder")
-    p.add_argument("--max-level", type=int, default=20)
+    p.add_argument(
+        "-o", "--output", default="usignal3d-demo", help="output folder (default: usignal3d-demo)"
+    )
+    p.add_argument(
+        "--max-level", type=_positive_int, default=20, help=_MAX_LEVEL_HELP + " (default 20)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
@@ -214,14 +438,18 @@ def _add_batch(sub) -> None:
     )
     p.add_argument("inputs", nargs="+", help='files, folders or quoted globs ("data/**/*.tif")')
     p.add_argument("-o", "--output", required=True, help="results folder")
-    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument(
+        "--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP + " (default 30)"
+    )
     p.add_argument(
         "--channel",
         type=int,
         action="append",
         help="image channel to measure (repeatable; default: all)",
     )
-    p.add_argument("--surface-channel", type=int, help="image channel to segment")
+    p.add_argument(
+        "--surface-channel", type=int, help="image channel to segment (default: channel 0)"
+    )
     p.add_argument(
         "--signal",
         action="append",
@@ -230,7 +458,8 @@ def _add_batch(sub) -> None:
     _add_voxel_size(
         p,
         "voxel size in um when image files lack it (DZ DY DX, or one number when isotropic);"
-        " u-shape3D .mat surfaces: the pixel size of their isotropic image",
+        " u-shape3D .mat surfaces: the pixel size of their isotropic image (default: each"
+        " file's own)",
     )
     p.add_argument(
         "--axis-order",
@@ -268,7 +497,8 @@ def _add_batch(sub) -> None:
         metavar="NAMES",
         help="shape signals analysed beside the molecular ones, comma-separated, of: "
         + ", ".join(SHAPE_SIGNALS)
-        + " (e.g. curvature,blebs); with a bleb signal every cell folder also gets blebs.csv",
+        + " (e.g. curvature,blebs; default: none); with a bleb signal every cell folder also"
+        " gets blebs.csv",
     )
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument(
@@ -277,7 +507,11 @@ def _add_batch(sub) -> None:
         " (default: conditions from folder names)",
     )
     p.add_argument("--cache", help="folder for cached bases shared by the cells (default: none)")
-    p.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786)")
+    p.add_argument(
+        "--scheduler",
+        help="address of a running Dask scheduler, e.g. tcp://host:8786 (default: a local"
+        " cluster, see --workers)",
+    )
     p.add_argument(
         "--workers",
         type=_cluster_size,
@@ -294,7 +528,7 @@ def _add_batch(sub) -> None:
         action="store_true",
         help="recompute finished cells (and cells computed with other parameters)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_label_options(p)
 
 
@@ -309,13 +543,15 @@ def _add_label_options(p) -> None:
         "--labels",
         metavar="LABELS",
         help="label image of every input: a file, or a pattern with {stem} (the image name"
-        ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"',
+        ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"'
+        " (default: one cell per image)",
     )
     g.add_argument(
         "--labels-channel",
         type=_whole_number(0),
         metavar="C",
-        help="read the labels from channel C of each image (the other channels are measured)",
+        help="read the labels from channel C of each image (the other channels are measured;"
+        " default: no label channel)",
     )
     g.add_argument(
         "--min-voxels",
@@ -416,29 +652,44 @@ def _cmd_batch(args) -> int:
 def _add_plot(sub) -> None:
     p = sub.add_parser("plot", help="figures of batch results: groups, paired, pca, time")
     p.add_argument("results", help="results folder of `usignal3d batch` (or a spectra table)")
-    p.add_argument("--kind", required=True, choices=["groups", "paired", "pca", "time"])
+    p.add_argument(
+        "--kind",
+        required=True,
+        choices=["groups", "paired", "pca", "time"],
+        help="groups: two conditions' mean spectra and tests; paired: each cell before/after"
+        " treatment; pca: PCA and k-means of the spectra; time: spectrogram of one cell",
+    )
     p.add_argument("-o", "--output", required=True, help="figure file (.png, .svg or .pdf)")
     p.add_argument(
         "--value",
         choices=["density", "energy"],
         help="curve to draw (default: density; energy for paired differences)",
     )
-    p.add_argument("--channel", help="channel to use when the results hold several")
+    p.add_argument(
+        "--channel", help="channel to use when the results hold several (default: the only one)"
+    )
     p.add_argument("--time", type=int, help="time point (groups/paired/pca; default: all)")
     p.add_argument(
         "--beside",
         action="append",
         metavar="CHANNEL",
         help="groups: also draw this channel's curves, dashed (repeatable), e.g. --channel c1"
-        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B)",
+        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B; default:"
+        " none)",
     )
-    p.add_argument("--a", help="groups: first condition")
-    p.add_argument("--b", help="groups: second condition")
-    p.add_argument("--before", help="paired: condition before treatment")
-    p.add_argument("--after", help="paired: condition after treatment")
+    p.add_argument("--a", help="groups: first condition (default: the first in the table)")
+    p.add_argument("--b", help="groups: second condition (default: the second)")
+    p.add_argument(
+        "--before", help="paired: condition before treatment (default: the first in the table)"
+    )
+    p.add_argument("--after", help="paired: condition after treatment (default: the second)")
     p.add_argument("--cell", help="time: cell to draw (default: the longest time-lapse)")
-    p.add_argument("--condition", help="time: condition of that cell")
-    p.add_argument("--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means")
+    p.add_argument(
+        "--condition", help="time: condition of that cell (default: the only one with it)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means (default 0)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing figure")
 
 
@@ -549,7 +800,7 @@ def _add_validate(sub) -> None:
         help="reproduce the paper's polka-dot validation (Fig. 3, Supp. 3-8) as a report",
     )
     p.add_argument("-o", "--output", required=True, help="report folder (report.md + PNG/CSV)")
-    p.add_argument("--quick", action="store_true", help="a smaller, faster run (smoke test)")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster run (about a minute)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report")
 
 
@@ -575,6 +826,7 @@ def _cmd_validate(args) -> int:
 
 
 COMMANDS: dict[str, tuple[Callable, Callable]] = {
+    "analyze": (_add_analyze, _cmd_analyze),
     "spectrum": (_add_spectrum, _cmd_spectrum),
     "demo": (_add_demo, _cmd_demo),
     "check": (_add_check, _cmd_check),
@@ -591,11 +843,28 @@ def build_parser() -> argparse.ArgumentParser:
         description="Cellular harmonics: morphology-invariant spectra of 3D cell-surface signals",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show full tracebacks")
+    parser.add_argument(
+        "--debug", action="store_true", help="show full tracebacks instead of one-line errors"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for add, _ in COMMANDS.values():
         add(sub)
+    for command in sub.choices.values():
+        command.formatter_class = HelpFormatter
     return parser
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless the help already names it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = "default" in text.lower() or "%(default)" in text
+        default = action.default
+        unset = default is None or default is False or default == argparse.SUPPRESS
+        if shown or unset or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def main(argv: list[str] | None = None) -> int:

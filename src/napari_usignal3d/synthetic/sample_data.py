@@ -1,4 +1,5 @@
-"""Sample data generated on the fly (no downloads): a synthetic blebby cell and a field of nuclei.
+"""Sample data: a synthetic blebby cell and a field of nuclei made on the fly, and two small
+real data sets shipped with the package (no downloads).
 
 ``blebby_cell()`` renders a two-channel 3D image of a round cell with blebs, imaged with
 anisotropic voxels: channel 0 is a membrane label (bright rim, dim cytoplasm), channel 1 a
@@ -8,6 +9,9 @@ uint16 like a camera image.  ``blebby_cell_mesh()`` runs the package's own pipel
 
 ``nuclei_field()`` renders many nuclei at once (some touching, some cut by the border) with
 their label image, the input of :func:`napari_usignal3d.analyze_labels`.
+
+``platynereis_nuclei_labels()`` (36 real nuclei, CC-BY 4.0) and ``droplet_timelapse()`` (a real
+3D time-lapse, BSD-3-Clause) read the files in ``napari_usignal3d/sample_files/``.
 """
 
 from __future__ import annotations
@@ -23,7 +27,16 @@ from scipy import ndimage as ndi
 from napari_usignal3d.mesh.container import Mesh
 from napari_usignal3d.synthetic.cell_shapes import GOLDEN_ANGLE, fibonacci_sphere
 
-__all__ = ["blebby_cell", "blebby_cell_mesh", "BlebbyCellTruth", "nuclei_field", "NucleiTruth"]
+__all__ = [
+    "blebby_cell",
+    "blebby_cell_mesh",
+    "BlebbyCellTruth",
+    "nuclei_field",
+    "NucleiTruth",
+    "platynereis_nuclei_labels",
+    "droplet_timelapse",
+    "DROPLET_VOXEL_SIZE_UM",
+]
 
 
 @dataclass(frozen=True)
@@ -473,3 +486,56 @@ def nuclei_field(
         truth = NucleiTruth(centres, axes, np.arange(1, len(centres) + 1), border, touch, pol)
         return out, labels, vox_t, truth
     return out, labels, vox_t
+
+
+# -- real data shipped with the package ------------------------------------------------------
+def _sample_file(name: str) -> str:
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "sample_files" / name
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: the package's sample file is missing; reinstall napari-usignal3d"
+        )
+    return str(path)
+
+
+#: Voxel size of :func:`droplet_timelapse` in micrometres, (z, y, x): not stored in its file.
+DROPLET_VOXEL_SIZE_UM = (3.998, 1.98, 1.98)
+
+
+def platynereis_nuclei_labels() -> np.ndarray:
+    """A real label image: 36 nuclei of a *Platynereis dumerilii* embryo.
+
+    Ground-truth 3D segmentation of a light-sheet image (Ozpolat et al.), distributed with
+    the BioImageAnalysisNotebooks by R. Haase under the CC-BY 4.0 licence (credit the
+    authors when you use it).  The file records no voxel size.
+
+    Returns
+    -------
+    (103, 256, 256) int32 array
+        0 is background; 36 nuclei with label ids from 1 to 37 (one id is unused); some
+        touch the image border.
+    """
+    import tifffile
+
+    return tifffile.imread(_sample_file("platynereis_nuclei_labels.tif"))
+
+
+def droplet_timelapse() -> tuple[np.ndarray, tuple[float, float, float]]:
+    """A real 3D time-lapse: an oil droplet deforming in living tissue.
+
+    Sample data of napari-stress (campaslab/STRESS, BSD-3-Clause): 21 time points of a
+    fluorescent droplet, one channel.
+
+    Returns
+    -------
+    image : (21, 16, 30, 31) uint8 array
+        (T, Z, Y, X).
+    voxel_size_um : (3.998, 1.98, 1.98)
+        (dz, dy, dx) in micrometres (:data:`DROPLET_VOXEL_SIZE_UM`; the file does not store
+        it).
+    """
+    import tifffile
+
+    return tifffile.imread(_sample_file("droplet_timelapse.tif")), DROPLET_VOXEL_SIZE_UM

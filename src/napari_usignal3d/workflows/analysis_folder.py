@@ -1,0 +1,131 @@
+"""One cell's analysis as a folder of files (``usignal3d analyze IMAGE -o FOLDER``).
+
+The files are written into a hidden staging folder inside the output folder and moved into
+place at the end, the figure last, so a killed run never leaves a set that looks complete;
+the next run removes what a killed one left behind.  Existing outputs are refused before
+anything is written (unless ``overwrite``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+__all__ = [
+    "ANALYSIS_FILES",
+    "analysis_outputs",
+    "refuse_existing",
+    "summary_frame",
+    "write_analysis",
+]
+
+#: The files of an analysis folder, in the order they are moved into place (the figure last:
+#: a folder with it is complete).
+ANALYSIS_FILES = (
+    "mesh.ply",
+    "basis.npz",
+    "spectrum.csv",
+    "summary.csv",
+    "parameters.json",
+    "spectrum.png",
+)
+_STAGING_PREFIX = ".usignal3d-analysis-"
+
+
+def analysis_outputs(folder: str | os.PathLike, *, basis: bool = True) -> list[Path]:
+    """The paths :func:`write_analysis` writes into ``folder``."""
+    names = [n for n in ANALYSIS_FILES if basis or n != "basis.npz"]
+    return [Path(folder) / n for n in names]
+
+
+def refuse_existing(folder: str | os.PathLike, *, basis: bool = True) -> None:
+    """Raise :class:`OutputExistsError` when any output of ``folder`` exists."""
+    from napari_usignal3d.atomic_files import OutputExistsError
+
+    existing = [str(p) for p in analysis_outputs(folder, basis=basis) if p.exists()]
+    if existing:
+        raise OutputExistsError(
+            f"{', '.join(existing)} already exist; pass overwrite=True (--overwrite) to"
+            " replace them, or choose another output folder"
+        )
+
+
+def write_analysis(
+    result, folder: str | os.PathLike, *, overwrite: bool = False, basis: bool = True
+) -> list[Path]:
+    """Write an :class:`~napari_usignal3d.ImageAnalysis` as a folder of files.
+
+    ``mesh.ply`` (the surface with every measured channel as a per-vertex field, (x, y, z)
+    um), ``basis.npz`` (eigenvalues and eigenvectors, checksummed; left out when ``basis`` is
+    False), ``spectrum.csv`` (energy and density per level and channel), ``summary.csv`` (one
+    row per channel: peak level, median level, FWHM, AUC, total energy, resolved level, and
+    the mesh's vertices, area and volume), ``parameters.json`` and ``spectrum.png`` (the
+    energy density of every channel, unresolved levels shaded).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+
+    Raises
+    ------
+    OutputExistsError
+        If an output exists and ``overwrite`` is False (checked before anything is written).
+    """
+    from napari_usignal3d.atomic_files import remove_stale_parts
+
+    out = Path(folder)
+    if out.is_dir():
+        for p in out.glob(f"{_STAGING_PREFIX}*.part"):
+            shutil.rmtree(p, ignore_errors=True)
+        remove_stale_parts(out)
+    if not overwrite:
+        refuse_existing(out, basis=basis)
+    out.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, suffix=".part", dir=out))
+    try:
+        _write_files(result, staging, basis=basis)
+        if not overwrite:
+            refuse_existing(out, basis=basis)  # the user may have made one meanwhile
+        paths = []
+        for path in analysis_outputs(out, basis=basis):
+            os.replace(staging / path.name, path)
+            paths.append(path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return paths
+
+
+def summary_frame(result):
+    """One row per channel: the spectrum's summary numbers and the mesh's size."""
+    import pandas as pd
+
+    mesh = result.mesh
+    rows = []
+    for name, spec in result.spectra.items():
+        rows.append(
+            {
+                "channel": name,
+                **spec.summary(),
+                "n_vertices": mesh.n_vertices,
+                "area_um2": mesh.area,
+                "volume_um3": mesh.volume,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _write_files(result, staging: Path, *, basis: bool) -> None:
+    from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.stats.plots import plot_spectrum, save_figure
+
+    result.save(staging)  # mesh.ply, spectrum.csv, parameters.json
+    if basis:
+        result.basis.save(staging / "basis.npz")
+    with atomic_path(staging / "summary.csv") as tmp:
+        summary_frame(result).to_csv(tmp, index=False)
+    names = list(result.spectra)
+    fig = plot_spectrum([result.spectra[n] for n in names], labels=names)
+    save_figure(fig, staging / "spectrum.png")
