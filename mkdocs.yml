@@ -85,11 +85,11 @@ nav:
   - Topics:
       - Batches on a cluster: cluster.md
       - Shape signals: shape-signals.md
+      - TIFF layouts and units: tiff-layouts.md
+      - Tables and their columns: tables.md
+      - Surface topology: surface-topology.md
       # phase 2: the pages being written alongside (add each as it lands; strict mode fails
       # on a page left out of this list):
-      # - TIFF layouts: tiff-layouts.md
-      # - Tables and their columns: tables.md
-      # - Surface topology: surface-topology.md
       # - Segmentation modes: segmentation.md
       # - Intensity modes: intensity-modes.md
   # phase 2, once docs/matlab-users.md has landed:

@@ -65,7 +65,7 @@ def test_analyze_writes_the_folder_and_matches_the_api(cell, tmp_path, capsys):
     spectra = pd.read_csv(out / "spectrum.csv")
     np.testing.assert_allclose(spectra["density"], api.spectrum.density, atol=1e-9)
     summary = pd.read_csv(out / "summary.csv")
-    assert summary["channel"].tolist() == ["reporter"]
+    assert summary["signal"].tolist() == ["reporter"]
     assert summary.loc[0, "peak_level"] == api.spectrum.peak_level
     assert summary.loc[0, "n_vertices"] == api.mesh.n_vertices
     mesh = us.load_mesh(out / "mesh.ply")

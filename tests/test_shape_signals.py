@@ -87,14 +87,14 @@ def test_fig4b_on_synthetic_cells(tmp_path):
     res = run()
     assert res.n_failed == 0 and res.n_computed == 5
     spectra, summary = us.read_results(tmp_path / "out")
-    assert set(spectra["channel"]) == {"on_blebs", "polarised", "blebs", "curvature"}
+    assert set(spectra["signal"]) == {"on_blebs", "polarised", "blebs", "curvature"}
     assert len(summary) == 5 * 4  # every cell once per channel
-    mean = spectra.groupby(["channel", "level"])["density"].mean().unstack("level")
+    mean = spectra.groupby(["signal", "level"])["density"].mean().unstack("level")
     blebs, on, pol = mean.loc["blebs"], mean.loc["on_blebs"], mean.loc["polarised"]
     assert (on - blebs).abs().sum() < 0.25  # densities sum to 1: a small L1 distance
     assert np.corrcoef(on, blebs)[0, 1] > 0.95
     assert int(pol.idxmax()) < int(blebs.idxmax())
-    peaks = summary.pivot_table(index="cell", columns="channel", values="peak_level")
+    peaks = summary.pivot_table(index="cell", columns="signal", values="peak_level")
     assert (peaks["polarised"] < peaks["blebs"]).all()
     # each cell folder has its bleb table, checksummed in its marker, and the mesh its signals
     folder = tmp_path / "out" / "cells" / "mv3" / "cell0" / "t0000"
@@ -126,7 +126,7 @@ def test_cli(tmp_path, capsys):
     )  # fmt: skip
     assert rc == 0, capsys.readouterr().err
     spectra, _ = us.read_results(out)
-    assert set(spectra["channel"]) == {"on_blebs", "curvature", "blebs"}
+    assert set(spectra["signal"]) == {"on_blebs", "curvature", "blebs"}
     fig = tmp_path / "fig.png"
     rc = cli.main(
         ["plot", str(out), "--kind", "groups", "--channel", "on_blebs", "--beside", "blebs",

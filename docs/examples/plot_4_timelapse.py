@@ -65,7 +65,7 @@ spectra, summary = us.read_results(root / "results")
 # %%
 # The summary has one row per time point and signal. An oil droplet keeps its volume while
 # it deforms: a check of the segmentation.
-shape = summary[summary["channel"] == "curvature"].sort_values("time")
+shape = summary[summary["signal"] == "curvature"].sort_values("time")
 print(
     shape[
         [

@@ -22,7 +22,7 @@ from .imaging.intensity import (
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -61,6 +61,7 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -90,6 +91,7 @@ __all__ = [
     "measure_intensity",
     "measure_intensity_result",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
@@ -160,6 +162,7 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]

@@ -18,6 +18,7 @@ __all__ = [
     "ResolutionWarning",
     "ConstantSignalWarning",
     "BorderContactWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
     "MeshDefectWarning",
@@ -59,6 +60,12 @@ class BorderContactWarning(USignal3DWarning):
     code = "border"
 
 
+class TopologyWarning(USignal3DWarning):
+    """A surface from an image has handles (genus > 0) that were not closed."""
+
+    code = "topology"
+
+
 class UnreachedVerticesWarning(USignal3DWarning):
     """Vertices had no voxel within the sampling radius and took a neighbour's value."""
 
@@ -72,7 +79,7 @@ class MeshRepairWarning(USignal3DWarning):
 
 
 class MeshDefectWarning(USignal3DWarning):
-    """The robust Laplacian accepted a mesh defect (a small hole, a non-manifold edge, ...)."""
+    """A mesh has a defect (a small hole, a non-manifold edge, ...), read or used as it is."""
 
     code = "mesh_defect"
 
@@ -136,6 +143,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     ResolutionWarning,
     ConstantSignalWarning,
     BorderContactWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,
     MeshDefectWarning,

@@ -27,7 +27,9 @@ ANALYSIS_FILES = (
     "mesh.ply",
     "basis.npz",
     "spectrum.csv",
+    "spectrum.csv.json",
     "summary.csv",
+    "summary.csv.json",
     "parameters.json",
     "spectrum.png",
 )
@@ -59,10 +61,11 @@ def write_analysis(
 
     ``mesh.ply`` (the surface with every measured channel as a per-vertex field, (x, y, z)
     um), ``basis.npz`` (eigenvalues and eigenvectors, checksummed; left out when ``basis`` is
-    False), ``spectrum.csv`` (energy and density per level and channel), ``summary.csv`` (one
-    row per channel: peak level, median level, FWHM, AUC, total energy, resolved level, and
-    the mesh's vertices, area and volume), ``parameters.json`` and ``spectrum.png`` (the
-    energy density of every channel, unresolved levels shaded).
+    False), ``spectrum.csv`` (energy and density per level and signal), ``summary.csv`` (one
+    row per signal: peak level, median level, FWHM, AUC, total energy, resolved level, and the
+    mesh's size and quality), each CSV with its provenance sidecar (``<table>.json``),
+    ``parameters.json`` and ``spectrum.png`` (the energy density of every signal, unresolved
+    levels shaded).
 
     Returns
     -------
@@ -99,33 +102,32 @@ def write_analysis(
 
 
 def summary_frame(result):
-    """One row per channel: the spectrum's summary numbers and the mesh's size."""
+    """One row per measured signal: its spectrum's summary numbers, then the mesh's size and
+    quality (``ImageAnalysis.summary()`` as a table)."""
     import pandas as pd
 
-    mesh = result.mesh
-    rows = []
-    for name, spec in result.spectra.items():
-        rows.append(
-            {
-                "channel": name,
-                **spec.summary(),
-                "n_vertices": mesh.n_vertices,
-                "area_um2": mesh.area,
-                "volume_um3": mesh.volume,
-            }
-        )
+    summary = result.summary()
+    mesh = summary.pop("mesh")
+    rows = [{"signal": name, **numbers, **mesh} for name, numbers in summary.items()]
     return pd.DataFrame(rows)
 
 
 def _write_files(result, staging: Path, *, basis: bool) -> None:
     from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.provenance import write_provenance
     from napari_usignal3d.stats.plots import plot_spectrum, save_figure
 
-    result.save(staging)  # mesh.ply, spectrum.csv, parameters.json
+    result.save(staging)  # mesh.ply, spectrum.csv (+ .json), parameters.json
     if basis:
         result.basis.save(staging / "basis.npz")
     with atomic_path(staging / "summary.csv") as tmp:
         summary_frame(result).to_csv(tmp, index=False)
+    write_provenance(
+        staging / "summary.csv",
+        kind="summary of one cell",
+        parameters_file="parameters.json",
+        **result.provenance(),
+    )
     names = list(result.spectra)
     fig = plot_spectrum([result.spectra[n] for n in names], labels=names)
     save_figure(fig, staging / "spectrum.png")

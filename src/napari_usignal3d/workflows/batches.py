@@ -21,7 +21,8 @@ Only ``complete.json`` makes a cell count as finished, and it is written after e
 the finished cells (resumable) after verifying them: the checksums of their outputs and of the
 marker itself, and the content hash of their input.  Damaged or changed cells are recomputed
 (and the run says so).  At the end the tidy tables ``spectra.parquet``/``.csv`` (columns cell,
-condition, time, channel, level, energy, density, ...) and ``summary.parquet``/``.csv`` (one
+condition, time, signal, level, energy, density, ...; ``signal`` is the image channel or the
+mesh's per-vertex field) and ``summary.parquet``/``.csv`` (one
 row per cell, time and channel), ``errors.json``/``.csv`` and ``batch.json`` are written in the
 results folder.  The tables are regenerated on every run from every verified finished cell of
 the folder: those of this run's inputs and those earlier runs left there.
@@ -95,13 +96,13 @@ __all__ = [
 ]
 
 IMAGE_EXTENSIONS = (".tif", ".tiff")
-SPECTRA_COLUMNS = ["cell", "condition", "time", "label", "channel", "level", "energy", "density"]
+SPECTRA_COLUMNS = ["cell", "condition", "time", "label", "signal", "level", "energy", "density"]
 SUMMARY_COLUMNS = [
     "cell",
     "condition",
     "time",
     "label",
-    "channel",
+    "signal",
     "peak_level",
     "fwhm",
     "median_level",
@@ -112,6 +113,10 @@ SUMMARY_COLUMNS = [
     "volume_um3",
     "max_level",
     "resolved_level",
+    "genus",
+    "n_components_removed",
+    "sphericity",
+    "volume_change_fraction",
     "touches_border",
     "warnings",
     "file",
@@ -165,6 +170,12 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    axes : str, optional
+        Image inputs: the axis letters of the stored arrays (``"CZYX"``, ``"TZYX"``,
+        ``"TCZYX"``, ``"ZCYX"``, ...), for TIFFs without ImageJ or OME metadata (see
+        :func:`napari_usignal3d.read_image`); a plain 4D or 5D array without it is refused.
+    labels_axes : str, optional
+        The same for the label images of :func:`batch` (``labels=``).
     shape_signals : sequence of str
         Shape signals (:data:`napari_usignal3d.SHAPE_SIGNALS`: ``"curvature"``, ``"blebs"``,
         ...) analysed beside the molecular ones, as extra channels of every cell (a
@@ -185,6 +196,8 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    axes: str | None = None
+    labels_axes: str | None = None
     shape_signals: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -222,6 +235,12 @@ class BatchParams:
             raise ValueError(
                 f"axis_order must be one of {AXIS_ORDERS} or None, got {self.axis_order!r}"
             )
+        from napari_usignal3d.imaging.io import check_axes
+
+        if self.axes is not None:
+            self.axes = check_axes(self.axes)
+        if self.labels_axes is not None:
+            self.labels_axes = check_axes(self.labels_axes)
 
     @classmethod
     def from_any(cls, params) -> BatchParams:
@@ -243,8 +262,9 @@ class BatchParams:
         for k in ("signal", "channel", "voxel_size_um"):
             if d[k] is not None:
                 d[k] = list(d[k])
-        if d["axis_order"] is None:  # absent, as in earlier versions' parameter records
-            del d["axis_order"]
+        for k in ("axis_order", "axes", "labels_axes"):
+            if d[k] is None:  # absent, as in earlier versions' parameter records
+                del d[k]
         if d["shape_signals"]:
             d["shape_signals"] = list(d["shape_signals"])
         else:  # absent without shape signals: earlier versions' keys and records stay
@@ -554,32 +574,17 @@ def _check_unique(tasks: list[CellTask]) -> None:
         folders[where] = tk
 
 
-def _image_n_times(path: Path) -> int | None:
-    """Length of the T axis of a TIFF (None without one), from its metadata only.
-
-    The axes are interpreted exactly as :func:`napari_usignal3d.imaging.io.read_image` does, by
-    running its axis mapping on a tiny stand-in array whose axis lengths identify the file's
-    axes (``2 + i`` for axis ``i``, 1 where the file's axis is 1).
-    """
-    import tifffile
-
-    from napari_usignal3d.imaging.io import _canonical_axes
-    from napari_usignal3d.imaging.tiff_checks import capture_tifffile_warnings
+def _image_n_times(path: Path, axes: str | None = None) -> int | None:
+    """Length of the T axis of a TIFF (None without one), from its metadata only, with the
+    axes :func:`napari_usignal3d.imaging.io.read_image` reads it with."""
+    from napari_usignal3d.imaging.io import image_layout
 
     try:
-        # tifffile logs broken page chains; the cell task reports them as its error
-        with capture_tifffile_warnings(), tifffile.TiffFile(path) as tf:
-            s = tf.series[0]
-            axes, shape = s.axes, tuple(s.shape)
-        dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
-        out, out_axes = _canonical_axes(dummy, axes)
+        layout = image_layout(path, axes=axes)
     except Exception:
         # unreadable files become failing tasks (recorded with their error), not a failed plan
         return None
-    if "T" not in out_axes:
-        return None
-    n = out.shape[out_axes.index("T")]
-    return 1 if n == 1 else int(shape[n - 2])
+    return layout.n_timepoints if "T" in layout.axes else None
 
 
 def _fingerprints(files: Iterable[str], progress: bool = False) -> dict[str, dict | None]:
@@ -715,6 +720,7 @@ def _image_signals(task: CellTask, params: BatchParams):
 
     return pipeline.batch_image_signals(
         task.file,
+        axes=params.axes,
         frame=task.frame,
         channels=params.channel,
         surface_channel=params.surface_channel,
@@ -876,6 +882,7 @@ def _run_cell(
 ) -> dict[str, int]:
     """The work of :func:`run_cell`; returns the counts of the warnings per code."""
     from napari_usignal3d.harmonics.basis import compute_basis
+    from napari_usignal3d.imaging.surface import surface_quality
     from napari_usignal3d.mesh.io import save_mesh
     from napari_usignal3d.warning_types import warning_code
 
@@ -939,6 +946,7 @@ def _run_cell(
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "touches_border": bool(info.get("surface", {}).get("touches_border")),
+        "quality": surface_quality(mesh, info.get("surface") or {}),
         "channels": summaries,
         **shape_info,
         "resolution_warning": res_msg or None,
@@ -996,7 +1004,7 @@ def _write_spectrum(folder: Path, fname: str, task: CellTask, basis, ch, values)
             "condition": task.condition,
             "time": task.time,
             "label": pd.array([task.label] * len(df), dtype="Int64"),
-            "channel": str(ch),
+            "signal": str(ch),
         },
         index=df.index,
     )
@@ -1014,9 +1022,9 @@ class BatchResult:
     ----------
     output_dir : Path
     spectra : pandas.DataFrame
-        Tidy table, one row per (cell, condition, time, channel, level).
+        Tidy table, one row per (cell, condition, time, signal, level).
     summary : pandas.DataFrame
-        One row per (cell, condition, time, channel).
+        One row per (cell, condition, time, signal).
     errors : pandas.DataFrame
         One row per failed cell task of this run (file, error_type, error, traceback), and
         one per damaged cell of an earlier run that this run's inputs do not name.
@@ -1216,7 +1224,8 @@ def batch(
     out = Path(output_dir)
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
-    tasks = _planned_tasks(inputs, conditions, out)
+    tasks = _planned_tasks(inputs, conditions, out, params.axes)
+    _check_image_inputs(tasks, params)
     labels_skipped = None
     if labels is not None or labels_channel is not None:
         from napari_usignal3d.workflows.label_batches import label_tasks
@@ -1245,18 +1254,20 @@ def batch(
         raise
     finally:
         errors = [r for r in records if r["status"] != "ok"]
-        _write_errors(out, errors + plan.damaged_earlier)
+        _write_errors(out, errors + plan.damaged_earlier, batch_provenance(params, labels_skipped))
         _write_batch_json(out, params, tasks, plan, records, errors, interrupted, t0)
     for e in errors + plan.damaged_earlier:
         log(f"failed: {e['key']} ({e['file']}): {e['error_type']}: {e['error']}")
     spectra, summary, left_out = _collect(tasks + plan.earlier, params, out, verified=True)
     for t, why in left_out:
         log(f"left out of the tables: {t.key}: {why}; re-run to recompute it")
-    written = write_tables(out, spectra, summary)
+    written = write_tables(out, spectra, summary, batch_provenance(params, labels_skipped))
     if labels_skipped is not None:
         from napari_usignal3d.workflows.label_batches import write_skipped
 
-        labels_skipped, written["skipped.csv"] = write_skipped(out, labels_skipped, log)
+        labels_skipped, written["skipped.csv"] = write_skipped(
+            out, labels_skipped, log, batch_provenance(params, labels_skipped)
+        )
     warning_cells = _warning_cells(summary, records)
     for line in _warning_lines(warning_cells, summary):
         log(line)
@@ -1279,14 +1290,42 @@ def batch(
     )
 
 
-def _planned_tasks(inputs, conditions, out: Path) -> list[CellTask]:
+def _planned_tasks(inputs, conditions, out: Path, axes: str | None = None) -> list[CellTask]:
+    import functools
+
     files = collect_inputs(inputs) if inputs is not None else None
     if files is not None:
         # never analyse our own outputs (results folder inside an input folder)
         files = [f for f in files if not f.resolve().is_relative_to(out.resolve())]
         if not files:
             raise ValueError(f"every input lies inside the results folder {out}")
-    return plan_tasks(files, conditions)
+    return plan_tasks(files, conditions, n_times=functools.partial(_image_n_times, axes=axes))
+
+
+def _check_image_inputs(tasks: list[CellTask], params: BatchParams) -> None:
+    """Refuse, before any work, images whose axes are unknown or whose voxel size is.
+
+    A plain 4D stack without axis names is not guessed (``axes=``), and no cell is analysed in
+    voxel units (``voxel_size_um=``); an unreadable file is left to its cell's error record.
+    """
+    from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
+
+    uncalibrated = []
+    for f in dict.fromkeys(t.file for t in tasks if t.kind == "image"):
+        try:
+            layout = image_layout(f, axes=params.axes)
+        except AmbiguousAxesError:
+            raise
+        except ValueError:
+            continue
+        if layout.voxel_size_um is None:
+            uncalibrated.append(f)
+    if uncalibrated and params.voxel_size_um is None:
+        eg = ", ".join(uncalibrated[:3]) + (", ..." if len(uncalibrated) > 3 else "")
+        raise ValueError(
+            f"{len(uncalibrated)} image(s) hold no voxel size ({eg}); nothing was analysed:"
+            " pass voxel_size_um=(dz, dy, dx) in micrometres"
+        )
 
 
 @dataclass
@@ -1588,13 +1627,16 @@ def _run_cells(plan: _RunPlan, params, out, records, progress, cell_options, cli
 _ERROR_COLUMNS = ["key", "cell", "condition", "time", "file", "error_type", "error", "traceback"]
 
 
-def _write_errors(out: Path, errors: list[dict]) -> None:
+def _write_errors(out: Path, errors: list[dict], provenance: dict) -> None:
     import pandas as pd
+
+    from napari_usignal3d.provenance import write_provenance
 
     rows = [{k: e.get(k) for k in _ERROR_COLUMNS} for e in errors]
     _write_json(out / "errors.json", {"errors": rows})
     with atomic_path(out / "errors.csv", overwrite=True) as tmp:
         pd.DataFrame(rows, columns=_ERROR_COLUMNS).to_csv(tmp, index=False)
+    write_provenance(out / "errors.csv", kind="batch errors", **provenance)
 
 
 def collect_tables(tasks: Iterable[CellTask], params: BatchParams, output_dir):
@@ -1615,6 +1657,8 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
     import io
 
     import pandas as pd
+
+    from napari_usignal3d.stats.tables import with_signal_column
 
     frames, rows, left_out = [], [], []
     for t in tasks:
@@ -1639,11 +1683,11 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
             left_out.append((t, str(exc)))
             continue
         for ch, s in rec["channels"].items():
-            frames.append(
-                pd.read_csv(
-                    io.BytesIO(data[ch]), dtype={"channel": str, "cell": str, "condition": str}
-                )
+            frame = pd.read_csv(
+                io.BytesIO(data[ch]),
+                dtype={"signal": str, "channel": str, "cell": str, "condition": str},
             )
+            frames.append(with_signal_column(frame))  # cells of earlier versions: "channel"
             rows.append(_summary_row(t, rec, ch, s))
     if frames:
         spectra = pd.concat(frames, ignore_index=True)
@@ -1655,26 +1699,32 @@ def _collect(tasks: Iterable[CellTask], params: BatchParams, output_dir, verifie
         spectra = pd.DataFrame(columns=SPECTRA_COLUMNS)
     summary = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
     spectra = spectra.sort_values(
-        ["condition", "cell", "time", "channel", "level"], ignore_index=True
+        ["condition", "cell", "time", "signal", "level"], ignore_index=True
     )
-    summary = summary.sort_values(["condition", "cell", "time", "channel"], ignore_index=True)
+    summary = summary.sort_values(["condition", "cell", "time", "signal"], ignore_index=True)
     for df in (spectra, summary):
         df["time"] = df["time"].astype(np.int64)
         df["label"] = df["label"].astype("Int64")
-        for c in ("cell", "condition", "channel"):
+        for c in ("cell", "condition", "signal"):
             df[c] = df[c].astype(str)
     summary["touches_border"] = summary["touches_border"].astype(bool)
+    for c in ("genus", "n_components_removed"):  # None for cells of earlier versions
+        summary[c] = pd.array(summary[c].tolist(), dtype="Int64")
+    for c in ("sphericity", "volume_change_fraction"):
+        summary[c] = pd.to_numeric(summary[c], errors="coerce").astype(float)
     summary["warnings"] = summary["warnings"].fillna("").astype(str)
     return spectra, summary, left_out
 
 
 def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
+    from napari_usignal3d.imaging.surface import QUALITY_COLUMNS
+
     return {
         "cell": t.cell,
         "condition": t.condition,
         "time": t.time,
         "label": t.label,
-        "channel": ch,
+        "signal": ch,
         "peak_level": s["peak_level"],
         "fwhm": s["fwhm"],
         "median_level": s["median_level"],
@@ -1685,6 +1735,7 @@ def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
         "volume_um3": rec["volume_um3"],
         "max_level": s["max_level"],
         "resolved_level": s["resolved_level"],
+        **{k: rec.get("quality", {}).get(k) for k in QUALITY_COLUMNS},  # None: earlier versions
         "touches_border": bool(rec.get("touches_border", False)),
         "warnings": ";".join(s.get("warnings", [])),
         "file": t.file,
@@ -1699,11 +1750,30 @@ def _has_parquet() -> bool:
     return True
 
 
-def write_tables(output_dir, spectra, summary) -> dict:
-    """Write ``spectra``/``summary`` as CSV, and Parquet when pyarrow is installed.
+def batch_provenance(params: BatchParams, labels=None) -> dict:
+    """The provenance sidecar keywords of a batch's tables
+    (:func:`~napari_usignal3d.provenance.write_provenance`)."""
+    return {
+        "mask": "each label" if labels is not None else "segmented cell (images)",
+        "intensity_convention": params.intensity_convention,
+        "sampling_radius_um": params.sampling_radius_um,
+        "max_level": params.max_level,
+        "voxel_size_um": params.voxel_size_um or "from each file",
+        "laplacian": params.laplacian,
+        "params": params.to_dict(),
+        "params_key": params.key(),
+    }
+
+
+def write_tables(output_dir, spectra, summary, provenance: dict | None = None) -> dict:
+    """Write ``spectra``/``summary`` as CSV, and Parquet when pyarrow is installed, each with
+    its provenance sidecar (``spectra.csv.json``, ...) when ``provenance`` is given (the
+    keywords of :func:`~napari_usignal3d.provenance.write_provenance`).
 
     These tables are regenerated from the cell folders on every run, so they are replaced.
     """
+    from napari_usignal3d.provenance import write_provenance
+
     out = Path(output_dir)
     written = {}
     parquet = _has_parquet()
@@ -1714,13 +1784,16 @@ def write_tables(output_dir, spectra, summary) -> dict:
             stacklevel=3,
         )
     for name, df in (("spectra", spectra), ("summary", summary)):
-        with atomic_path(out / f"{name}.csv", overwrite=True) as tmp:
-            df.to_csv(tmp, index=False)
-        written[f"{name}.csv"] = out / f"{name}.csv"
-        if parquet:
-            with atomic_path(out / f"{name}.parquet", overwrite=True) as tmp:
-                df.to_parquet(tmp, index=False)
-            written[f"{name}.parquet"] = out / f"{name}.parquet"
+        paths = [out / f"{name}.csv"] + ([out / f"{name}.parquet"] if parquet else [])
+        for path in paths:
+            with atomic_path(path, overwrite=True) as tmp:
+                if path.suffix == ".csv":
+                    df.to_csv(tmp, index=False)
+                else:
+                    df.to_parquet(tmp, index=False)
+            written[path.name] = path
+            if provenance is not None:
+                write_provenance(path, kind=f"batch {name}", **provenance)
     return written
 
 
@@ -1756,7 +1829,10 @@ def read_results(path: str | os.PathLike):
 
 
 def _typed(df):
-    for c in ("cell", "condition", "channel"):
+    from napari_usignal3d.stats.tables import with_signal_column
+
+    df = with_signal_column(df)  # tables of earlier versions call it "channel"
+    for c in ("cell", "condition", "signal"):
         if c in df.columns:
             df[c] = df[c].astype(str)
     if "label" in df.columns:
