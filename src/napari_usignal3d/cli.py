@@ -85,7 +85,8 @@ def _axes(text: str) -> str:
 
 _AXES_HELP = (
     "axis order of TIFFs without ImageJ or OME metadata, as stored: CZYX, TZYX, TCZYX, ZCYX,"
-    " ZYX, ... (a plain 4D or 5D stack is refused without it; see docs/tiff-layouts.md)"
+    " ZYX, ... (default: the file's metadata; a plain 4D or 5D stack is refused without it;"
+    " see docs/tiff-layouts.md)"
 )
 
 
@@ -278,7 +279,7 @@ def _add_analyze(sub) -> None:
     )
     p.add_argument("image", help="3D TIFF (ZYX, CZYX, or a time-lapse with --time-point)")
     p.add_argument("-o", "--output", required=True, help="output folder")
-    p.add_argument("--axes", type=_axes, help=_AXES_HELP + " (default: from the metadata)")
+    p.add_argument("--axes", type=_axes, help=_AXES_HELP)
     _add_voxel_size(
         p,
         "voxel size in um, DZ DY DX or one number when isotropic (default: the file's; a file"
@@ -476,7 +477,10 @@ def _add_demo(sub) -> None:
         " sample cell)",
     )
     p.add_argument("--axes", type=_axes, help="--image: " + _AXES_HELP)
-    _add_voxel_size(p, "--image: voxel size in um when the file lacks it (DZ DY DX, or one; default: the file's)")
+    _add_voxel_size(
+        p,
+        "--image: voxel size in um when the file lacks it (DZ DY DX, or one; default: the file's)",
+    )
     p.add_argument("--surface-channel", type=int, default=0, help="--image: channel to segment")
     p.add_argument(
         "--channel", type=int, action="append", help="--image: channel to measure (default: all)"
