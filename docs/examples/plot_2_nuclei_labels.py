@@ -70,21 +70,22 @@ print(res.table["reporter_peak_level"].value_counts().to_string())
 # %%
 # ## All nuclei in one picture
 #
-# The meshes are in image coordinates (micrometres), so the field can be drawn as it lies.
+# The meshes are in image coordinates (micrometres), so the field can be drawn as it
+# lies: join them into one mesh (so that the nearer nuclei hide the farther ones) and
+# look at it from the top of the stack, where each nucleus is dimmest (the gradient).
 import matplotlib.pyplot as plt
 
+meshes = [res.results[k].mesh for k in res.table["label"]]
+offsets = np.cumsum([0] + [m.n_vertices for m in meshes[:-1]])
+vertices = np.concatenate([m.vertices for m in meshes])
+faces = np.concatenate([m.faces + o for m, o in zip(meshes, offsets)])
+signal = np.concatenate([m.values["reporter"] for m in meshes])
+
 fig, ax = plt.subplots(figsize=(6, 5), layout="constrained")
-for k in res.table["label"]:
-    mesh = res.results[k].mesh
-    coll = us.plots.plot_surface(
-        ax,
-        mesh.vertices,
-        mesh.faces,
-        mesh.values["reporter"],
-        view_dir=(1.0, 0.0, 0.0),
-        clim=(0.5, 1.5),
-    )
-ax.set_title("36 nuclei seen from the top, coloured by the reporter")
+coll = us.plots.plot_surface(
+    ax, vertices, faces, signal, view_dir=(1.0, 0.0, 0.0), clim=(0.5, 1.5)
+)
+ax.set_title("36 nuclei seen from the top of the stack")
 cbar = fig.colorbar(coll, ax=ax, label="reporter (mean 1 per nucleus)")
 
 # %%
