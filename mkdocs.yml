@@ -88,12 +88,11 @@ nav:
       - TIFF layouts and units: tiff-layouts.md
       - Tables and their columns: tables.md
       - Surface topology: surface-topology.md
+      - Segmentation modes: segmentation.md
+      - Intensity modes: intensity-modes.md
       # phase 2: the pages being written alongside (add each as it lands; strict mode fails
-      # on a page left out of this list):
-      # - Segmentation modes: segmentation.md
-      # - Intensity modes: intensity-modes.md
-  # phase 2, once docs/matlab-users.md has landed:
-  # - For users of u-signal3D (MATLAB): matlab-users.md
+      # on a page left out of this list)
+  - For users of u-signal3D (MATLAB): matlab-users.md
   - How it works: how-it-works.md
   - Performance: performance.md
   - Validation: validation.md

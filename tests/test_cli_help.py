@@ -52,7 +52,7 @@ def test_defaults_appear_in_the_rendered_help():
     assert "(default: cotan)" not in text  # the Laplacian help names its default itself
     text = " ".join(_commands()["analyze"].format_help().split())
     assert "channel to segment (default: 0)" in text
-    assert "--mode {otsu,two_level,threshold}" in text and "(default: otsu)" in text
+    assert "--mode {otsu,two_level,threshold," in text and "(default otsu)" in text
 
 
 def test_top_level_options_have_help():
