@@ -61,6 +61,10 @@ _MESH_HELP = (
     "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu/.dae, columns (x, y, z) um; or a u-shape3D"
     " surface_<c>_<t>.mat (with --voxel-size)"
 )
+_MAX_LEVEL_HELP = (
+    "highest frequency level of the spectrum: (L+1)^2 eigenpairs; 30-50 for cells, the"
+    " resolution guard warns when the mesh is too coarse for it"
+)
 _LAPLACIAN_HELP = (
     "cotan (default), robust (tufted: accepts non-manifold meshes and small holes, with a"
     " warning per defect) or auto (robust exactly when cotan refuses the mesh)"
@@ -83,7 +87,8 @@ def _axes(text: str) -> str:
 
 _AXES_HELP = (
     "axis order of TIFFs without ImageJ or OME metadata, as stored: CZYX, TZYX, TCZYX, ZCYX,"
-    " ZYX, ... (a plain 4D or 5D stack is refused without it; see docs/tiff-layouts.md)"
+    " ZYX, ... (default: the file's metadata; a plain 4D or 5D stack is refused without it;"
+    " see docs/tiff-layouts.md)"
 )
 
 
@@ -139,8 +144,8 @@ def _add_mesh_input(p) -> None:
     )
     _add_voxel_size(
         p,
-        ".mat surfaces (and .dae files in pixels): pixel size of their image in um (1 or 3"
-        " numbers)",
+        ".mat surfaces (and .dae files in pixels): pixel size of their image in um, 1 or 3"
+        " numbers (default: none; other mesh files are in um already)",
     )
 
 
@@ -150,6 +155,7 @@ def _load_input(args, validate: str):
     from napari_usignal3d.mesh.io import load_mesh
     from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION
 
+    _refuse_image_as_mesh(args.mesh)
     vox = _voxel_size(args.voxel_size)
     pixels = (USHAPE3D_EXTENSION, COLLADA_EXTENSION)
     if vox is not None and Path(args.mesh).suffix.lower() not in pixels:
@@ -160,12 +166,25 @@ def _load_input(args, validate: str):
     return load_mesh(args.mesh, validate=validate, axis_order=args.axis_order, voxel_size_um=vox)
 
 
+# workflows.batches.IMAGE_EXTENSIONS, spelled out (import time)
+IMAGE_EXTENSIONS = (".tif", ".tiff")
+
+
+def _refuse_image_as_mesh(path: str) -> None:
+    """A mesh command given an image: name the command that takes images."""
+    if Path(path).suffix.lower() in IMAGE_EXTENSIONS:
+        raise CLIError(
+            f"{path} is an image, not a mesh file; `usignal3d analyze {path} -o FOLDER`"
+            " segments it and computes its spectrum (`usignal3d batch` for many images)"
+        )
+
+
 # -- spectrum -------------------------------------------------------------------------------
 def _add_spectrum(sub) -> None:
     p = sub.add_parser("spectrum", help="energy spectrum of a per-vertex signal on a mesh file")
     _add_mesh_input(p)
     p.add_argument("--signal", help="name of the per-vertex field (default: the only one)")
-    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument("--cache", help="folder for cached bases (default: no cache)")
     p.add_argument(
@@ -275,18 +294,206 @@ def _cmd_spectrum(args) -> int:
     return 0
 
 
+# -- analyze --------------------------------------------------------------------------------
+def _add_analyze(sub) -> None:
+    p = sub.add_parser(
+        "analyze",
+        help="one cell in a 3D image: surface, intensities, basis, spectrum, figure, tables",
+        description="Segments one channel into a closed surface mesh, measures the other"
+        " channels at every vertex, computes the cellular harmonics and the spectrum of each"
+        " measured channel, and writes them into one folder: mesh.ply (surface with the"
+        " intensities), basis.npz, spectrum.csv, summary.csv (each CSV with its .json"
+        " provenance), parameters.json, spectrum.png. Many images: usignal3d batch.",
+    )
+    p.add_argument("image", help="3D TIFF (ZYX, CZYX, or a time-lapse with --time-point)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--axes", type=_axes, help=_AXES_HELP)
+    _add_voxel_size(
+        p,
+        "voxel size in um, DZ DY DX or one number when isotropic (default: the file's; a file"
+        " without one needs it)",
+    )
+    p.add_argument("--surface-channel", type=_whole_number(0), default=0, help="channel to segment")
+    p.add_argument(
+        "--channel",
+        type=_whole_number(0),
+        action="append",
+        help="channel to measure (repeatable; default: every channel)",
+    )
+    p.add_argument(
+        "--channel-name",
+        action="append",
+        metavar="NAME",
+        help="name of each measured channel, in --channel order (repeatable; default: the"
+        " file's names, else c0, c1, ...)",
+    )
+    p.add_argument(
+        "--time-point",
+        type=_whole_number(0),
+        help="time point of a time-lapse (no default: required for one; every time point:"
+        " usignal3d batch)",
+    )
+    p.add_argument(
+        "--target-vertices",
+        type=_positive_int,
+        help="vertex count of the surface mesh (default: as segmented)",
+    )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the mesh until it resolves --max-level (default: warn only)",
+    )
+    p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
+    p.add_argument(
+        "--sampling-radius",
+        type=float,
+        default=1.0,
+        metavar="UM",
+        help="intensity of a vertex: mean of the cell's voxels within this radius (um)",
+    )
+    p.add_argument(
+        "--intensity-convention",
+        choices=["paper", "u-signal3d"],
+        default="paper",
+        help="'paper' subtracts the median inside the cell; 'u-signal3d' measures as the"
+        " original code (isotropic grid, median outside subtracted)",
+    )
+    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
+    p.add_argument("--cache", help="folder for cached bases (default: no cache)")
+    p.add_argument(
+        "--no-basis", action="store_true", help="do not write basis.npz (8 N (L+1)^2 bytes)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_segmentation_options(p)
+
+
+def _analyze_options(args) -> dict:
+    """The keywords of analyze_image from the flags, checked before any work."""
+    if args.channel_name and len(args.channel_name) != len(args.channel or []):
+        raise CLIError("give one --channel-name per --channel, in the same order")
+    surface = _segmentation_options(args)
+    if args.target_vertices is not None:
+        surface["target_vertices"] = args.target_vertices
+    return {
+        "segmentation_channel": args.surface_channel,
+        "channels": args.channel,
+        "channel_names": args.channel_name,
+        "time_point": args.time_point,
+        "max_level": args.max_level,
+        "laplacian": args.laplacian,
+        "sampling_radius_um": args.sampling_radius,
+        "intensity_convention": args.intensity_convention,
+        "refine_for_max_level": args.refine,
+        "cache": args.cache,
+        **surface,
+    }
+
+
+def _read_analyze_image(args):
+    from napari_usignal3d.imaging.io import read_image
+
+    path = Path(args.image)
+    if path.suffix.lower() not in IMAGE_EXTENSIONS:
+        raise CLIError(
+            f"{path}: usignal3d analyze takes a TIFF image (.tif, .tiff); a mesh with values"
+            " goes to usignal3d spectrum"
+        )
+    image = read_image(path, voxel_size_um=_voxel_size(args.voxel_size), axes=args.axes)
+    if image.voxel_size_um is None:
+        raise CLIError(f"{path} holds no voxel size; pass --voxel-size DZ DY DX (um)")
+    if "T" in image.axes:
+        n_t = image.data.shape[image.axes.index("T")]
+        if args.time_point is None:
+            raise CLIError(
+                f"{path} is a time-lapse of {n_t} time points; pick one with --time-point,"
+                " or analyse them all with usignal3d batch"
+            )
+        if args.time_point >= n_t:
+            raise CLIError(f"--time-point {args.time_point}: {path} has {n_t} time points")
+    elif args.time_point is not None:
+        raise CLIError(f"{path} is not a time-lapse (axes {image.axes}); drop --time-point")
+    return image
+
+
+def _stage_bar(enabled: bool):
+    """A progress callback for analyze_image(progress=) and the bar it draws."""
+    from tqdm import tqdm
+
+    # share of the run of each stage, roughly: the basis is most of it
+    spans = {"surface": (0, 25), "intensity": (25, 35), "basis": (35, 98), "spectrum": (98, 100)}
+    bar = tqdm(
+        total=100,
+        desc="analyze",
+        file=sys.stderr,
+        leave=False,
+        disable=not enabled,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
+    )
+
+    def progress(stage: str, frac: float) -> None:
+        lo, hi = spans.get(stage, (bar.n, bar.n))
+        bar.set_description(stage)
+        bar.n = int(lo + (hi - lo) * min(max(frac, 0.0), 1.0))
+        bar.refresh()
+
+    return bar, progress
+
+
+def _cmd_analyze(args) -> int:
+    from napari_usignal3d.workflows.analysis_folder import refuse_existing, write_analysis
+    from napari_usignal3d.workflows.image_analysis import analyze_image
+
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"{out} is a file; -o takes a folder")
+    if not args.overwrite:
+        refuse_existing(out, basis=not args.no_basis)
+    options = _analyze_options(args)
+    image = _read_analyze_image(args)
+    bar, progress = _stage_bar(not args.no_progress)
+    try:
+        result = analyze_image(image, progress=progress, **options)
+    finally:
+        bar.close()
+    paths = write_analysis(result, out, overwrite=args.overwrite, basis=not args.no_basis)
+    mesh = result.mesh
+    print(
+        f"{args.image}: {mesh.n_vertices} vertices, area {mesh.area:.1f} um^2, volume"
+        f" {mesh.volume:.1f} um^3; resolved up to level {result.basis.resolution.resolved_level}"
+    )
+    for name, spec in result.spectra.items():
+        s = spec.summary()
+        print(
+            f"  {name}: peak level {s['peak_level']}, median level {s['median_level']},"
+            f" FWHM {s['fwhm']:.1f} levels"
+        )
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
 # -- demo -----------------------------------------------------------------------------------
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo", help="run the whole pipeline on the built-in sample data (or on --image)"
     )
-    p.add_argument("-o", "--output", default="usignal3d-demo", help="output folder")
-    p.add_argument("--max-level", type=int, default=20)
     p.add_argument(
-        "--image", help="a TIFF of your own instead of the sample cell (one cell, 3D or 4D)"
+        "-o", "--output", default="usignal3d-demo", help="output folder (default: usignal3d-demo)"
+    )
+    p.add_argument(
+        "--max-level", type=_positive_int, default=20, help=_MAX_LEVEL_HELP + " (default 20)"
+    )
+    p.add_argument(
+        "--image",
+        help="a TIFF of your own instead of the sample cell (one cell, 3D or 4D; default: the"
+        " sample cell)",
     )
     p.add_argument("--axes", type=_axes, help="--image: " + _AXES_HELP)
-    _add_voxel_size(p, "--image: voxel size in um when the file lacks it (DZ DY DX, or one)")
+    _add_voxel_size(
+        p,
+        "--image: voxel size in um when the file lacks it (DZ DY DX, or one; default: the file's)",
+    )
     p.add_argument("--surface-channel", type=int, default=0, help="--image: channel to segment")
     p.add_argument(
         "--channel", type=int, action="append", help="--image: channel to measure (default: all)"
@@ -327,14 +534,18 @@ def _add_batch(sub) -> None:
     )
     p.add_argument("inputs", nargs="+", help='files, folders or quoted globs ("data/**/*.tif")')
     p.add_argument("-o", "--output", required=True, help="results folder")
-    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument(
+        "--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP + " (default 30)"
+    )
     p.add_argument(
         "--channel",
         type=int,
         action="append",
         help="image channel to measure (repeatable; default: all)",
     )
-    p.add_argument("--surface-channel", type=int, help="image channel to segment")
+    p.add_argument(
+        "--surface-channel", type=int, help="image channel to segment (default: channel 0)"
+    )
     p.add_argument(
         "--signal",
         action="append",
@@ -343,7 +554,8 @@ def _add_batch(sub) -> None:
     _add_voxel_size(
         p,
         "voxel size in um when image files lack it (DZ DY DX, or one number when isotropic);"
-        " u-shape3D .mat surfaces: the pixel size of their isotropic image",
+        " u-shape3D .mat surfaces: the pixel size of their isotropic image (default: each"
+        " file's own)",
     )
     p.add_argument(
         "--axis-order",
@@ -389,7 +601,7 @@ def _add_batch(sub) -> None:
         "--bleach-correction",
         choices=list(BLEACH_METHODS),
         help="image time-lapses: correct the measured channels for photobleaching (simple"
-        " ratio, exponential fit or histogram matching) before measuring",
+        " ratio, exponential fit or histogram matching) before measuring (default: none)",
     )
     p.add_argument(
         "--target-vertices",
@@ -402,7 +614,8 @@ def _add_batch(sub) -> None:
         metavar="NAMES",
         help="shape signals analysed beside the molecular ones, comma-separated, of: "
         + ", ".join(SHAPE_SIGNALS)
-        + " (e.g. curvature,blebs); with a bleb signal every cell folder also gets blebs.csv",
+        + " (e.g. curvature,blebs; default: none); with a bleb signal every cell folder also"
+        " gets blebs.csv",
     )
     _add_segmentation_options(p)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
@@ -412,7 +625,11 @@ def _add_batch(sub) -> None:
         " (default: conditions from folder names)",
     )
     p.add_argument("--cache", help="folder for cached bases shared by the cells (default: none)")
-    p.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786)")
+    p.add_argument(
+        "--scheduler",
+        help="address of a running Dask scheduler, e.g. tcp://host:8786 (default: a local"
+        " cluster, see --workers)",
+    )
     p.add_argument(
         "--workers",
         type=_cluster_size,
@@ -429,7 +646,7 @@ def _add_batch(sub) -> None:
         action="store_true",
         help="recompute finished cells (and cells computed with other parameters)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_label_options(p)
 
 
@@ -461,10 +678,16 @@ def _add_segmentation_options(p) -> None:
         help="segmentation mode (default otsu); otsu_multicell meshes one cell of a field"
         " (--multicell-index; every cell: `usignal3d label-cells`, then --labels)",
     )
-    g.add_argument("--threshold", type=float, help="--mode threshold: intensity (image units)")
-    g.add_argument("--threshold-scale", type=float, help="factor on the Otsu threshold")
     g.add_argument(
-        "--smoothing-sigma", type=float, help="Gaussian sigma in pixels before segmenting"
+        "--threshold",
+        type=float,
+        help="--mode threshold: intensity in image units (no default: required there)",
+    )
+    g.add_argument("--threshold-scale", type=float, help="factor on the Otsu threshold (default 1)")
+    g.add_argument(
+        "--smoothing-sigma",
+        type=float,
+        help="Gaussian sigma in pixels before segmenting (default 0: none)",
     )
     g.add_argument(
         "--filter-scales",
@@ -501,7 +724,8 @@ def _add_segmentation_options(p) -> None:
         "--segmentation-option",
         action="append",
         metavar="NAME=VALUE",
-        help="any other field of SegmentationParams, e.g. inside_erode_px=4 (repeatable)",
+        help="any other field of SegmentationParams, e.g. inside_erode_px=4 (repeatable;"
+        " default: the mode's own)",
     )
 
 
@@ -566,14 +790,16 @@ def _add_label_options(p) -> None:
         "--labels",
         metavar="LABELS",
         help="label image of every input: a file, or a pattern with {stem} (the image name"
-        ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"',
+        ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"'
+        " (default: one cell per image)",
     )
     g.add_argument("--labels-axes", type=_axes, help="the label images' " + _AXES_HELP)
     g.add_argument(
         "--labels-channel",
         type=_whole_number(0),
         metavar="C",
-        help="read the labels from channel C of each image (the other channels are measured)",
+        help="read the labels from channel C of each image (the other channels are measured;"
+        " default: no label channel)",
     )
     g.add_argument(
         "--min-voxels",
@@ -696,7 +922,9 @@ def _add_label_cells(sub) -> None:
     p.add_argument("image", help="3D or 4D (time-lapse) TIFF")
     p.add_argument("-o", "--output", required=True, help="label image (.tif)")
     p.add_argument("--channel", type=int, default=0, help="channel to segment (default 0)")
-    _add_voxel_size(p, "voxel size in um when the file lacks it (DZ DY DX, or one number)")
+    _add_voxel_size(
+        p, "voxel size in um when the file lacks it (DZ DY DX, or one number; default: the file's)"
+    )
     p.add_argument("--threshold-scale", type=float, default=1.0, help="factor on Otsu")
     p.add_argument(
         "--smoothing-sigma", type=float, default=0.0, help="Gaussian sigma in pixels first"
@@ -760,29 +988,44 @@ def _cmd_label_cells(args) -> int:
 def _add_plot(sub) -> None:
     p = sub.add_parser("plot", help="figures of batch results: groups, paired, pca, time")
     p.add_argument("results", help="results folder of `usignal3d batch` (or a spectra table)")
-    p.add_argument("--kind", required=True, choices=["groups", "paired", "pca", "time"])
+    p.add_argument(
+        "--kind",
+        required=True,
+        choices=["groups", "paired", "pca", "time"],
+        help="groups: two conditions' mean spectra and tests; paired: each cell before/after"
+        " treatment; pca: PCA and k-means of the spectra; time: spectrogram of one cell",
+    )
     p.add_argument("-o", "--output", required=True, help="figure file (.png, .svg or .pdf)")
     p.add_argument(
         "--value",
         choices=["density", "energy"],
         help="curve to draw (default: density; energy for paired differences)",
     )
-    p.add_argument("--channel", help="channel to use when the results hold several")
+    p.add_argument(
+        "--channel", help="channel to use when the results hold several (default: the only one)"
+    )
     p.add_argument("--time", type=int, help="time point (groups/paired/pca; default: all)")
     p.add_argument(
         "--beside",
         action="append",
         metavar="CHANNEL",
         help="groups: also draw this channel's curves, dashed (repeatable), e.g. --channel c1"
-        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B)",
+        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B; default:"
+        " none)",
     )
-    p.add_argument("--a", help="groups: first condition")
-    p.add_argument("--b", help="groups: second condition")
-    p.add_argument("--before", help="paired: condition before treatment")
-    p.add_argument("--after", help="paired: condition after treatment")
+    p.add_argument("--a", help="groups: first condition (default: the first in the table)")
+    p.add_argument("--b", help="groups: second condition (default: the second)")
+    p.add_argument(
+        "--before", help="paired: condition before treatment (default: the first in the table)"
+    )
+    p.add_argument("--after", help="paired: condition after treatment (default: the second)")
     p.add_argument("--cell", help="time: cell to draw (default: the longest time-lapse)")
-    p.add_argument("--condition", help="time: condition of that cell")
-    p.add_argument("--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means")
+    p.add_argument(
+        "--condition", help="time: condition of that cell (default: the only one with it)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means (default 0)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing figure")
 
 
@@ -893,7 +1136,7 @@ def _add_validate(sub) -> None:
         help="reproduce the paper's polka-dot validation (Fig. 3, Supp. 3-8) as a report",
     )
     p.add_argument("-o", "--output", required=True, help="report folder (report.md + PNG/CSV)")
-    p.add_argument("--quick", action="store_true", help="a smaller, faster run (smoke test)")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster run (about a minute)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report")
 
 
@@ -919,6 +1162,7 @@ def _cmd_validate(args) -> int:
 
 
 COMMANDS: dict[str, tuple[Callable, Callable]] = {
+    "analyze": (_add_analyze, _cmd_analyze),
     "spectrum": (_add_spectrum, _cmd_spectrum),
     "demo": (_add_demo, _cmd_demo),
     "check": (_add_check, _cmd_check),
@@ -936,11 +1180,28 @@ def build_parser() -> argparse.ArgumentParser:
         description="Cellular harmonics: morphology-invariant spectra of 3D cell-surface signals",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show full tracebacks")
+    parser.add_argument(
+        "--debug", action="store_true", help="show full tracebacks instead of one-line errors"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for add, _ in COMMANDS.values():
         add(sub)
+    for command in sub.choices.values():
+        command.formatter_class = HelpFormatter
     return parser
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless the help already names it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = "default" in text.lower() or "%(default)" in text
+        default = action.default
+        unset = default is None or default is False or default == argparse.SUPPRESS
+        if shown or unset or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def main(argv: list[str] | None = None) -> int:
