@@ -90,6 +90,7 @@ nav:
       - Surface topology: surface-topology.md
       - Segmentation modes: segmentation.md
       - Intensity modes: intensity-modes.md
+      - Input checks and limits: input-checks.md
       # phase 2: the pages being written alongside (add each as it lands; strict mode fails
       # on a page left out of this list)
   - For users of u-signal3D (MATLAB): matlab-users.md
