@@ -40,9 +40,14 @@ def test_parameter_objects_and_keywords_give_the_same_surface(small_sphere):
 
 
 def test_every_keyword_maps_onto_one_field():
-    # the 18 stage keywords of surface_from_image (besides image, voxel size, channel, time
-    # point and mask) belong to exactly one parameter class each
-    assert len(SURFACE_KEYWORDS) == 18
+    # the 35 stage keywords of surface_from_image (besides image, voxel size, channel, time
+    # point and mask) belong to exactly one parameter class each; 14 are the options of the
+    # segmentation modes beyond otsu/two_level (MODE_DEFAULTS)
+    from napari_usignal3d.imaging.cell_segmenters import MODE_DEFAULTS
+
+    assert len(SURFACE_KEYWORDS) == 21 + len(MODE_DEFAULTS) == 35
+    assert all(SURFACE_KEYWORDS[k] == ("segmentation", k) for k in MODE_DEFAULTS)
+    assert SURFACE_KEYWORDS["topology"] == ("meshing", "topology")
     assert SURFACE_KEYWORDS["mesh_smoothing_iterations"] == ("meshing", "smoothing_iterations")
     assert SURFACE_KEYWORDS["deconvolution"] == ("deconvolution", "method")
     assert SURFACE_KEYWORDS["gamma"] == ("segmentation", "gamma")
@@ -194,11 +199,13 @@ def test_typed_keyword_lists_match_the_functions():
     import inspect
 
     from napari_usignal3d.mesh.remeshing import _SmoothingOptions, smooth_mesh
+    from napari_usignal3d.synthetic.cell_shapes import _BlebbyShapeOptions, blebby_cell_shape
     from napari_usignal3d.synthetic.sample_data import _BlebbyCellOptions, blebby_cell
 
     for options, fn, flag in (
         (_SmoothingOptions, smooth_mesh, None),
         (_BlebbyCellOptions, blebby_cell, "return_truth"),
+        (_BlebbyShapeOptions, blebby_cell_shape, "return_truth"),
     ):
         params = inspect.signature(fn).parameters.values()
         keywords = {p.name: p.annotation for p in params if p.kind is p.KEYWORD_ONLY}

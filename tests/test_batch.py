@@ -11,6 +11,7 @@ import pytest
 
 import napari_usignal3d as us
 from napari_usignal3d.cli import main
+from napari_usignal3d.mesh.geometry import sphericity
 from napari_usignal3d.workflows.batches import (
     MARKER,
     SPECTRA_COLUMNS,
@@ -85,7 +86,7 @@ def test_batch_on_local_cluster_writes_tables(dataset, client, tmp_path):
     assert list(spectra.columns[: len(SPECTRA_COLUMNS)]) == SPECTRA_COLUMNS
     assert len(spectra) == 6 * (L + 1)
     assert sorted(spectra["condition"].unique()) == ["A", "B"]
-    assert set(spectra["channel"]) == {"signal"}
+    assert set(spectra["signal"]) == {"signal"}
     assert (out / "spectra.parquet").exists() and (out / "spectra.csv").exists()
     assert list(summary.columns) == SUMMARY_COLUMNS
     assert len(summary) == 6
@@ -98,6 +99,10 @@ def test_batch_on_local_cluster_writes_tables(dataset, client, tmp_path):
     assert row["total_energy"] == pytest.approx(spec.total_energy, rel=1e-9)
     assert row["n_vertices"] == mesh.n_vertices
     assert row["area_um2"] == pytest.approx(mesh.area)
+    # mesh inputs: genus and sphericity from the mesh; the image steps' columns are empty
+    assert row["genus"] == 0
+    assert row["sphericity"] == pytest.approx(sphericity(mesh.vertices, mesh.faces))
+    assert pd.isna(row["n_components_removed"]) and pd.isna(row["volume_change_fraction"])
     assert row["volume_um3"] == pytest.approx(mesh.volume)
     # per-cell outputs
     folder = out / "cells" / "A" / "cell0" / "t0000"
@@ -352,8 +357,12 @@ def test_image_inputs_time_lapse(tmp_path):
     assert res.n_failed == 0, res.errors["error"].tolist()
     got = sorted(zip(res.summary["cell"], res.summary["time"]))
     assert got == [("drop", 0), ("drop", 1), ("still", 0)]
-    assert set(res.summary["channel"]) == {"0"} and set(res.summary["condition"]) == {"droplets"}
+    assert set(res.summary["signal"]) == {"0"} and set(res.summary["condition"]) == {"droplets"}
     assert (res.summary["area_um2"] > 100).all()
+    # the surface's quality columns: a droplet is one closed ball
+    assert (res.summary["genus"] == 0).all() and (res.summary["sphericity"] > 0.8).all()
+    assert (res.summary["volume_change_fraction"] >= 0).all()
+    assert (res.summary["n_components_removed"] >= 0).all()
     meta = json.loads(
         (tmp_path / "res" / "cells" / "droplets" / "drop" / "t0001" / "params.json").read_text()
     )

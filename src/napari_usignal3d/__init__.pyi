@@ -17,13 +17,16 @@ from .harmonics.spectra import (
     spectrum,
     spectrum_from_coefficients,
 )
+from .imaging.bleach import BleachCorrection, bleach_correction
+from .imaging.cell_segmenters import label_cells
 from .imaging.intensity import (
     IntensityInfo,
     IntensityResult,
+    depth_normalize,
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -39,6 +42,10 @@ from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
+from .shape.blebs import BlebClassifier, BlebResult, detect_blebs, train_bleb_classifier
+from .shape.curvature import gaussian_curvature, mean_curvature
+from .shape.regions import enrichment
+from .shape.signals import SHAPE_SIGNALS, shape_signals
 from .stats import plots as plots
 from .synthetic import cell_shapes as cell_shapes
 from .synthetic import patterns as patterns
@@ -58,6 +65,8 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    SignalRangeWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -86,7 +95,12 @@ __all__ = [
     "decimate_mesh",
     "measure_intensity",
     "measure_intensity_result",
+    "depth_normalize",
+    "bleach_correction",
+    "BleachCorrection",
+    "label_cells",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
@@ -94,6 +108,15 @@ __all__ = [
     "DeconvolutionParams",
     "SegmentationParams",
     "MeshingParams",
+    "mean_curvature",
+    "gaussian_curvature",
+    "detect_blebs",
+    "BlebResult",
+    "BlebClassifier",
+    "train_bleb_classifier",
+    "enrichment",
+    "shape_signals",
+    "SHAPE_SIGNALS",
     "batch",
     "BatchParams",
     "BatchResult",
@@ -150,6 +173,8 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "SignalRangeWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]
