@@ -32,6 +32,7 @@ __all__ = [
     "FileFormatWarning",
     "CacheWarning",
     "MissingDependencyWarning",
+    "EigensolverFallbackWarning",
     "WARNING_TYPES",
     "warning_code",
 ]
@@ -146,6 +147,13 @@ class MissingDependencyWarning(USignal3DWarning):
     code = "missing_dependency"
 
 
+class EigensolverFallbackWarning(USignal3DWarning):
+    """The default eigensolver could not give a verified basis for this mesh (a numerical
+    failure); another solver computed it, and its result passed the same checks."""
+
+    code = "eigensolver_fallback"
+
+
 WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     USignal3DWarning,
     ResolutionWarning,
@@ -165,6 +173,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     FileFormatWarning,
     CacheWarning,
     MissingDependencyWarning,
+    EigensolverFallbackWarning,
 )
 
 

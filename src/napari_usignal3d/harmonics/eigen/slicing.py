@@ -35,7 +35,11 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from napari_usignal3d.harmonics.eigen.checks import check_worker_seams, max_relative
+from napari_usignal3d.harmonics.eigen.checks import (
+    MAX_RESIDUAL,
+    check_worker_seams,
+    max_relative,
+)
 from napari_usignal3d.harmonics.eigen.errors import EigenSolverError, check_cancel
 from napari_usignal3d.harmonics.eigen.extension import (
     KnownPairsError,
@@ -85,6 +89,7 @@ def _diagnostics(
 ) -> dict:
     """The per-worker statistics summed up (``computed``: the pairs the windows computed)."""
     windows = [w for r in runs for w in r.windows]
+    polished = [w["polished"] for w in windows if "polished" in w]
     total_solves = sum(r.stats.solves for r in runs)
     return dict(
         windows=windows,
@@ -106,6 +111,8 @@ def _diagnostics(
         t_solve_s=sum(r.stats.t_solve_s for r in runs),
         t_reorth_s=sum(r.stats.t_reorth_s for r in runs),
         max_solve_backward_error=max(r.stats.max_be for r in runs),
+        polished_windows=len(polished),
+        max_relative_residual_before_polish=max(polished, default=None),
         inertia="Sylvester count of the LDL^T negative pivots at every shift",
     )
 
@@ -196,7 +203,7 @@ def slice_spectrum(
     ------
     EigenSolverError
         When an inertia check fails, a window does not converge, a worker fails or a residual
-        exceeds 1e-6.
+        exceeds 1e-6 after the polish (:mod:`.checks`).
     KnownPairsError
         (an :class:`EigenSolverError`) When the ``known`` pairs cannot be extended.
     SolveCancelled
@@ -280,9 +287,10 @@ def _slice(
     info["t_check_s"] = time.perf_counter() - ts + max(r.t_check_s for r in runs)
     info.update(_diagnostics(problem, runs, t_split, k - k0))
     info.update(max_relative_residual=max_res, max_seam_orthogonality=seam_max)
-    if max_res > 1e-6:
+    if max_res > MAX_RESIDUAL:
         raise EigenSolverError(
-            f"spectrum slicing produced residuals up to {max_res:.2g} (> 1e-6); use method='eigsh'"
+            f"spectrum slicing produced residuals up to {max_res:.2g} (> {MAX_RESIDUAL:g})"
+            f" after polishing {info['polished_windows']} windows"
         )
     return lam, X
 

@@ -13,7 +13,19 @@
     ``sigma = -1e-6``, the reference method (it is what the original tool does with MATLAB
     ``eigs``).
 ``"dense"``
-    ``scipy.linalg.eigh`` on the densified pencil; a robust fallback for small meshes.
+    ``scipy.linalg.eigh`` on the densified, inverted pencil ``(A, W + tau A)`` (what
+    ``"auto"`` picks up to 1500 vertices).  Its largest eigenvalues ``1 / (lambda + tau)``
+    are the wanted ones, accurate to round-off relative; ``eigh(W, A)`` itself would carry
+    absolute errors ~``eps lambda_max``, and ``lambda_max`` ~ ``max W_ii / A_ii`` reaches
+    1e16 on meshes with slivers (anisotropic voxels), where it was off by up to 150 %.
+
+Every result of ``"dense"`` and of a fallback is verified like the slicing solver's own
+(:mod:`.checks`): relative residuals ``||W x - lambda A x|| / lambda`` at most 1e-6,
+``|X^T A X - I|`` at most 1e-8.  With ``method="auto"`` a numerical failure of the chosen
+solver (a residual, inertia or convergence check; not a dead worker process, not a cancel)
+is repaired by another: the dense solver up to :data:`DENSE_FALLBACK_MAX` vertices, else
+``"eigsh"``; an :class:`~napari_usignal3d.warning_types.EigensolverFallbackWarning` says so
+and ``info["fallback"]`` records what failed and what computed the result.
 
 Optional accelerator: with ``pymetis`` installed (``pip install pymetis``, MIT licence) the
 fill-reducing ordering of the factorisations comes from METIS, which makes factorisations and
@@ -28,6 +40,7 @@ from __future__ import annotations
 
 import threading
 import time
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -37,8 +50,14 @@ import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
 from napari_usignal3d import settings
+from napari_usignal3d.harmonics.eigen.checks import (
+    MAX_RESIDUAL,
+    max_relative,
+    rayleigh_residuals,
+)
 from napari_usignal3d.harmonics.eigen.errors import (
     EigenSolverError,
+    KnownPairsError,
     SolveCancelled,
     check_cancel,
 )
@@ -46,6 +65,7 @@ from napari_usignal3d.harmonics.eigen.ordering import fill_reducing_order
 from napari_usignal3d.harmonics.eigen.slicing import slice_spectrum
 from napari_usignal3d.harmonics.eigen.vectors import normalise_columns
 from napari_usignal3d.harmonics.eigen.workers import default_workers, resolve_start_method
+from napari_usignal3d.warning_types import EigensolverFallbackWarning
 
 __all__ = [
     "solve_eigenpairs",
@@ -57,6 +77,12 @@ __all__ = [
 ]
 
 METHODS = ("auto", "slicing", "eigsh", "dense")
+
+#: the fallback of ``method="auto"`` is the dense solver up to this many vertices (~N^3 work,
+#: 2 N^2 floats: ~5 s and 150 MB at 3000), ``"eigsh"`` above
+DENSE_FALLBACK_MAX = 3000
+#: the largest ``|X^T A X - I|`` of a verified basis
+MAX_ORTHOGONALITY = 1e-8
 
 ProgressCallback = Callable[[int, int], None]
 #: a cancel hook: ``threading.Event`` (or anything with ``is_set()``) or ``callable() -> bool``
@@ -78,11 +104,18 @@ def _finish(
     return w, x
 
 
-def _eigsh(W, A, k: int, *, tol: float, sigma: float, progress) -> tuple[np.ndarray, np.ndarray]:
+def _eigsh(
+    W, A, k: int, *, tol: float, sigma: float, progress, stop=None
+) -> tuple[np.ndarray, np.ndarray]:
     n = W.shape[0]
     ncv = min(n, max(2 * k + 1, k + 32))
     lu = spla.splu((W - sigma * A).tocsc())
-    op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        check_cancel(stop)  # ARPACK's reverse communication runs here: a cancel stops it
+        return lu.solve(b)
+
+    op = spla.LinearOperator((n, n), matvec=solve, dtype=np.float64)
     # a seeded start vector: ARPACK's own random start differs between calls in one process,
     # which rotates eigenvectors within degenerate levels from run to run
     v0 = np.random.default_rng(0).uniform(-1.0, 1.0, n)
@@ -95,12 +128,63 @@ def _eigsh(W, A, k: int, *, tol: float, sigma: float, progress) -> tuple[np.ndar
 
 
 def _dense(W, A, k: int, *, progress) -> tuple[np.ndarray, np.ndarray]:
-    Wd = W.toarray() if sp.issparse(W) else np.asarray(W)
-    Ad = A.toarray() if sp.issparse(A) else np.asarray(A)
-    w, x = sla.eigh(Wd, Ad, subset_by_index=[0, k - 1], driver="gvx")
+    """The ``k`` smallest pairs by LAPACK, as the ``k`` largest of ``(A, W + tau A)``.
+
+    ``tau`` is Weyl's estimate of ``lambda_k`` (``4 pi k / area``): the wanted ``mu =
+    1 / (lambda + tau)`` then lie in ``[1 / (2 tau), 1 / tau]``, the top of the inverted
+    spectrum, where the Cholesky-reduced problem resolves them to round-off relative (the
+    dense form of the spectral transformation).  A stiffness that is not positive
+    semi-definite (``W + tau A`` not positive definite) is solved directly.
+    """
+    Ad = A.toarray() if sp.issparse(A) else np.array(A, dtype=np.float64)
+    n = Ad.shape[0]
+    tau = 4.0 * np.pi * k / max(float(np.trace(Ad)), np.finfo(float).tiny)
+    B = W.toarray() if sp.issparse(W) else np.array(W, dtype=np.float64)
+    B += tau * Ad  # in place: two N x N arrays in all
+    try:
+        mu, x = sla.eigh(Ad, B, subset_by_index=[n - k, n - 1], driver="gvx", overwrite_b=True)
+        w = 1.0 / mu - tau
+    except np.linalg.LinAlgError:
+        Wd = W.toarray() if sp.issparse(W) else np.asarray(W, dtype=np.float64)
+        w, x = sla.eigh(Wd, Ad, subset_by_index=[0, k - 1], driver="gvx")
     if progress:
         progress(k, k)
     return w, x
+
+
+def _orthogonality(X: np.ndarray, m: np.ndarray) -> float:
+    """``max |X^T diag(m) X - I|`` (in pieces of 256 columns: no second N x k array)."""
+    worst = 0.0
+    for c0 in range(0, X.shape[1], 256):
+        G = X.T @ (m[:, None] * X[:, c0 : c0 + 256])
+        G[c0 : c0 + G.shape[1]] -= np.eye(G.shape[1])
+        worst = max(worst, float(np.abs(G).max()))
+    return worst
+
+
+def _verify(W, A, w: np.ndarray, x: np.ndarray, what: str, diag: dict) -> np.ndarray:
+    """The explicit checks of a (sorted, A-normalised) result of ``"dense"``, ``"eigsh"`` or
+    a fallback: residuals and A-orthogonality, recorded in ``diag``; returns the Rayleigh
+    quotients (the eigenvalues).
+
+    Raises
+    ------
+    EigenSolverError
+        When a residual exceeds 1e-6 or the orthogonality 1e-8.
+    """
+    m = np.asarray(A.diagonal() if sp.issparse(A) else np.diag(A), dtype=np.float64)
+    if sp.issparse(A) and (sp.csr_matrix(A) - sp.diags(m)).count_nonzero():
+        return w  # a consistent (non-diagonal) mass: nothing to check it with here
+    lam, res = rayleigh_residuals(sp.csr_matrix(W), m, x, np.arange(x.shape[1]))
+    worst = max_relative(lam, res, float(np.abs(lam).max(initial=1.0)))
+    orth = _orthogonality(x, m)
+    diag.update(max_relative_residual=worst, max_orthogonality=orth)
+    if not (worst <= MAX_RESIDUAL and orth <= MAX_ORTHOGONALITY):
+        raise EigenSolverError(
+            f"the {what} eigensolver gave residuals up to {worst:.2g} and A-orthogonality"
+            f" {orth:.2g} (limits {MAX_RESIDUAL:g}, {MAX_ORTHOGONALITY:g})"
+        )
+    return np.where(lam < 0, 0.0, lam)
 
 
 def _stop_hook(cancel: CancelHook | None) -> Callable[[], bool] | None:
@@ -236,53 +320,141 @@ def solve_eigenpairs(
     .. [3] H. D. Simon, "The Lanczos algorithm with partial reorthogonalization", Math. Comp.
        42(165), 115-142 (1984). doi:10.1090/S0025-5718-1984-0725988-X
     """
+    auto = method == "auto"
     k, method = _checked_arguments(W, A, k, method)
     if known is not None and (method != "slicing" or not 0 < len(known[0]) < k):
         known = None  # nothing to extend: a fresh solve
-    start_method = resolve_start_method(start_method)
     stop = _stop_hook(cancel)
     n = W.shape[0]
     diag: dict = {"method": method, "n": n, "k": k, "workers": 1, "start_method": None}
     diag["extension"] = None
+    run = _Run(W, A, k, tol, sigma, progress, stop)
+    run.slicing = dict(
+        # sized by the whole pencil; effective_workers caps it by the new pairs
+        workers=default_workers(n, k) if workers is None else workers,
+        start_method=resolve_start_method(start_method),
+        factorisation=(
+            settings.eigensolver_factorisation() if factorisation is None else factorisation
+        ),
+        known=known,
+    )
     t0 = time.perf_counter()
     check_cancel(stop)
     with threadpool_limits(threads):
         try:
-            if method == "dense":
-                w, x = _dense(W, A, k, progress=progress)
-            elif method == "slicing":
-                w, x = slice_spectrum(
-                    W,
-                    A,
-                    k,
-                    tol=min(tol, 1e-10),
-                    progress=progress,
-                    info=diag,
-                    block=None,
-                    window=None,
-                    ordering=settings.eigensolver_ordering(),
-                    seed=0,
-                    # sized by the whole pencil; effective_workers caps it by the new pairs
-                    workers=default_workers(n, k) if workers is None else workers,
-                    start_method=start_method,
-                    stop=stop,
-                    factorisation=(
-                        settings.eigensolver_factorisation()
-                        if factorisation is None
-                        else factorisation
-                    ),
-                    known=known,
-                )
-            else:
-                w, x = _eigsh(W, A, k, tol=tol, sigma=sigma, progress=progress)
-        except spla.ArpackNoConvergence as exc:  # pragma: no cover - rare
-            raise EigenSolverError(
-                f"the eigensolver did not converge for {k} eigenpairs on {n} vertices;"
-                " try a smaller max_level or method='dense'"
-            ) from exc
+            w, x = run.solve(method, diag)
+        except EigenSolverError as exc:
+            if not _repairable(exc):
+                raise
+            if not auto:
+                raise EigenSolverError(
+                    f"{exc} (method='auto' repairs such failures with another solver)"
+                ) from exc
+            w, x, diag = _fall_back(run, method, exc, diag)
     check_cancel(stop)
     diag["t_total_s"] = time.perf_counter() - t0
     if info is not None:
         info.update(diag)
-    # the slicing workers normalised their columns already
-    return _finish(np.asarray(w, float), np.asarray(x, float), A, normalised=method == "slicing")
+    return w, x
+
+
+class _Run:
+    """One call's pencil and options: :meth:`solve` runs one method on them."""
+
+    def __init__(self, W, A, k: int, tol: float, sigma: float, progress, stop):
+        self.W, self.A, self.k = W, A, k
+        self.tol, self.sigma, self.progress, self.stop = tol, sigma, progress, stop
+        self.slicing: dict = {}
+
+    def solve(
+        self, method: str, diag: dict, *, verify: bool = False, **slicing
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sorted, A-normalised pairs by ``method``; a ``"dense"`` result (and any with
+        ``verify``) passes :func:`_verify` first.  ``slicing`` overrides the slicing options
+        (``workers``, ``seed``, ``known``)."""
+        W, A, k = self.W, self.A, self.k
+        try:
+            if method == "dense":
+                w, x = _dense(W, A, k, progress=self.progress)
+            elif method == "slicing":
+                opts = {"seed": 0, **self.slicing, **slicing}
+                w, x = slice_spectrum(
+                    W, A, k, tol=min(self.tol, 1e-10), progress=self.progress, info=diag,
+                    block=None, window=None, ordering=settings.eigensolver_ordering(),
+                    stop=self.stop, **opts,
+                )  # fmt: skip
+            else:
+                w, x = _eigsh(
+                    W, A, k, tol=self.tol, sigma=self.sigma, progress=self.progress, stop=self.stop
+                )
+        except spla.ArpackNoConvergence as exc:  # pragma: no cover - rare
+            raise EigenSolverError(
+                f"the eigensolver did not converge for {k} eigenpairs on {W.shape[0]} vertices;"
+                " try a smaller max_level"
+            ) from exc
+        # the slicing workers normalised their columns already
+        w, x = _finish(
+            np.asarray(w, float), np.asarray(x, float), A, normalised=method == "slicing"
+        )
+        if method == "dense" or verify:
+            w, x = _finish(_verify(W, A, w, x, method, diag), x, A, normalised=True)
+        return w, x
+
+
+def _repairable(exc: EigenSolverError) -> bool:
+    """Whether another solver may succeed where this failure happened: numerical failures and
+    the worker processes' own (start, shared memory) -- not known pairs that do not fit (the
+    caller solves afresh), a dead worker or an exhausted memory (another solver needs more)."""
+    return not (
+        isinstance(exc, KnownPairsError) or exc.worker is not None or exc.likely_out_of_memory
+    )
+
+
+def _fallbacks(n: int, method: str) -> list[tuple[str, dict]]:
+    """The solvers that repair a failure of ``method``, in order: the dense one for small
+    meshes, else spectrum slicing once more in this thread (no processes, another start)
+    and then ``eigsh``."""
+    if n <= DENSE_FALLBACK_MAX:
+        return [("eigsh", {})] if method == "dense" else [("dense", {})]
+    return [("slicing", {"workers": 1, "seed": 1, "known": None}), ("eigsh", {})]
+
+
+def _fall_back(
+    run: _Run, method: str, exc: EigenSolverError, diag: dict
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Repair a failure of ``method`` (``method="auto"``): the first of :func:`_fallbacks` whose
+    verified result there is, with an :class:`EigensolverFallbackWarning`; the diagnostics
+    of the result with ``"fallback"``: what failed (method, error, its diagnostics) and what
+    computed the result."""
+    n, k = run.W.shape[0], run.k
+    failed = [{"method": method, "error": str(exc), "diagnostics": diag}]
+    for to, opts in _fallbacks(n, method):
+        check_cancel(run.stop)
+        new: dict = {"method": to, "n": n, "k": k, "workers": 1, "start_method": None}
+        new["extension"] = None
+        t0 = time.perf_counter()
+        try:
+            w, x = run.solve(to, new, verify=True, **opts)
+        except EigenSolverError as err:
+            if not _repairable(err):
+                raise
+            failed.append({"method": to, "error": str(err), "diagnostics": new})
+            continue
+        new["fallback"] = {"failed": failed, "to": to, "t_fallback_s": time.perf_counter() - t0}
+        reasons = "; ".join(f"{f['method']}: {f['error']}" for f in failed)
+        warnings.warn(
+            f"the eigensolver could not give a verified basis for this mesh of {n} vertices"
+            f" ({reasons}); the {to!r} solver computed it instead, and its result passed the"
+            f" checks (residuals up to {new['max_relative_residual']:.1g}). Meshes with"
+            " slivers (nearly flat triangles, e.g. from very anisotropic voxels) cause this;"
+            " smoothing the surface (us.smooth_mesh) avoids it",
+            EigensolverFallbackWarning,
+            stacklevel=3,  # the caller of solve_eigenpairs
+        )
+        return w, x, new
+    reasons = "; ".join(f"{f['method']}: {f['error']}" for f in failed)
+    raise EigenSolverError(
+        f"no eigensolver gave a verified basis for this mesh of {n} vertices ({reasons}):"
+        " it is numerically degenerate (slivers: nearly flat triangles); smooth or remesh it"
+        " (us.smooth_mesh, us.repair_mesh) and try again"
+    ) from exc

@@ -335,7 +335,7 @@ class Window:
                 if self._cut is None:
                     raise EigenSolverError(
                         f"spectrum slicing did not converge near sigma = {self.sigma:.6g}"
-                        f" ({lz.j} Lanczos vectors); use method='eigsh'"
+                        f" ({lz.j} Lanczos vectors)"
                     )
                 break
             self._plan_next_check(covered)
@@ -510,7 +510,6 @@ class WindowSequence:
             win.fac.n_below,
             n_below,
             f"inertia check failed at sigma = {win.sigma:.6g}",
-            "use method='eigsh' or 'dense'",
         )
 
     def _meet_upper(self, win: Window) -> None:
@@ -556,7 +555,6 @@ class WindowSequence:
             fin.n_below,
             self.offset + int(np.count_nonzero(allv < fin.sigma)),
             f"final inertia check failed at {fin.sigma:.6g}",
-            "use method='eigsh'",
         )
         self.windows.append(
             {
