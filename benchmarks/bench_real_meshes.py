@@ -21,6 +21,7 @@ Usage::
     python benchmarks/bench_real_meshes.py --out quick.jsonl --voxels 2,0.5,0.5 --levels 15
     python benchmarks/bench_real_meshes.py --summary before.jsonl after.jsonl
     python benchmarks/bench_real_meshes.py --stress                       # synthetic slivers
+    python benchmarks/bench_real_meshes.py --dense-timing    # dense method: before/after CPU
 """
 
 from __future__ import annotations
@@ -117,7 +118,6 @@ def run_case(group: str, name: str, mesh, level: int) -> dict:
     if k >= n0:  # compute_basis refuses: refine as its message says
         need = us.estimate_resolution(mesh.vertices, mesh.faces, level).vertices_needed(level)
         mesh = us.refine_mesh(mesh, target_vertices=max(int(need), 2 * k))
-    masses = None
     rec: dict = dict(group=group, name=name, level=level, n=mesh.n_vertices, refined=n0)
     t0, c0 = time.perf_counter(), _cpu()
     try:
@@ -218,31 +218,88 @@ def summary(paths: list[str]) -> None:
         print(f"{Path(p).stem}: {len(pol)} cases polished, {len(fb)} fell back")
 
 
+def _mask_ellipsoid(axes_um, voxel):
+    """Marching cubes of an ellipsoid mask at an anisotropic voxel size (slivers)."""
+    import napari_usignal3d as us
+
+    grids = [np.arange(-10, 10.01, d) for d in voxel]
+    Z, Y, X = np.meshgrid(*grids, indexing="ij")
+    mask = (Z / axes_um[0]) ** 2 + (Y / axes_um[1]) ** 2 + (X / axes_um[2]) ** 2 <= 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = us.surface_from_image(
+            mask.astype(np.uint8), voxel_size_um=voxel, mode="mask", max_genus=None
+        )
+    return res.mesh
+
+
 def stress() -> None:
-    """Synthetic meshes with very skinny triangles: an ellipsoid with 1:10 axes, a sphere with
-    jittered vertices, a sphere with needle vertices (masses 1e-9 of the mean)."""
+    """Synthetic meshes with very skinny triangles: ellipsoids with 1:10 and 1:20 axes, a
+    sphere with jittered vertices, a sphere with collapsed edges (a vertex moved to 1e-4 of
+    a neighbour), ellipsoid masks meshed at anisotropic voxels (vertex masses over 3-4
+    decades)."""
     import napari_usignal3d as us
     from napari_usignal3d.mesh.shapes import icosphere_arrays
 
     cases = []
     for sub in (4, 5):
         v, f = icosphere_arrays(sub)
-        cases.append((f"ellipsoid 1:10 s{sub}", (v * np.array([10.0, 1.0, 1.0]), f)))
-        cases.append((f"ellipsoid 1:1:20 s{sub}", (v * np.array([20.0, 1.0, 1.0]), f)))
+        cases.append((f"ellipsoid 1:10 s{sub}", us.as_mesh((v * np.array([10.0, 1, 1]), f))))
+        cases.append((f"ellipsoid 1:1:20 s{sub}", us.as_mesh((v * np.array([20.0, 1, 1]), f))))
         rng = np.random.default_rng(sub)
         e = 0.6 * np.pi / (np.sqrt(10 * 4**sub) * 2)  # ~0.3 of the edge length
         vj = v + e * rng.uniform(-1, 1, v.shape)
-        cases.append((f"jittered sphere s{sub}", (vj / np.linalg.norm(vj, axis=1)[:, None], f)))
-        # needles: some vertices pushed almost onto a neighbour (tiny masses)
+        vj /= np.linalg.norm(vj, axis=1)[:, None]
+        cases.append((f"jittered sphere s{sub}", us.as_mesh((vj, f))))
         vn = v.copy()
         idx = rng.choice(len(v), size=len(v) // 50, replace=False)
         nb = f[np.isin(f[:, 0], idx)]
         vn[nb[:, 0]] = v[nb[:, 0]] + (1 - 1e-4) * (v[nb[:, 1]] - v[nb[:, 0]])
-        cases.append((f"needle sphere s{sub}", (vn, f)))
-    for name, (v, f) in cases:
-        mesh = us.as_mesh((v, f))
-        for level in (10, 15, 25):
-            print(json.dumps(run_case("stress", name, mesh, level)), flush=True)
+        cases.append((f"collapsed-edge sphere s{sub}", us.as_mesh((vn, f))))
+    for voxel in ((2, 0.5, 0.5), (3, 0.5, 0.5), (4, 0.5, 0.5), (1, 0.25, 0.25)):
+        for axes in ((6, 4, 3), (8, 3, 3)):
+            name = f"ellipsoid mask {axes} um at {voxel} um"
+            cases.append((name, _mask_ellipsoid(axes, voxel)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name, mesh in cases:
+            mesh = mesh.oriented()
+            for level in (10, 15, 25):
+                print(json.dumps(run_case("stress", name, mesh, level)), flush=True)
+
+
+def dense_timing(rounds: int = 3) -> None:
+    """CPU seconds of the dense method before (``eigh(W, A)``, no checks: the baseline,
+    inlined here) and now (the inverted pencil and the explicit checks), alternating in one
+    process on the 1 um nuclei that the dense method serves (<= 1500 vertices)."""
+    import scipy.linalg as sla
+    from threadpoolctl import threadpool_limits
+
+    from napari_usignal3d.harmonics import eigen as es
+    from napari_usignal3d.harmonics.laplacian import laplacian_matrices
+
+    meshes = dict(nuclei_meshes(VOXELS["1"]))
+    for name in ("label10", "label29", "label12"):
+        mesh = meshes[name]
+        W, A = laplacian_matrices(mesh.vertices, mesh.faces, "cotan")
+        n = W.shape[0]
+        for level in LEVELS:
+            k = (level + 1) ** 2
+            if k >= n:
+                continue
+            t_old, t_new = [], []
+            with threadpool_limits(1):
+                for _ in range(rounds):
+                    c = time.process_time()
+                    sla.eigh(W.toarray(), A.toarray(), subset_by_index=[0, k - 1], driver="gvx")
+                    t_old.append(time.process_time() - c)
+                    c = time.process_time()
+                    es.solve_eigenpairs(W, A, k, method="dense")
+                    t_new.append(time.process_time() - c)
+            row = dict(mesh=name, n=n, level=level, k=k)
+            row.update(old_cpu_s=min(t_old), new_cpu_s=min(t_new))
+            row["new_over_old"] = round(min(t_new) / min(t_old), 3)
+            print(json.dumps(row), flush=True)
 
 
 def main(argv=None) -> None:
@@ -255,11 +312,14 @@ def main(argv=None) -> None:
     p.add_argument("--no-droplet", action="store_true")
     p.add_argument("--summary", nargs="+", metavar="FILE")
     p.add_argument("--stress", action="store_true")
+    p.add_argument("--dense-timing", action="store_true")
     args = p.parse_args(argv)
     if args.summary:
         summary(args.summary)
     elif args.stress:
         stress()
+    elif args.dense_timing:
+        dense_timing()
     else:
         sweep(args)
 

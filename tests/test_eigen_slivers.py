@@ -193,3 +193,20 @@ def test_eigsh_stops_when_cancelled():
     with pytest.raises(es.SolveCancelled):
         es.solve_eigenpairs(W, A, 40, method="eigsh", cancel=cancel)
     assert len(calls) <= 7
+
+
+def test_a_tail_window_that_cannot_reach_its_pairs_cuts_anyway():
+    """A 1:1:20 ellipsoid: the last window, centred on the 61 pairs left by a local spacing
+    estimate that was too small, could not converge them inside its radius and grew to
+    2544 Lanczos vectors (3472 solves, 30x the time) before cutting; it now cuts at once and
+    a further window takes the rest."""
+    from napari_usignal3d.mesh.shapes import icosphere_arrays
+
+    v, f = icosphere_arrays(4)
+    W, A = laplacian_matrices(v * np.array([20.0, 1.0, 1.0]), f, "cotan")
+    info: dict = {}
+    w, x = es.solve_eigenpairs(W, A, 121, method="slicing", info=info)
+    assert info["lanczos_solves"] < 1200
+    assert max(wd.get("lanczos_vectors", 0) for wd in info["windows"]) < 600
+    ref, _ = es.solve_eigenpairs(W, A, 121, method="eigsh", tol=1e-12)
+    np.testing.assert_allclose(w[1:], ref[1:], rtol=1e-9)

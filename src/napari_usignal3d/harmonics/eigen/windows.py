@@ -271,7 +271,10 @@ class Window:
             lam_c = np.append(inside[inside > sigma], sigma + rho)
             if self.tail is not None:
                 self._cut, self.gap = self._tail_cut(inside, mean_gap)
-            else:
+            if self._cut is None and (self.tail is None or rho >= self.radius):
+                # (a tail window: the pairs wanted lie beyond the radius -- the local spacing
+                # was underestimated -- and never converge here; an ordinary cut, the next
+                # window takes the rest)
                 self._cut, self.gap = self._upper_cut(lam_c, mean_gap)
         return covered, lam_c
 
