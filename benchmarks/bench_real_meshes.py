@@ -110,15 +110,38 @@ def checks(basis) -> tuple[float, float]:
     return rel, orth
 
 
+def _refined(mesh, level: int):
+    """The mesh refined to the vertex count the resolution guard asks for: Loop subdivision,
+    else midpoint subdivision, else (the decimation back to the target fails on some sliver
+    meshes) Loop subdivision to the first subdivision count above it, not decimated."""
+    import napari_usignal3d as us
+
+    need = us.estimate_resolution(mesh.vertices, mesh.faces, level).vertices_needed(level)
+    target = max(int(need), 2 * (level + 1) ** 2)
+    for method in ("loop", "midpoint"):
+        try:
+            return us.refine_mesh(mesh, target_vertices=target, method=method), method
+        except us.MeshError:
+            pass
+    n = mesh.n_vertices
+    while n < target:  # a closed genus-0 mesh: V -> V + E = 4 V - 6 per subdivision
+        n = 4 * n - 6
+    return us.refine_mesh(mesh, target_vertices=n), "loop, not decimated"
+
+
 def run_case(group: str, name: str, mesh, level: int) -> dict:
     import napari_usignal3d as us
 
     n0 = mesh.n_vertices
-    k = (level + 1) ** 2
-    if k >= n0:  # compute_basis refuses: refine as its message says
-        need = us.estimate_resolution(mesh.vertices, mesh.faces, level).vertices_needed(level)
-        mesh = us.refine_mesh(mesh, target_vertices=max(int(need), 2 * k))
-    rec: dict = dict(group=group, name=name, level=level, n=mesh.n_vertices, refined=n0)
+    rec: dict = dict(group=group, name=name, level=level, n=n0, refined=None)
+    if (level + 1) ** 2 >= n0:  # compute_basis refuses: refine as its message says
+        try:
+            mesh, rec["refined"] = _refined(mesh, level)
+        except Exception as exc:  # not the eigensolver's: recorded apart
+            rec.update(status="REFINE_FAILED", error=f"{type(exc).__name__}: {str(exc)[:300]}")
+            rec.update(wall_s=0.0, cpu_s=0.0)
+            return rec
+        rec["n"] = mesh.n_vertices
     t0, c0 = time.perf_counter(), _cpu()
     try:
         with warnings.catch_warnings(record=True) as caught:
@@ -142,7 +165,6 @@ def run_case(group: str, name: str, mesh, level: int) -> dict:
         rec["cpu_s"] = _cpu() - c0
         rec["status"] = "FAIL"
         rec["error"] = f"{type(exc).__name__}: {str(exc)[:300]}"
-    rec["refined"] = rec["n"] != n0
     return rec
 
 
@@ -156,6 +178,9 @@ def sweep(args) -> None:
         groups.append(("blebby cell", cell_meshes))
     if not args.no_droplet:
         groups.append(("droplet", droplet_meshes))
+    done = set()
+    if args.out and Path(args.out).exists():  # a run that stopped goes on where it stopped
+        done = {(r["group"], r["name"], r["level"]) for r in _load(args.out)}
     out = open(args.out, "a") if args.out else None
     with threadpool_limits(1):
         for group, meshes in groups:
@@ -163,6 +188,8 @@ def sweep(args) -> None:
                 if args.labels and name not in args.labels:
                     continue
                 for level in args.levels:
+                    if (group, name, level) in done:
+                        continue
                     rec = run_case(group, name, mesh, level)
                     line = json.dumps(rec)
                     print(line, flush=True)
@@ -185,7 +212,7 @@ def _group_rows(recs: list[dict]) -> dict:
 
 
 def _cell(rs: list[dict]) -> str:
-    fails = [r for r in rs if r["status"] != "ok"]
+    fails = [r for r in rs if r["status"] in ("FAIL", "WRONG")]
     res = max((r.get("residual", np.inf) for r in rs if "residual" in r), default=np.nan)
     orth = max((r.get("orthogonality", np.inf) for r in rs if "orthogonality" in r), default=np.nan)
     cpu = sum(r["cpu_s"] for r in rs)
@@ -209,7 +236,7 @@ def summary(paths: list[str]) -> None:
             line += " " + (_cell(run[key]) if key in run else "- | - | - | -") + " |"
         print(line)
     for p, run in zip(paths, runs):
-        bad = [r for rs in run.values() for r in rs if r["status"] != "ok"]
+        bad = [r for rs in run.values() for r in rs if r["status"] != "ok"]  # refine too
         for r in bad:
             detail = r.get("error") or f"residual {r.get('residual'):.2g}"
             print(f"{Path(p).stem}: {r['group']} {r['name']} L={r['level']} n={r['n']}: {detail}")

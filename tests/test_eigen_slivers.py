@@ -85,9 +85,9 @@ def test_refused_nuclei_give_a_verified_basis(labels, label):
 
 
 def test_dense_method_is_accurate_on_slivers(labels):
-    """Label 37 (568 vertices: the dense method under "auto"); eigh(W, A) put its
-    eigenvalues off by several per cent."""
-    mesh = _nucleus(labels, 37)
+    """Label 29 (834 vertices: the dense method under "auto"); eigh(W, A) put its first
+    non-zero eigenvalue at 6.38 instead of 6.55 (2.6 %), and checked nothing."""
+    mesh = _nucleus(labels, 29)
     assert mesh.n_vertices <= 1500
     basis = us.compute_basis(mesh, 10, warn_resolution=False, cache=False)
     assert basis.info["solver"]["method"] == "dense"

@@ -431,6 +431,9 @@ def compute_basis(
         with a warning (``basis.laplacian`` says which was used).
     method : str
         Eigensolver (see :func:`napari_usignal3d.harmonics.eigen.solver.solve_eigenpairs`).
+        The default ``"auto"`` repairs a numerical failure of its solver with another one,
+        with an :class:`~napari_usignal3d.warning_types.EigensolverFallbackWarning`
+        (``Basis.info["solver"]["fallback"]`` says what failed).
     tol : float
         Eigensolver tolerance.
     dtype : {np.float64, np.float32}

@@ -242,7 +242,9 @@ def solve_eigenpairs(
     k : int
         Number of eigenpairs, ``k < N``.
     method : {"auto", "slicing", "eigsh", "dense"}
-        ``"auto"``: ``"dense"`` for N <= 1500, else ``"slicing"`` (see the module docstring).
+        ``"auto"``: ``"dense"`` for N <= 1500, else ``"slicing"``, and another solver where
+        that one fails for numerical reasons (see the module docstring); an explicit method
+        is never replaced.
     tol : float
         Relative residual tolerance of the iterative solvers (ARPACK's ``tol``; for
         ``"slicing"`` the Lanczos residual relative to the shift-inverted eigenvalue, at most
@@ -258,7 +260,10 @@ def solve_eigenpairs(
         Receives this call's diagnostics: ``method``, ``n``, ``k``, ``t_total_s`` and, for
         ``"slicing"``, the windows (shift, cuts, inertia count of each), timings, the number of
         Lanczos solves and the explicit checks (``max_relative_residual``,
-        ``max_seam_orthogonality``, ``max_solve_backward_error``), and for every method
+        ``max_seam_orthogonality``, ``max_solve_backward_error``, ``polished_windows``,
+        ``max_relative_residual_before_polish``), for ``"dense"`` and a fallback
+        ``max_relative_residual`` and ``max_orthogonality``, after a fallback ``fallback``
+        (``failed``: each failed method, its error and diagnostics; ``to``), and for every method
         ``workers`` (processes that ran; 1 in this thread) and ``start_method`` (None when
         no process was started).
     workers : int or None
@@ -275,8 +280,8 @@ def solve_eigenpairs(
         Cancel hook (e.g. a GUI's Cancel button): once set (or returning True) the solve
         stops -- worker processes are terminated within ~50 ms and their shared memory is
         freed; a solve in this thread stops at its next Lanczos step -- and
-        :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled` is raised.  ``"dense"``
-        and ``"eigsh"`` check it only before and after their single LAPACK/ARPACK call.
+        :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled` is raised.  ``"eigsh"``
+        checks it at every solve, ``"dense"`` only before and after its LAPACK call.
     factorisation : {"auto", "pardiso", "superlu", "cholmod"}, optional
         The sparse ``LDL^T`` backend of ``"slicing"``
         (:mod:`~napari_usignal3d.harmonics.eigen.factorisation`).  ``None``:
@@ -305,9 +310,15 @@ def solve_eigenpairs(
         When the solver does not converge, a check of the result fails or a worker process
         fails or dies (its ``worker``, ``exitcode`` and ``signal`` attributes say which and
         how).  :class:`~napari_usignal3d.harmonics.eigen.KnownPairsError`, a subclass, when
-        the ``known`` pairs do not fit this pencil (solve without them).
+        the ``known`` pairs do not fit this pencil (solve without them).  With
+        ``method="auto"``, numerical failures only when every fallback failed too.
     SolveCancelled
         When ``cancel`` was set.
+
+    Warns
+    -----
+    EigensolverFallbackWarning
+        (``method="auto"``) When another solver computed the result (``info["fallback"]``).
 
     References
     ----------
@@ -447,7 +458,8 @@ def _fall_back(
             f" ({reasons}); the {to!r} solver computed it instead, and its result passed the"
             f" checks (residuals up to {new['max_relative_residual']:.1g}). Meshes with"
             " slivers (nearly flat triangles, e.g. from very anisotropic voxels) cause this;"
-            " smoothing the surface (us.smooth_mesh) avoids it",
+            " decimating the mesh a little (us.decimate_mesh to ~95 % of its vertices)"
+            " removes them",
             EigensolverFallbackWarning,
             stacklevel=3,  # the caller of solve_eigenpairs
         )
@@ -455,6 +467,6 @@ def _fall_back(
     reasons = "; ".join(f"{f['method']}: {f['error']}" for f in failed)
     raise EigenSolverError(
         f"no eigensolver gave a verified basis for this mesh of {n} vertices ({reasons}):"
-        " it is numerically degenerate (slivers: nearly flat triangles); smooth or remesh it"
-        " (us.smooth_mesh, us.repair_mesh) and try again"
+        " it is numerically degenerate (slivers: nearly flat triangles); decimate it a little"
+        " (us.decimate_mesh to ~95 % of its vertices) and try again"
     ) from exc
