@@ -152,17 +152,21 @@ def polish_window(problem: SlicingProblem, X: np.ndarray, c0: int, c1: int, sigm
     """
     P = problem
     fac = P.factorise(sigma)
-    Zp = fac.solve(np.asarray(P.m[:, None] * X[:, c0:c1])[P.perm])
+    B = np.asarray(P.m[:, None] * X[:, c0:c1])[P.perm]
+    Zp = fac.solve(B)
+    del B, fac
     Z = np.asfortranarray(Zp[P.iperm])
-    del Zp, fac
+    del Zp
     normalise_columns(Z, P.m)  # the scales differ by |lambda - sigma|: equilibrate first
     U, _ = a_orthonormalise(Z, P.m)
-    WU = P.Wc @ np.ascontiguousarray(U)
-    H = U.T @ WU
+    del Z
+    p = U.shape[1]
+    H = np.empty((p, p))
+    for j in range(0, p, 64):  # in pieces: no second N x p array
+        H[:, j : j + 64] = U.T @ (P.Wc @ np.ascontiguousarray(U[:, j : j + 64]))
     _, V = np.linalg.eigh(0.5 * (H + H.T))
-    block = fmul(U, V)
-    normalise_columns(block, P.m)
-    X[:, c0:c1] = block
+    X[:, c0:c1] = fmul(U, V)
+    normalise_columns(X[:, c0:c1], P.m)
 
 
 def _polish(

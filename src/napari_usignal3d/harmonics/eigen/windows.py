@@ -629,6 +629,9 @@ class WindowSequence:
                 break
             sigma = self._next_shift(win, n_here)
             del win  # the factorisation goes before the next one is made
+        # the last window's Lanczos storage and factorisation go before the checks (a polish
+        # there needs room for a window's columns)
+        del win
         return self._result(t_begin, cpu_begin)
 
     def _result(self, t_begin: float, cpu_begin: float) -> WorkerResult:
