@@ -29,6 +29,9 @@ contributions:
     - id: napari-usignal3d.make_results_widget
       title: Results table
       python_name: napari_usignal3d._napari._results_widget:ResultsTableWidget
+    - id: napari-usignal3d.make_stats_widget
+      title: Conditions and statistics
+      python_name: napari_usignal3d._napari._stats_widget:StatisticsWidget
     # --- readers -----------------------------------------------------------------------------
     - id: napari-usignal3d.get_mesh_reader
       title: Open a mesh with per-vertex values
@@ -40,6 +43,9 @@ contributions:
     - id: napari-usignal3d.open_mesh_zyx
       title: Open a mesh with napari (z, y, x) columns...
       python_name: napari_usignal3d._napari._open_zyx:open_mesh_zyx
+    - id: napari-usignal3d.open_analysis
+      title: Open a cellular-harmonics analysis folder...
+      python_name: napari_usignal3d._napari._session:open_analysis_menu
     # --- writers -----------------------------------------------------------------------------
     - id: napari-usignal3d.write_surface
       title: Save a surface with its per-vertex signals
@@ -77,6 +83,8 @@ contributions:
       display_name: Map signal to another cell
     - command: napari-usignal3d.make_results_widget
       display_name: Results table
+    - command: napari-usignal3d.make_stats_widget
+      display_name: Conditions and statistics
   readers:
     - command: napari-usignal3d.get_mesh_reader
       filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtu", "*.mat"]
@@ -87,6 +95,7 @@ contributions:
   menus:
     napari/file/io_utilities:
       - command: napari-usignal3d.open_mesh_zyx
+      - command: napari-usignal3d.open_analysis
   writers:
     - command: napari-usignal3d.write_surface
       layer_types: ["surface"]

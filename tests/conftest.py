@@ -61,3 +61,28 @@ def canvas_not_blank(qtbot):
         return rgb.std() > 5 and (rgb.max(axis=-1) > 40).mean() > 0.02
 
     return check
+
+
+@pytest.fixture(autouse=True)
+def no_modal_questions(request, monkeypatch):
+    """A Yes/No dialog in a test would wait for a click for ever: answer No, and record it.
+
+    ``no_modal_questions`` lists the questions asked; a test that wants another answer
+    patches ``QMessageBox.question`` itself (or the dock's own ``ask_*``/``confirm_*``).
+    """
+    asked: list[str] = []
+    if "gui" not in request.keywords:
+        yield asked
+        return
+    try:
+        from qtpy.QtWidgets import QMessageBox
+    except Exception:  # no Qt: nothing can ask
+        yield asked
+        return
+
+    def no(parent, title, text, *args, **kwargs):
+        asked.append(str(text))
+        return QMessageBox.StandardButton.No
+
+    monkeypatch.setattr(QMessageBox, "question", no)
+    yield asked

@@ -43,7 +43,9 @@ def add_mesh(viewer, mesh, name, **values):
 def test_manifest_validates():
     mf = manifest()
     assert mf.name == PLUGIN
-    assert len(mf.contributions.widgets) == 8  # + the Results table (issue 16)
+    names = [w.display_name for w in mf.contributions.widgets]
+    assert {"Results table", "Conditions and statistics"} <= set(names)  # issues 16, 28
+    assert len(names) >= 9 and len(set(names)) == len(names)
     # every command resolves to a real callable
     for cmd in mf.contributions.commands:
         mod, _, attr = cmd.python_name.partition(":")

@@ -5,7 +5,14 @@
 from . import stats as analysis
 from ._version import __version__
 from .atomic_files import OutputExistsError
-from .harmonics.basis import Basis, compute_basis, default_cache_dir, level_of_index, n_pairs
+from .harmonics.basis import (
+    Basis,
+    compute_basis,
+    default_cache_dir,
+    level_of_index,
+    load_cached_basis,
+    n_pairs,
+)
 from .harmonics.laplacian import cotan_stiffness, laplacian_matrices, lumped_mass, robust_matrices
 from .harmonics.resolution import ResolutionReport, estimate_resolution
 from .harmonics.spectra import (
@@ -109,6 +116,7 @@ __all__ = [
     "as_mesh",
     "check_mesh",
     "compute_basis",
+    "load_cached_basis",
     "cotan_stiffness",
     "default_cache_dir",
     "ellipsoid",

@@ -30,6 +30,7 @@ __all__ = [
     "FileFormatWarning",
     "CacheWarning",
     "MissingDependencyWarning",
+    "SmallSampleWarning",
     "WARNING_TYPES",
     "warning_code",
 ]
@@ -131,6 +132,12 @@ class MissingDependencyWarning(USignal3DWarning):
     code = "missing_dependency"
 
 
+class SmallSampleWarning(USignal3DWarning):
+    """A condition holds fewer than 3 cells: its tests cannot reach significance."""
+
+    code = "small_sample"
+
+
 WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     USignal3DWarning,
     ResolutionWarning,
@@ -148,6 +155,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     FileFormatWarning,
     CacheWarning,
     MissingDependencyWarning,
+    SmallSampleWarning,
 )
 
 

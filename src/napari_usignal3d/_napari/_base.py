@@ -7,9 +7,16 @@ implements ``run``.  The computation runs in a worker thread (:mod:`._tasks`) an
 stage and progress in the dock's own progress bar; a failure of the core (``ValueError`` /
 ``MeshError`` with its clear message) and every core warning become napari notifications.
 
-Layout: the form sections sit in a scroll area above the buttons, and plots added with
-:meth:`PluginWidget.add_body` take the remaining height, so that every dock fits a 1366 x 768
-screen beside napari's layer list (the sections collapse, the plots shrink to their minimum).
+Layout: the form sections sit in a scroll area above the buttons; the docks of the plugin
+open as tabs of one dock column beside the layer list (:func:`._plot_area.join_dock_tabs`),
+and their plots (:meth:`PluginWidget.add_plot`) go to one plot area under the canvas
+(:mod:`._plot_area`), so that a whole session fits a 1366 x 768 screen.
+
+Words: every message names the dock's own controls (:meth:`PluginWidget.gui_names` rewrites
+the core's keywords, errors and warnings alike); a typed value outside a field's range is
+refused with the range, never clamped; tooltips say the form's own defaults; long names are
+cut in the middle, with the whole name as tooltip; warnings show their whole text in the
+dock (:attr:`PluginWidget.messages`) as well as in napari's notification.
 """
 
 from __future__ import annotations
@@ -20,12 +27,14 @@ from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from magicgui.widgets import ComboBox, Container
-from qtpy.QtCore import Qt
+from magicgui.widgets import ComboBox, Container, FloatSpinBox, SpinBox
+from qtpy.QtCore import QEvent, QObject, Qt
 from qtpy.QtWidgets import (
+    QComboBox,
     QFrame,
     QHBoxLayout,
     QLabel,
+    QPlainTextEdit,
     QProgressBar,
     QPushButton,
     QScrollArea,
@@ -55,6 +64,13 @@ LAPLACIAN_TIP = (
 
 # smallest height of the form's scroll area: two rows stay visible, the rest scrolls
 _FORM_MIN_HEIGHT = 84
+# the range a spin box accepts while typing (what the field allows is checked on Run)
+_TYPED_INT = 1_000_000_000
+_TYPED_FLOAT = 1e9
+# height of the dock's message box (the last warnings and errors, in full): three lines
+_MESSAGES_HEIGHT = 52
+# snake_case names, attribute access and keyword arguments: Python, not the GUI's words
+_PYTHON_WORDS = re.compile(r"\b[a-z][a-z0-9]*_[a-z0-9_]+\b|\b[a-z]+\.[a-z_]{2,}\b|\b\w+=")
 # width of a dock: labels and values readable, and 1366 px leave ~700 px of canvas
 _MIN_WIDTH = 300
 
@@ -91,6 +107,54 @@ def doc_sentence(obj: Callable | type, name: str, limit: int = 240) -> str:
                 text = text[: ends[-1]] if ends else text[:limit].rsplit(" ", 1)[0] + " ..."
             return text if text.endswith((".", "...", ")")) else text + "."
     return ""
+
+
+def gui_sentences(text: str, names: dict[str, str] | None = None) -> str:
+    """A core docstring entry made into tooltip text for a GUI field.
+
+    The core's keywords become the dock's control names (``names``, as in
+    :func:`gui_wording`); what the core says about its own defaults goes (the field's tooltip
+    states the form's default instead), and so do cross-references ("See ...", "Of ...") and
+    sentences that still speak Python.
+    """
+    text = gui_wording(text, names or {})
+    text = re.sub(r"\s*\((?:default|keyword|as u-shape3D)[^)]*\)", "", text)
+    parts = re.split(r"(?<=[.;])\s+(?=[A-Z\"'(])", text)
+    keep = []
+    for part in parts:
+        bare = part.strip()
+        if not bare or re.match(r"(See|Of)\b", bare) or re.search(r"\bdefault\b", bare, re.I):
+            continue
+        if _PYTHON_WORDS.search(bare.replace("u-shape3D", "")):
+            continue
+        keep.append(bare)
+    out = " ".join(keep).strip()
+    if out.endswith(";"):
+        out = out[:-1] + "."
+    return out
+
+
+def default_text(widget: Widget) -> str | None:
+    """The form's default of a field as the user reads it (None for layer and file fields)."""
+    value = getattr(widget, "value", None)
+    if isinstance(widget, ComboBox):
+        if value is None or not isinstance(value, (str, int, float, bool)):
+            return None
+        for text, data in getattr(widget, "_default_choices_text", []) or []:
+            if data == value:
+                return text
+        try:
+            i = widget.native.currentIndex()
+            return widget.native.itemText(i) or None
+        except (AttributeError, RuntimeError):  # pragma: no cover
+            return None
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, int):
+        return str(value)
+    return None
 
 
 def gui_wording(message: str, names: dict[str, str]) -> str:
@@ -190,6 +254,8 @@ class PluginWidget(QWidget):
 
     title = "usignal3d"
     run_text = "Run"
+    run_tip = ""
+    usignal3d_dock = True  # one of the plugin's docks (tabbed together, see _plot_area)
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__()
@@ -198,6 +264,8 @@ class PluginWidget(QWidget):
         self.form = Container(labels=True)
         self.sections: dict[str, Section] = {}
         self.run_button = QPushButton(self.run_text)
+        if self.run_tip:
+            self.run_button.setToolTip(self.run_tip)
         self.cancel_button = QPushButton("Cancel")
         self.cancel_button.setEnabled(False)
         self.cancel_button.setToolTip("stop the computation (its result is not used)")
@@ -213,6 +281,13 @@ class PluginWidget(QWidget):
         self.status.setWordWrap(False)
         self.status.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Fixed)
         self.progress.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Fixed)
+        # the last warnings and errors in full (a notification shows one line until expanded)
+        self.messages = QPlainTextEdit()
+        self.messages.setReadOnly(True)
+        self.messages.setFixedHeight(_MESSAGES_HEIGHT)
+        self.messages.setPlaceholderText("warnings and errors of this dock show here in full")
+        self.messages.setToolTip("The last warnings and errors of this dock, whole.")
+        self.messages.setFrameShape(QFrame.Shape.NoFrame)
         self.task = TaskRunner(
             self.title,
             self._set_busy,
@@ -220,6 +295,8 @@ class PluginWidget(QWidget):
             self._set_progress,
             self.translate_warning,
         )
+        self.task.translate_error = self.translate_error
+        self.task.show_messages = self.show_messages
 
         self._sections_box = QWidget()
         self._sections_layout = QVBoxLayout(self._sections_box)
@@ -244,7 +321,12 @@ class PluginWidget(QWidget):
         lay.addLayout(self.button_row)
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
+        lay.addWidget(self.messages)
         self._has_body = False
+        self._limits: dict[int, tuple[Widget, float, float, str]] = {}
+        self._plots: list[QWidget] = []
+        self._plot_area = None
+        self._joined = False
         self.run_button.clicked.connect(self._run_clicked)
         self.cancel_button.clicked.connect(self.task.cancel)
 
@@ -266,11 +348,7 @@ class PluginWidget(QWidget):
         return box
 
     def add_body(self, item: QWidget | QHBoxLayout, stretch: int = 0) -> None:
-        """A row under the progress bar; plots pass ``stretch=1`` to take the remaining height.
-
-        Once a stretching item is added the form no longer stretches: it keeps its natural
-        height (scrolling when the dock is short) and the plots get the rest.
-        """
+        """A row under the progress bar (``stretch=1``: it takes the remaining height)."""
         lay = self.layout()
         if isinstance(item, QWidget):
             lay.addWidget(item, stretch)
@@ -280,37 +358,74 @@ class PluginWidget(QWidget):
             self._has_body = True
             lay.setStretchFactor(self.scroll, 0)
 
+    def add_plot(self, title: str, page: QWidget, tip: str = "") -> None:
+        """A plot of this dock: a tab of the viewer's plot area (in the dock without one)."""
+        from napari_usignal3d._napari._plot_area import PlotArea, plot_area
+
+        self._plots.append(page)
+        area = self._plot_area or plot_area(self.viewer)
+        if area is None:  # no window: a plot area of the dock's own
+            area = PlotArea(self.viewer)
+            self.add_body(area, stretch=1)
+        self._plot_area = area
+        area.add(id(self), title, page, tip)
+
+    @property
+    def plot_tabs(self):
+        """The tab widget that holds this dock's plots (None without plots)."""
+        return None if self._plot_area is None else self._plot_area.tabs
+
+    def show_plot(self, page: QWidget) -> None:
+        """Bring one of this dock's plots to the front of the plot area."""
+        if self._plot_area is not None:
+            self._plot_area.show_page(page)
+
     def _relayout(self) -> None:
         self.scroll.updateGeometry()
-        self._fit_height()
-
-    def _fit_height(self) -> None:
-        """A dock without plots is no taller than its fields: the room goes to the docks
-        with plots (napari stacks docks in one column)."""
-        if self._has_body:
-            return
-        content = self._sections_box.sizeHint().height()
-        want = self.layout().sizeHint().height() - self.scroll.sizeHint().height() + content
-        self.setMaximumHeight(max(want + 6, self.minimumSizeHint().height()))
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt's name
         self._shrinkable_fields()
         super().showEvent(event)
-        self._fit_height()
+        if not self._joined:
+            self._joined = True
+            from napari_usignal3d._napari._plot_area import join_dock_tabs
+
+            self.later(lambda: join_dock_tabs(self))
+        elif self._plot_area is not None:  # the dock's tab came to the front: its plots too
+            self._plot_area.show_owner(id(self))
+
+    def event(self, ev) -> bool:
+        # napari closes a dock by taking the widget out of it: its plots go with it
+        if ev.type() == QEvent.Type.ParentChange and self.parentWidget() is None:
+            self._take_plots_away()
+        return super().event(ev)
+
+    def _take_plots_away(self) -> None:
+        area = self._plot_area
+        if area is not None and not is_deleted(area) and area is not getattr(self, "_own", None):
+            area.remove(id(self))
+        self._plots = []
+        self._plot_area = None
 
     def _shrinkable_fields(self) -> None:
-        """Drop-down lists as narrow as the dock: a long layer name is cut, not the dock.
+        """Drop-down lists as narrow as the dock: a long layer name is cut in the middle, not
+        the dock, and the whole name is its tooltip.
 
         Qt sizes a combo box to its longest item; with an 'ignored' width policy (and a
         floor of 80 px) it takes the width the dock has instead.
         """
-        from qtpy.QtWidgets import QComboBox
-
         for f in self.fields():
             box = f.native
             if isinstance(box, QComboBox) and box.minimumWidth() != 80:
                 box.setSizePolicy(QSizePolicy.Policy.Ignored, box.sizePolicy().verticalPolicy())
                 box.setMinimumWidth(80)
+                elide_middle(box)
+            elif isinstance(f, (SpinBox, FloatSpinBox)):
+                box.setSizePolicy(QSizePolicy.Policy.Ignored, box.sizePolicy().verticalPolicy())
+                box.setMinimumWidth(80)
+            elif hasattr(box, "setTextElideMode"):  # lists (Compare's surfaces)
+                box.setTextElideMode(Qt.TextElideMode.ElideMiddle)
+        self.limit_fields()
 
     def reset_choices(self, event: Any = None) -> None:
         """Refresh the layer choices (napari calls it when layers are added, removed, renamed)."""
@@ -324,6 +439,73 @@ class PluginWidget(QWidget):
         for box in [self.form, *getattr(self, "_extra_forms", [])]:
             out += [w for w in box if hasattr(w, "value")]
         return out
+
+    # -- typed values: refused with their range, never clamped --------------------------------
+    def limit(self, widget: Widget, lo: float, hi: float, why: str = "") -> None:
+        """Let ``widget`` take any typed number; Run refuses one outside ``lo .. hi``.
+
+        ``why`` says why the range is what it is (the refusal's second sentence).
+        """
+        native = widget.native
+        self._limits[id(widget)] = (widget, lo, hi, why)
+        native.blockSignals(True)
+        try:
+            if isinstance(widget, FloatSpinBox):
+                native.setRange(-_TYPED_FLOAT, _TYPED_FLOAT)
+            else:
+                native.setRange(-_TYPED_INT, _TYPED_INT)
+        finally:
+            native.blockSignals(False)
+        widget.changed.connect(lambda *_: self._mark_range(widget))
+
+    def limit_fields(self) -> None:
+        """Every spin box of the form takes typed numbers and is checked on Run (its range is
+        the one it was made with)."""
+        for f in self.fields():
+            if isinstance(f, (SpinBox, FloatSpinBox)) and id(f) not in self._limits:
+                lo, hi = f.min, f.max
+                self.limit(f, lo, hi)
+
+    def range_error(self, widget: Widget) -> str | None:
+        """What is wrong with the typed value of a limited field (None: in range)."""
+        entry = self._limits.get(id(widget))
+        if entry is None:
+            return None
+        _, lo, hi, why = entry
+        value = widget.value
+        if lo <= value <= hi:
+            return None
+        name = widget.label or "this field"
+        fmt = (lambda x: f"{x:g}") if isinstance(widget, FloatSpinBox) else (lambda x: str(int(x)))
+        text = f"'{name}' is {fmt(value)}: type a value from {fmt(lo)} to {fmt(hi)}"
+        return f"{text} ({why})" if why else text
+
+    def _mark_range(self, widget: Widget) -> None:
+        bad = self.range_error(widget)
+        widget.native.setStyleSheet("border: 1px solid #d62728;" if bad else "")
+        if bad:
+            self._set_status(bad)
+
+    def _applies(self, widget: Widget) -> bool:
+        """False for a field the form hides (it does not apply to the choices made); the
+        fields of a folded section still apply."""
+        w = widget.native
+        while w is not None and w is not self:
+            parent = w.parentWidget()
+            if w.isHidden() and not (isinstance(parent, Section) and w is parent.body):
+                return False
+            w = parent
+        return True
+
+    def check_ranges(self) -> None:
+        """Raise a ValueError naming the first shown field whose value is out of its range."""
+        self.limit_fields()
+        for widget, *_ in self._limits.values():
+            if not self._applies(widget):
+                continue
+            bad = self.range_error(widget)
+            if bad:
+                raise ValueError(bad)
 
     # -- feedback ---------------------------------------------------------------------------
     def _set_busy(self, busy: bool) -> None:
@@ -355,22 +537,38 @@ class PluginWidget(QWidget):
         names = self.gui_names()
         return gui_wording(w.message, names) if names else None
 
+    def translate_error(self, message: str) -> str:
+        """GUI wording of an error message (the core's keywords as the dock's controls)."""
+        return gui_wording(message, self.gui_names())
+
+    def show_messages(self, texts: Sequence[str], severity: str = "warning") -> None:
+        """Show ``texts`` in full in the dock's message box (newest first)."""
+        if is_deleted(self.messages):
+            return
+        head = {"error": "Error", "warning": "Warning"}.get(severity, "Note")
+        body = "\n".join(f"{head}: {t}" for t in texts)
+        self.messages.setPlainText(body)
+        self.messages.setToolTip(body)
+
     def gui_names(self) -> dict[str, str]:
         """Core keyword -> the label of the field that sets it (used in warning texts)."""
         return {}
 
-    @staticmethod
-    def tip(widget: Widget, text: str = "", *, source=None, param: str | None = None) -> None:
-        """Tooltip of a field: the core docstring sentence of ``param`` of ``source``, + text."""
+    def tip(self, widget: Widget, text: str = "", *, source=None, param: str | None = None) -> None:
+        """Tooltip of a field: the core docstring sentence of ``param`` of ``source`` in the
+        dock's words, + ``text``, + the form's own default."""
         parts = []
         if source is not None:
             if param is None:
                 raise TypeError("tip(..., source=...) needs param=, the documented name")
-            s = doc_sentence(source, param)
+            s = gui_sentences(doc_sentence(source, param), self.gui_names())
             if s:
                 parts.append(s)
         if text:
             parts.append(text)
+        default = default_text(widget)
+        if default is not None and not re.search(r"\bdefault\b", text, re.I):
+            parts.append(f"Default here: {default}.")
         widget.tooltip = " ".join(parts)
 
     # -- layer and signal choices ---------------------------------------------------------
@@ -392,6 +590,7 @@ class PluginWidget(QWidget):
     # -- running ----------------------------------------------------------------------------
     def _run_clicked(self) -> None:
         try:
+            self.check_ranges()
             self.run()
         except (ValueError, TypeError, KeyError) as exc:
             self.task._report_error(exc)
@@ -407,20 +606,108 @@ class PluginWidget(QWidget):
         notifications like any other.  ``delay_ms`` leaves that long for other events
         (input, napari's own timers) first.
         """
-        from qtpy.QtCore import QTimer
-
-        def call() -> None:
-            try:
-                fn()
-            except (ValueError, TypeError, KeyError, RuntimeError) as exc:
-                self.task._report_error(exc)
-
-        QTimer.singleShot(int(delay_ms), call)
+        call_later(self, fn, delay_ms, on_error=self.task._report_error)
 
     def _require(self, value: Any, what: str) -> Any:
         if value is None:
             raise ValueError(f"choose {what} first")
         return value
+
+
+class _ElideMiddle(QObject):
+    """Paint a combo box's current text cut in the middle (``nuclei lab...surfaces``)."""
+
+    def eventFilter(self, obj, event) -> bool:  # noqa: N802 - Qt's name
+        if event.type() != QEvent.Type.Paint or not isinstance(obj, QComboBox):
+            return False
+        from qtpy.QtWidgets import QStyle, QStyleOptionComboBox, QStylePainter
+
+        painter = QStylePainter(obj)
+        opt = QStyleOptionComboBox()
+        obj.initStyleOption(opt)
+        painter.drawComplexControl(QStyle.ComplexControl.CC_ComboBox, opt)
+        field = obj.style().subControlRect(
+            QStyle.ComplexControl.CC_ComboBox, opt, QStyle.SubControl.SC_ComboBoxEditField, obj
+        )
+        opt.currentText = elided(obj, opt.currentText, field.width())
+        painter.drawControl(QStyle.ControlElement.CE_ComboBoxLabel, opt)
+        return True
+
+
+_ELIDER = None
+
+
+def elided(box: QWidget, text: str, width: int) -> str:
+    """``text`` cut in the middle to fit ``width`` pixels of ``box``'s font."""
+    return box.fontMetrics().elidedText(text, Qt.TextElideMode.ElideMiddle, max(int(width), 10))
+
+
+def elide_middle(box: QComboBox) -> None:
+    """Cut long names in the middle (the list and the shown text); the whole name is the
+    tooltip, before the field's own tooltip."""
+    global _ELIDER
+    if _ELIDER is None:
+        _ELIDER = _ElideMiddle()
+    box.installEventFilter(_ELIDER)
+    view = box.view()
+    if view is not None:
+        view.setTextElideMode(Qt.TextElideMode.ElideMiddle)
+    base = box.toolTip()
+    box.setProperty("usignal3d_tip", base)
+
+    def named(*_) -> None:
+        tip = str(box.property("usignal3d_tip") or "")
+        name = box.currentText()
+        box.setToolTip(f"{name}\n\n{tip}" if name and tip else (name or tip))
+        for i in range(box.count()):
+            if not box.itemData(i, Qt.ItemDataRole.ToolTipRole):
+                box.setItemData(i, box.itemText(i), Qt.ItemDataRole.ToolTipRole)
+
+    box.currentIndexChanged.connect(named)
+    model = box.model()
+    if model is not None:
+        model.rowsInserted.connect(named)
+    named()
+
+
+def is_deleted(obj) -> bool:
+    """True once the C++ side of a Qt object is gone (its dock was closed)."""
+    try:
+        from qtpy import sip  # PyQt
+
+        return bool(sip.isdeleted(obj))
+    except ImportError:  # pragma: no cover - PySide
+        import shiboken6
+
+        return not shiboken6.isValid(obj)
+
+
+def call_later(owner: QWidget, fn: Callable[[], Any], delay_ms: int = 0, *, on_error=None) -> None:
+    """Run ``fn`` on a later turn of the event loop, unless ``owner`` is gone by then.
+
+    The timer is a child of ``owner``: a dock closed in between takes its pending calls with
+    it, so no call reaches a deleted widget.  ``on_error(exc)`` reports what ``fn`` raises.
+    """
+    from qtpy.QtCore import QTimer
+
+    if is_deleted(owner):
+        return
+    timer = QTimer(owner)
+    timer.setSingleShot(True)
+
+    def call() -> None:
+        timer.deleteLater()
+        if is_deleted(owner):
+            return
+        try:
+            fn()
+        except (ValueError, TypeError, KeyError, RuntimeError) as exc:
+            if on_error is None or is_deleted(owner):
+                raise
+            on_error(exc)
+
+    timer.timeout.connect(call)
+    timer.start(int(delay_ms))
 
 
 class SignalCombo(ComboBox):
@@ -503,6 +790,151 @@ class SignalCombo(ComboBox):
     def _on_layer_change(self, event=None) -> None:
         if self._watched is None or self._surface_combo.value is not self._watched:
             return
+        self.reset_choices()
+
+
+#: the voxel-size field's label
+VOXEL_LABEL = "voxel size (um, z y x)"
+UNCALIBRATED = (
+    "voxel size 1 x 1 x 1 um: this image carries no calibration (a TIFF without resolution?)."
+    " Type its voxel size in 'voxel size (um, z y x)'; areas and radii are in um."
+)
+
+
+class VoxelSize:
+    """A voxel-size field (z, y, x micrometres) prefilled from an image layer's scale, with a
+    warning under it when the scale is 1 (an uncalibrated image).
+
+    Running with a typed voxel size sets the image layer's scale to it, so that the surface
+    lies on the image in the viewer.
+    """
+
+    def __init__(self) -> None:
+        from magicgui.widgets import Label, TupleEdit
+
+        self.field = TupleEdit(
+            value=(1.0, 1.0, 1.0),
+            label=VOXEL_LABEL,
+            options={"min": 0.0, "max": 10_000.0, "step": 0.01},
+        )
+        for w in self.field:
+            w.native.setDecimals(4)
+        self.warning = Label(label="", value="")
+        self.warning.native.setWordWrap(True)
+        self.warning.native.setStyleSheet("color: #e8a33d;")
+        self.warning.visible = False
+        self._for = None
+        self.field.changed.connect(lambda *_: self._check())
+
+    @property
+    def widgets(self) -> list:
+        return [self.field, self.warning]
+
+    @property
+    def value(self) -> tuple[float, float, float]:
+        return tuple(float(x) for x in self.field.value)  # type: ignore[return-value]
+
+    def follow(self, image) -> None:
+        """Prefill from ``image``'s scale when another image is chosen."""
+        if image is self._for:
+            return
+        self._for = image
+        if image is not None:
+            scale = [float(s) for s in image.scale[-3:]]
+            self.field.value = tuple([1.0] * (3 - len(scale)) + scale)
+        self._check()
+
+    def uncalibrated(self) -> bool:
+        return bool(np.allclose(self.value, 1.0))
+
+    def _check(self) -> None:
+        bad = self.uncalibrated()
+        self.warning.value = UNCALIBRATED if bad else ""
+        self.warning.visible = bad
+
+    def checked(self, image) -> tuple[float, float, float]:
+        """The voxel size to analyse ``image`` with; refuses a size that is not positive and
+        sets the layer's scale to the typed size."""
+        vox = self.value
+        if not all(v > 0 for v in vox):
+            raise ValueError(f"'{VOXEL_LABEL}' is {vox}: type three positive sizes in micrometres")
+        if (
+            image is not None
+            and image.ndim >= 3
+            and not np.allclose(np.asarray(image.scale[-3:], float), vox)
+        ):
+            image.scale = (*tuple(image.scale[:-3]), *vox)
+        return vox
+
+
+#: the object boxes' value meaning "every object of the layer"
+ALL_OBJECTS = "all"
+
+
+class ObjectCombo(ComboBox):
+    """The objects of the many-object Surface chosen in ``surface_combo``: all, or one label.
+
+    It shows the layer's chosen object (a row selected in the Results table, a click in the
+    viewer) and choosing here chooses it there; hidden for an ordinary surface.
+    """
+
+    def __init__(self, surface_combo: ComboBox, *, label: str = "object", allow_all: bool = True):
+        self._surface_combo = surface_combo
+        self.allow_all = allow_all
+        self._setting = False
+        self._watched = None
+        super().__init__(label=label, choices=self._choices)
+        self.changed.connect(self._on_change)
+        surface_combo.changed.connect(self._on_surface)
+        self._on_surface()
+
+    def _choices(self, widget=None) -> list[tuple[str, Any]]:
+        lay = self._surface_combo.value
+        if lay is None or not L.is_multi(lay):
+            return [("(the whole surface)", None)]
+        objs = sorted(L.objects_of(lay))
+        head = [(f"all objects ({len(objs)})", ALL_OBJECTS)] if self.allow_all else []
+        return head + [(f"label {k}", int(k)) for k in objs]
+
+    def _on_change(self, value=None) -> None:
+        if self._setting:
+            return
+        lay = self._surface_combo.value
+        if lay is not None and L.is_multi(lay):
+            L.set_current_object(lay, value if isinstance(value, int) else None)
+
+    def follow(self, *_: Any) -> None:
+        """Show the layer's chosen object (all objects when none is chosen)."""
+        lay = self._surface_combo.value
+        if lay is None or not L.is_multi(lay):
+            want = None
+        else:
+            k = L.current_object(lay)
+            want = k if k is not None else (ALL_OBJECTS if self.allow_all else None)
+        self._setting = True
+        try:
+            if want in [c for c in self.choices] and want != self.value:
+                self.value = want
+        finally:
+            self._setting = False
+
+    def reset_choices(self, *_: Any) -> None:
+        self._setting = True
+        try:
+            super().reset_choices()
+        finally:
+            self._setting = False
+        self.follow()
+
+    def _on_surface(self, *_: Any) -> None:
+        lay = self._surface_combo.value
+        if lay is not self._watched:
+            if self._watched is not None:
+                self._watched.events.metadata.disconnect(self.follow)
+            self._watched = lay
+            if lay is not None:
+                lay.events.metadata.connect(self.follow)
+        self.visible = lay is not None and L.is_multi(lay)
         self.reset_choices()
 
 

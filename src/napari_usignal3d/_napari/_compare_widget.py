@@ -1,4 +1,9 @@
-"""Dock widget: overlay the spectra of several Surface layers or of a table; export CSV/SVG/PDF."""
+"""Dock widget: overlay the spectra of several Surface layers or of a table; export CSV/SVG/PDF.
+
+A layer holding many objects (the all-labels run) gives one curve per object, or only its
+chosen object.  Every curve is of one signal, named in the title and the legend: surfaces
+that show different signals are not averaged together.
+"""
 
 from __future__ import annotations
 
@@ -21,26 +26,37 @@ from napari_usignal3d.stats.plots import MAX_CURVES, name_pattern, plot_spectra_
 if TYPE_CHECKING:
     import napari
 
-GROUP_MODES = ("auto", "layer", "name pattern", "name prefix", "metadata 'group'")
+GROUP_MODES = ("auto", "layer", "name pattern", "name prefix", "condition")
+#: the 'objects' choices for layers holding many objects
+OBJECTS_ALL, OBJECTS_CHOSEN = "every object", "the chosen object"
 
 
-def group_of(layer, mode: str) -> str:
-    """The group a Surface layer joins under a ``group by`` mode (not ``"auto"``)."""
+def curve_name(layer, label: int | None = None) -> str:
+    """A curve's name: the layer's, with the object's label for a many-object layer."""
+    return layer.name if label is None else f"{layer.name} label {label}"
+
+
+def group_of(layer, mode: str, label: int | None = None) -> str:
+    """The group a Surface layer (or its object ``label``) joins under a ``group by`` mode."""
+    name = curve_name(layer, label)
     if mode == "name pattern":
-        return name_pattern(layer.name)
+        return name_pattern(name)
     if mode == "name prefix":
-        return layer.name.replace(" ", "_").split("_")[0]
-    if mode == "metadata 'group'":
-        return str(L.state(layer).get("group", layer.metadata.get("group", "all")))
-    return layer.name
+        return name.replace(" ", "_").split("_")[0]
+    if mode in ("condition", "metadata 'group'"):
+        return L.condition_of(layer, label) or "unassigned"
+    return name
 
 
-def auto_group_mode(layers) -> str:
-    """``"layer"`` for up to :data:`MAX_CURVES` layers; else by condition or name pattern."""
-    if len(layers) <= MAX_CURVES:
+def auto_group_mode(curves) -> str:
+    """``"layer"`` for up to :data:`MAX_CURVES` curves; else by condition or name pattern.
+
+    ``curves`` are ``(layer, label)`` pairs (``label`` None for an ordinary layer).
+    """
+    if len(curves) <= MAX_CURVES:
         return "layer"
-    if all("group" in L.state(lay) or "group" in lay.metadata for lay in layers):
-        return "metadata 'group'"
+    if all(L.condition_of(lay, label) is not None for lay, label in curves):
+        return "condition"
     return "name pattern"
 
 
@@ -49,25 +65,38 @@ class CompareSpectraWidget(PluginWidget):
 
     title = "Compare spectra"
     run_text = "Compare"
+    run_tip = (
+        "Overlay the spectra of 'signal' on the selected surfaces (each object of a layer of"
+        " many), grouped as 'group by' says; bases already computed are reused."
+    )
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
         self.layers = Select(label="surfaces", choices=self._layer_choices(Surface))
         self.layers.native.setMaximumHeight(110)
+        self.objects = ComboBox(
+            label="objects", choices=[OBJECTS_ALL, OBJECTS_CHOSEN], value=OBJECTS_ALL
+        )
         self.signal = ComboBox(label="signal", choices=self._shared_signals)
         self.group_by = ComboBox(label="group by", choices=list(GROUP_MODES), value="auto")
         self.max_level = SpinBox(label="max level L", value=20, min=1, max=150)
-        self.form.extend([self.layers, self.signal, self.group_by, self.max_level])
+        self.form.extend([self.layers, self.objects, self.signal, self.group_by, self.max_level])
         self.layers.changed.connect(self._on_layers)
         self.tip(self.layers, "The Surface layers to compare (ctrl/shift-click for several).")
         self.tip(
+            self.objects,
+            "For a layer of many objects (all labels): a curve for every object, or only for"
+            " the one chosen (its row in the Results table, or a click in the viewer).",
+        )
+        self.tip(
             self.signal,
-            "A signal every selected surface holds; '(shown values)' takes what each shows.",
+            "A signal every selected surface holds; '(shown values)' takes what each shows,"
+            " if they all show the same signal.",
         )
         self.tip(
             self.group_by,
-            "auto: one curve per layer up to 8 layers, else mean +- SD per condition"
-            " (metadata 'group') or per name pattern ('ctrl_1', 'ctrl_2' -> 'ctrl').",
+            "auto: one curve per surface up to 8, else mean +- SD per condition (assigned in"
+            " the Results table) or per name pattern ('ctrl_1', 'ctrl_2' -> 'ctrl').",
         )
         self.tip(self.max_level, "(dimensionless)", source=compute_basis, param="max_level")
         row = QHBoxLayout()
@@ -87,7 +116,8 @@ class CompareSpectraWidget(PluginWidget):
         self.add_body(row)
         self.canvas = ThemedCanvas(napari_viewer, height_in=3.4, name="spectra")
         self.canvas.painter = self._paint
-        self.add_body(self.canvas, stretch=1)
+        self.add_plot("Compare spectra", self.canvas, "the spectra of the compared surfaces")
+        self.objects.visible = False
         self.table = pd.DataFrame(columns=["group", "name", "signal", "level", "density"])
 
     # -- form -------------------------------------------------------------------------------
@@ -102,6 +132,7 @@ class CompareSpectraWidget(PluginWidget):
         old = self.signal.value
         self.signal.reset_choices()
         lays = list(self.layers.value or [])
+        self.objects.visible = any(L.is_multi(lay) for lay in lays)
         shown = {L.state(lay).get("signal") for lay in lays}
         if old in self.signal.choices and old != SHOWN:
             return
@@ -118,28 +149,62 @@ class CompareSpectraWidget(PluginWidget):
     def gui_names(self) -> dict[str, str]:
         return {"max_level": "'max level L'"}
 
+    def curves(self) -> list[tuple]:
+        """The ``(layer, frame)`` of every curve the selection gives (objects included)."""
+        out = []
+        for lay in list(self.layers.value or []):
+            t = L.layer_time(self.viewer, lay)
+            if L.is_multi(lay):
+                if self.objects.value == OBJECTS_CHOSEN:
+                    k = L.current_object(lay)
+                    if k is None:
+                        raise ValueError(
+                            f"{lay.name!r}: no object is chosen; select its row in the Results"
+                            " table (or click it), or set 'objects' to every object"
+                        )
+                    frames = [L.object_frame(lay, k)]
+                else:
+                    frames = L.layer_frames(lay, label="all")
+            else:
+                frames = [L.layer_frame(lay, t, validate="none")]
+            out += [(lay, fr) for fr in frames]
+        return out
+
+    def _check_one_signal(self, lays, sig: str | None) -> None:
+        """Refuse to average different signals: '(shown values)' of layers showing several."""
+        if sig is not None:
+            missing = [lay.name for lay in lays if sig not in L.signal_names(lay)]
+            if missing:
+                raise ValueError(f"signal {sig!r} is not on {', '.join(map(repr, missing))}")
+            return
+        shown = {lay.name: L.state(lay).get("signal") or "values" for lay in lays}
+        if len(set(shown.values())) > 1:
+            which = ", ".join(f"{n!r} shows {s!r}" for n, s in shown.items())
+            raise ValueError(
+                f"the surfaces show different signals ({which}): their spectra would be"
+                " averaged together; choose the one signal to compare in 'signal'"
+            )
+
     # -- running ----------------------------------------------------------------------------
     def run(self) -> None:
         lays = list(self.layers.value or [])
         if not lays:
-            raise ValueError("select at least one Surface layer (or load a table)")
+            raise ValueError("select at least one Surface layer in 'surfaces' (or load a table)")
         L_max = int(self.max_level.value)
         sig = self._signal_name(self.signal.value)
-        missing = [lay.name for lay in lays if sig is not None and sig not in L.signal_names(lay)]
-        if missing:
-            raise ValueError(f"signal {sig!r} is not on {', '.join(map(repr, missing))}")
+        self._check_one_signal(lays, sig)
+        curves = self.curves()
         mode = self.group_by.value
-        used = auto_group_mode(lays) if mode == "auto" else mode
+        used = auto_group_mode([(lay, fr.label) for lay, fr in curves]) if mode == "auto" else mode
         jobs = []
-        for lay in lays:
-            fr = L.layer_frame(lay, L.layer_time(self.viewer, lay), validate="none")
+        for lay, fr in curves:
             jobs.append(
                 (
                     lay,
                     fr,
-                    L.cached_basis(lay, fr, "cotan", L_max),
+                    L.cached_basis(lay, fr, "auto", L_max),
                     L.get_signal(lay, sig)[fr.vertex_slice],
-                    group_of(lay, used),
+                    group_of(lay, used, fr.label),
                     sig or L.state(lay).get("signal") or "values",
                 )
             )
@@ -147,7 +212,8 @@ class CompareSpectraWidget(PluginWidget):
         def work(report):
             rows, bases, notes = [], [], []
             for j, (lay, fr, b, u, group, signal) in enumerate(jobs):
-                report(j, len(jobs), lay.name)
+                name = curve_name(lay, fr.label)
+                report(j, len(jobs), name)
                 with COLLECTOR.collect() as caught:
                     if b is None:
                         b = compute_basis(
@@ -155,17 +221,17 @@ class CompareSpectraWidget(PluginWidget):
                             L_max,
                             cache=True,
                             warn_resolution=False,
-                            progress=report.sub(j, len(jobs), lay.name),
+                            progress=report.sub(j, len(jobs), name),
                             **report.core_options(compute_basis),
                         )
                     s = compute_spectrum(b, u)
-                notes.append((lay.name, caught))
+                notes.append((name, caught))
                 bases.append((lay, fr, b))
                 rows.append(
                     pd.DataFrame(
                         {
                             "group": group,
-                            "name": lay.name,
+                            "name": name,
                             "signal": signal,
                             "level": s.levels,
                             "density": s.density,
@@ -190,6 +256,7 @@ class CompareSpectraWidget(PluginWidget):
                 self.translate_warning,
             )
             self.set_table(pd.concat(rows, ignore_index=True))
+            self.show_plot(self.canvas)
             n_groups = self.table["group"].nunique()
             how = "" if used == "layer" else f", grouped by {used} ({n_groups} groups)"
             return f"{len(jobs)} surfaces{how}"
@@ -213,7 +280,7 @@ class CompareSpectraWidget(PluginWidget):
         if "signal" not in self.table or not len(self.table):
             return None
         names = self.table["signal"].dropna().astype(str).unique()
-        return names[0] if len(names) == 1 else None
+        return str(names[0]) if len(names) == 1 else None
 
     def plot(self) -> None:
         """Draw the table: mean density per group with its band, legend beside the axes."""
@@ -224,16 +291,24 @@ class CompareSpectraWidget(PluginWidget):
         groups = [str(g) for g in self.table["group"].unique()] if len(self.table) else []
         cols = 2 if len(groups) > 4 and max(len(g) for g in groups) <= 10 else 1
         rows = -(-(len(groups) + 1) // cols) + 1  # a dotted-tail entry, the title
-        ax = panel_axes(fig, export, below_px=0 if export else 14 * rows + 18)
+        # the plot area is wide: the legend goes right of the axes when there is room
+        wide = export or fig.get_size_inches()[0] * fig.dpi >= 560
+        right = 12 if export or not wide else 200
+        ax = panel_axes(fig, export, below_px=0 if wide else 14 * rows + 18, right_px=right)
+        signal = self.signal_title()
         plot_spectra_table(
             ax,
             self.table,
             band="sd",
             unresolved="tail",
-            legend="outside" if export else "below",
-            signal=self.signal_title(),
-            legend_columns=cols,
+            legend="outside" if wide else "below",
+            signal=signal,
+            legend_columns=1 if wide else cols,
         )
+        if len(self.table):
+            n = self.table["name"].nunique()
+            what = f"signal '{signal}'" if signal else "signals as in the legend"
+            ax.set_title(f"{what}: {n} spectra", fontsize=9)
 
     # -- files ------------------------------------------------------------------------------
     def load_table(self, path: str | os.PathLike) -> None:

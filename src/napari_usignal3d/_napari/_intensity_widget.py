@@ -1,4 +1,10 @@
-"""Dock widget: a Surface + an Image channel -> a named per-vertex signal; manage the signals."""
+"""Dock widget: a Surface + an Image channel -> a named per-vertex signal; manage the signals.
+
+The cell mask defaults to the one the surface was made from (the Labels layer and label of
+mask mode, each object's own label for a layer of many objects, or the mask layer "Cell
+surface from image" added); without a mask the dock warns that voxels outside the cell count.
+Each signal records how it was measured (image, mask, convention, radius, background).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +17,8 @@ from qtpy.QtCore import Qt
 from qtpy.QtWidgets import QHBoxLayout, QWidget
 
 from napari_usignal3d._napari import _layers as L
-from napari_usignal3d._napari._base import PluginWidget, ask, world_offset
+from napari_usignal3d._napari._base import PluginWidget, VoxelSize, ask, world_offset
+from napari_usignal3d._napari._labels_run import LabelIds
 from napari_usignal3d.imaging.intensity import (
     BACKGROUND_MODES,
     INTENSITY_CONVENTIONS,
@@ -25,17 +32,35 @@ if TYPE_CHECKING:
     import napari
 
 
+#: the mask-label choice "each object of a many-object layer with its own label"
+OWN = "own"
+NO_MASK = (
+    "no 'cell mask': the voxels outside the cell within 'sampling radius (um)' of a vertex"
+    " count in its value (the background around the cell); choose the mask the surface was"
+    " made from in 'cell mask'"
+)
+
+
 class MeasureIntensityWidget(PluginWidget):
     """Surface + Image (any channel) -> a named per-vertex signal on the Surface layer."""
 
     title = "Measure intensity"
     run_text = "Measure"
+    run_tip = (
+        "Measure 'image (channel)' around every vertex of 'surface' (inside 'cell mask') and"
+        " store it as a signal named 'signal name' on the surface."
+    )
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
         self.surface = self._layer_combo(Surface, "surface")
         self.image = self._layer_combo(Image, "image (channel)")
+        self.voxel = VoxelSize()
         self.mask = self._layer_combo(Labels, "cell mask", nullable=True)
+        self._ids = LabelIds(on_change=lambda: self.mask_label.reset_choices())
+        self.mask_label = ComboBox(label="mask label", choices=self._mask_label_choices)
+        self._mask_picked = False  # the user chose the mask for this surface
+        self._setting_mask = False
         self.radius = FloatSpinBox(
             label="sampling radius (um)", value=1.0, min=0.01, max=50.0, step=0.1
         )
@@ -52,7 +77,16 @@ class MeasureIntensityWidget(PluginWidget):
         self.signal_name = LineEdit(label="signal name", value="")
         self.time_points = ComboBox(label="time points", choices=["current", "all"])
         self.form.extend(
-            [self.surface, self.image, self.mask, self.radius, self.signal_name, self.time_points]
+            [
+                self.surface,
+                self.image,
+                *self.voxel.widgets,
+                self.mask,
+                self.mask_label,
+                self.radius,
+                self.signal_name,
+                self.time_points,
+            ]
         )
         self.add_section(
             "Options",
@@ -86,10 +120,21 @@ class MeasureIntensityWidget(PluginWidget):
         )
         self.tip(
             self.mask,
-            "The cell mask (e.g. the one 'Cell surface from image' added).",
+            "The cell mask; it defaults to the mask the surface was made from.",
             source=src,
             param="mask",
         )
+        self.tip(
+            self.mask_label,
+            "Which voxels of 'cell mask' are the cell: every label above 0 (a binary mask),"
+            " one label, or, for a layer of many objects, each object's own label.",
+        )
+        self.tip(
+            self.voxel.field,
+            "The image's voxel size in micrometres (z, y, x), from its layer scale; a typed"
+            " size becomes the layer's scale.",
+        )
+        self.tip(self.voxel.warning, "Shown when the voxel size is 1: no calibration.")
         self.tip(self.radius, "(micrometres)", source=src, param="sampling_radius_um")
         self._choice_tips()
         self.tip(self.normalize, "", source=src, param="normalize")
@@ -101,6 +146,11 @@ class MeasureIntensityWidget(PluginWidget):
         self.tip(self.delete_button, "Remove the chosen signal from the surface (asks first).")
         self.visible_time_points()
         self.surface.changed.connect(self.visible_time_points)
+        self.surface.changed.connect(self._on_surface)
+        self.image.changed.connect(lambda *_: self.voxel.follow(self.image.value))
+        self.mask.changed.connect(self._on_mask)
+        self.voxel.follow(self.image.value)
+        self._on_surface()
 
     def _choice_tips(self) -> None:
         """Tooltips naming what each convention, background rule and flag does differently."""
@@ -140,11 +190,69 @@ class MeasureIntensityWidget(PluginWidget):
     def gui_names(self) -> dict[str, str]:
         return {
             "sampling_radius_um": "'sampling radius (um)'",
-            "voxel_size_um": "the image layer's scale (voxel size)",
+            "voxel_size_um": "'voxel size (um, z y x)'",
             "background='none'": "background 'none'",
+            "background": "'background'",
             "normalize='none'": "normalise 'none'",
+            "normalize": "'normalise'",
             "positive_only": "'positive voxels only'",
+            "convention": "'convention'",
+            "mask": "'cell mask'",
+            "image": "'image (channel)'",
         }
+
+    # -- the cell mask: the one the surface was made from ------------------------------------
+    def _on_surface(self, *_) -> None:
+        self._mask_picked = False
+        self._default_mask()
+
+    def _on_mask(self, *_) -> None:
+        if not self._setting_mask:
+            self._mask_picked = True
+        self.mask_label.reset_choices()
+        self._default_label()
+
+    def reset_choices(self, event=None) -> None:
+        super().reset_choices(event)
+        self._default_mask()  # the mask layer of a new surface arrives a turn after it
+
+    def _default_mask(self) -> None:
+        surf = self.surface.value
+        if self._mask_picked or surf is None:
+            return
+        name = L.state(surf).get("mask_layer")
+        layer = self.viewer.layers[name] if name in self.viewer.layers else None
+        if layer is not None and not isinstance(layer, Labels):
+            layer = None
+        self._setting_mask = True
+        try:
+            if self.mask.value is not layer and (layer is None or layer in self.mask.choices):
+                self.mask.value = layer
+        finally:
+            self._setting_mask = False
+        self.mask_label.reset_choices()
+        self._default_label()
+
+    def _mask_label_choices(self, widget=None) -> list[tuple[str, object]]:
+        surf, lay = self.surface.value, self.mask.value
+        out: list[tuple[str, object]] = [("every label above 0", None)]
+        if surf is not None and L.is_multi(surf):
+            out.insert(0, ("each object's own label", OWN))
+        if lay is not None:
+            ids = self._ids.of(lay)
+            if len(ids) > 1:
+                out += [(f"label {k}", int(k)) for k in ids]
+        return out
+
+    def _default_label(self) -> None:
+        surf = self.surface.value
+        want = None
+        if surf is not None and L.is_multi(surf):
+            want = OWN
+        elif surf is not None and L.state(surf).get("label") is not None:
+            want = int(L.state(surf)["label"])
+        if want in [c for c in self.mask_label.choices]:
+            self.mask_label.value = want
 
     def _show_signal(self, value=None) -> None:
         lay = self.surface.value
@@ -194,53 +302,79 @@ class MeasureIntensityWidget(PluginWidget):
 
     # -- measuring --------------------------------------------------------------------------
     def run(self) -> None:
-        surf = self._require(self.surface.value, "a Surface layer")
-        image = self._require(self.image.value, "an Image layer")
-        voxel = tuple(float(s) for s in image.scale[-3:])
+        surf = self._require(self.surface.value, "a Surface layer in 'surface'")
+        image = self._require(self.image.value, "an Image layer in 'image (channel)'")
+        if image.ndim not in (3, 4):
+            raise ValueError(f"image {image.name!r} must be (Z, Y, X) or (T, Z, Y, X)")
+        self.voxel.follow(image)
+        voxel = self.voxel.checked(image)
         # surface vertices -> micrometres relative to the image origin
         shift = (np.asarray(surf.scale, float)[-3:], world_offset(surf) - world_offset(image))
-        if L.is_timelapse(surf):
+        if L.is_multi(surf):
+            frames = L.layer_frames(surf, label="all")
+        elif L.is_timelapse(surf):
             fr = L.frames_of(surf)
             cur = L.layer_time(self.viewer, surf)
             ts = sorted(fr) if self.time_points.value == "all" else [cur]
+            frames = [L.layer_frame(surf, t, validate="none") for t in ts]
         else:
-            ts = [None]
-        if image.ndim not in (3, 4):
-            raise ValueError(f"image {image.name!r} must be (Z, Y, X) or (T, Z, Y, X)")
-        frames = [L.layer_frame(surf, t, validate="none") for t in ts]
+            frames = [L.layer_frame(surf, validate="none")]
         img = image.data
         mask_layer = self.mask.value
+        which = self.mask_label.value
+        if which == OWN and not L.is_multi(surf):
+            which = None
         mdata = None if mask_layer is None else mask_layer.data
         opts = self.intensity_options()
         name = self.signal_name.value.strip() or image.name
+        how = {
+            "image": image.name,
+            "voxel_size_um": [float(x) for x in voxel],
+            "mask_layer": None if mask_layer is None else mask_layer.name,
+        }
+
+        def mask_of(fr) -> tuple[np.ndarray | None, str]:
+            if mdata is None:
+                return None, "none (every voxel)"
+            m = np.asarray(mdata if mdata.ndim == 3 else mdata[fr.t or 0])
+            k = fr.label if which == OWN else which
+            if k is None:
+                return m > 0, f"every label above 0 of {mask_layer.name!r}"
+            return m == int(k), f"label {int(k)} of {mask_layer.name!r}"
 
         def work(report):
             out = []
             for i, fr in enumerate(frames):
-                report(i, len(frames), "intensity" if fr.t is None else f"time point {fr.t}")
-                t = fr.t
-                a = np.asarray(img if img.ndim == 3 else img[t or 0])
-                m = (
-                    None
-                    if mdata is None
-                    else np.asarray(mdata if mdata.ndim == 3 else mdata[t or 0]) > 0
-                )
+                what = "intensity" if fr.t is None else f"time point {fr.t}"
+                report(i, len(frames), what if fr.label is None else f"label {fr.label}")
+                a = np.asarray(img if img.ndim == 3 else img[fr.t or 0])
+                m, text = mask_of(fr)
                 mesh = Mesh(fr.mesh.vertices * shift[0] + shift[1], fr.mesh.faces, validate="none")
                 res = measure_intensity_result(a, mesh, m, voxel_size_um=voxel, **opts)
-                out.append((fr, res.values, res.info))
+                out.append((fr, res.values, {**res.info.to_dict(), **how, "mask": text}))
             return out
 
         self.task.start(
-            work, lambda out: self._store(surf, name, out), desc="intensity", total=len(frames)
+            work,
+            lambda out: self._store(surf, name, out, masked=mask_layer is not None),
+            desc="intensity",
+            total=len(frames),
         )
 
-    def _store(self, surf, name: str, out) -> str:
+    def _store(self, surf, name: str, out, *, masked: bool = True) -> str:
+        import warnings
+
+        from napari_usignal3d.warning_types import USignal3DWarning
+
         # unreached vertices: the core's own warning, shown as a notification by the runner
         how = L.state(surf).setdefault("intensity", {})
         for fr, values, info in out:
-            rows = None if fr.t is None else fr.vertex_slice
+            rows = None if fr.t is None and fr.label is None else fr.vertex_slice
             L.set_signal(surf, name, np.asarray(values, float), rows=rows)
-            how.setdefault(name, {})[-1 if fr.t is None else fr.t] = info.to_dict()
+            key = fr.label if fr.label is not None else (-1 if fr.t is None else fr.t)
+            how.setdefault(name, {})[key] = info
         self.shown.user_picked = False
         self.shown.reset_choices()  # follows the new signal, which the surface shows now
+        if not masked:
+            warnings.warn(NO_MASK, USignal3DWarning, stacklevel=1)
         return f"signal {name!r} stored on {surf.name!r}"

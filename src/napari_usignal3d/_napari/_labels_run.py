@@ -5,9 +5,11 @@
   the first object along the ray) for the chooser.
 - :func:`start_all_labels`: every label through :func:`napari_usignal3d.analyze_labels` in the
   widget's task runner (a child process; progress per label; Cancel stops it), then one
-  Surface layer per object named after its label (``nuclei label 7``), each with its measured
-  signal, basis and spectrum (the Harmonics dock shows them without recomputing), a row in the
-  Results table, and the labels left out kept with their reason.
+  Surface layer holding every object (``nuclei: 20 surfaces``; a per-vertex ``label`` feature
+  says which object a vertex belongs to), each object with its measured signal, basis and
+  spectrum (the Harmonics dock shows them without recomputing) and a row in the Results
+  table; the labels left out are kept with their reason.  One layer, so that 500 nuclei add
+  as fast as one.
 """
 
 from __future__ import annotations
@@ -29,10 +31,8 @@ if TYPE_CHECKING:
 ALL = "all"
 #: the chooser's text for "no label chosen yet" (its value is None)
 ASK_TEXT = "(choose a label, or all)"
-# surfaces added to the viewer per turn of the event loop: napari's own work for a new
-# layer (its controls, the layer list, the vispy node) is ~0.1 s on a 2-core machine
-_LAYERS_PER_TURN = 1
-# and a pause between those turns, for input events and napari's own timers
+# a pause between the turns that add the layer, select it and fill the table, for input
+# events and napari's own timers
 _TURN_GAP_MS = 30
 
 
@@ -182,6 +182,12 @@ def label_layer_name(labels: Labels, label: int, t: int | None = None) -> str:
     return name if t is None else f"{name} t={t}"
 
 
+def objects_layer_name(labels: Labels, n: int, t: int | None = None) -> str:
+    """``"nuclei: 20 surfaces"`` (``"nuclei: 20 surfaces t=2"`` for a time point)."""
+    name = f"{labels.name}: {n} surface{'s' if n != 1 else ''}"
+    return name if t is None else f"{name} t={t}"
+
+
 def add_label_layers(
     widget: SurfaceFromImageWidget,
     image: Image,
@@ -191,30 +197,22 @@ def add_label_layers(
     *,
     done: Callable[[list], str | None] | None = None,
 ) -> str:
-    """One Surface layer per analysed label, made and added one per turn of the event loop
-    (napari spends ~0.1 s on each new layer), then the Results table (opened if needed)
-    lists them and the labels left out."""
+    """One Surface layer holding every analysed label (an object each, a per-vertex ``label``
+    feature), added at once; the Labels layer is hidden; then the Results table (opened if
+    needed) lists the objects and the labels left out."""
     from napari_usignal3d._napari._results_widget import results_table, store_skipped
 
-    store_skipped(labels, res.skipped, image.name)
-    items = list(res.results.items())
-    clim = _common_limits([r.intensities[image.name] for _, r in items])
-    widget.label_layers = []
     viewer = widget.viewer
+    layer = objects_layer(image, labels, res, t) if res.results else None
+    store_skipped(layer if layer is not None else labels, res.skipped, image.name)
+    widget.label_layers = [] if layer is None else [layer]
+    if layer is not None:
+        viewer.add_layer(layer)
+        labels.visible = False  # the surfaces, not the painted labels over them
 
-    def add_some(start: int) -> None:
-        for k, r in items[start : start + _LAYERS_PER_TURN]:
-            layer = _label_layer(image, labels, k, r, t, res.parameters, clim)
-            viewer.add_layer(layer)
-            widget.label_layers.append(layer)
-        if start + _LAYERS_PER_TURN < len(items):
-            widget.later(lambda: add_some(start + _LAYERS_PER_TURN), _TURN_GAP_MS)
-        else:  # each its own turn: a selection swaps napari's layer controls (~0.2 s)
-            widget.later(select, _TURN_GAP_MS)
-
-    def select() -> None:
-        if widget.label_layers:
-            viewer.layers.selection.active = widget.label_layers[0]
+    def select() -> None:  # its own turn: a selection swaps napari's layer controls (~0.2 s)
+        if layer is not None and layer in viewer.layers:
+            viewer.layers.selection.active = layer
         widget.later(finish, _TURN_GAP_MS)
 
     def finish() -> None:
@@ -225,39 +223,75 @@ def add_label_layers(
         if extra:
             widget._set_status(extra)
 
-    add_some(0)
+    widget.later(select, _TURN_GAP_MS)
     return _summary(res)
 
 
-def _label_layer(image, labels, k: int, r, t, parameters: dict, clim):
-    """The Surface layer of label ``k``: its signal, basis, spectra and result row."""
-    from napari.layers import Layer
+def objects_layer(image, labels, res: LabelsAnalysis, t: int | None = None):
+    """The Surface layer of every label of ``res``: each object's mesh, signal, basis,
+    spectra and result row, and where it came from (image, Labels layer, voxel size, ...)."""
+    import pandas as pd
+    from napari.layers import Surface
 
     from napari_usignal3d._napari._base import world_offset
 
-    info = {key: v for key, v in r.info["surface"].items() if key != "segmentation"}
-    data, kw, _ = L.surface_layer_data(
-        r.mesh,
-        name=label_layer_name(labels, k, t),
-        translate=world_offset(image),
-        metadata={
-            "source_image": image.name,
-            "labels_layer": labels.name,
-            "label": int(k),
-            "parameters": parameters,
-            "surface_info": {-1: info},
+    items = res.results
+    channel = image.name
+    v, f, table, labs = L.stack_objects({k: r.mesh for k, r in items.items()})
+    values = np.concatenate([np.asarray(r.intensities[channel], float) for r in items.values()])
+    voxel = [float(x) for x in image.scale[-3:]]
+    meta = {
+        "basis": {},
+        "spectra": {},
+        "signal": channel,
+        "objects": table,
+        "source_image": image.name,
+        "labels_layer": labels.name,
+        "mask_layer": labels.name,
+        "voxel_size_um": voxel,
+        "parameters": dict(res.parameters),
+        "surface_info": {
+            k: {key: x for key, x in r.info["surface"].items() if key != "segmentation"}
+            for k, r in items.items()
         },
-    )
+        "intensity": {
+            channel: {
+                k: {
+                    **r.info["intensity"][channel],
+                    "mask": f"label {k} of {labels.name!r}",
+                    "image": channel,
+                }
+                for k, r in items.items()
+            }
+        },
+    }
+    if t is not None:
+        meta["time_point"] = int(t)
+    kw = {}
+    clim = _common_limits([r.intensities[channel] for r in items.values()])
     if clim is not None:
         kw["contrast_limits"] = clim
-    layer = Layer.create(data, kw, "surface")
-    fr = L.layer_frame(layer, validate="none")
-    b = r.basis
-    L.store_basis(layer, fr, b, requested=parameters.get("laplacian", "cotan"))
+    layer = Surface(
+        (v, f, values),
+        name=objects_layer_name(labels, len(items), t),
+        colormap="viridis",
+        translate=world_offset(image),
+        features=pd.DataFrame({channel: values, L.LABEL: labs}),
+        metadata={L.META: meta},
+        **kw,
+    )
+    lap = res.parameters.get("laplacian", "cotan")
     spectra = L.state(layer)["spectra"]
-    for name, s in r.spectra.items():  # the Harmonics dock's cache keys
-        spectra[(name, None, b.mesh_hash, b.laplacian, b.max_level)] = s
-    L.set_result_row(layer, r.row())
+    for k, r in items.items():
+        fr = L.object_frame(layer, k)
+        b = r.basis
+        L.store_basis(layer, fr, b, requested=lap)
+        for name, s in r.spectra.items():  # the Harmonics dock's cache keys
+            spectra[(name, None, b.mesh_hash, b.laplacian, b.max_level)] = s
+        row = r.row()
+        if t is not None:
+            row["t"] = int(t)
+        L.set_result_row(layer, row, None, k)
     return layer
 
 

@@ -20,6 +20,10 @@ class MapSignalWidget(PluginWidget):
 
     title = "Map signal to another cell"
     run_text = "Map"
+    run_tip = (
+        "Carry 'source signal' from 'source surface' onto 'target surface' (orbifold Tutte"
+        " map of the two genus-0 surfaces) as a new signal there."
+    )
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
@@ -47,8 +51,8 @@ class MapSignalWidget(PluginWidget):
         )
 
     def run(self) -> None:
-        src = self._require(self.source.value, "a source Surface layer")
-        tgt = self._require(self.target.value, "a target Surface layer")
+        src = self._require(self.source.value, "a Surface layer in 'source surface'")
+        tgt = self._require(self.target.value, "a Surface layer in 'target surface'")
         if src is tgt:
             raise ValueError("source and target are the same layer; pick another target")
         fs = L.layer_frame(src, L.layer_time(self.viewer, src), validate="none")
@@ -63,7 +67,7 @@ class MapSignalWidget(PluginWidget):
 
         def done(res):
             values = res
-            rows = None if ft.t is None else ft.vertex_slice
+            rows = None if ft.t is None and ft.label is None else ft.vertex_slice
             L.set_signal(tgt, name, np.asarray(values, float), rows=rows)
             return f"signal {name!r} mapped onto {tgt.name!r}"
 

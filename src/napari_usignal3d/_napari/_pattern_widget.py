@@ -21,6 +21,7 @@ class SyntheticPatternWidget(PluginWidget):
 
     title = "Synthetic pattern"
     run_text = "Paint"
+    run_tip = "Paint the polka dots on 'surface' (each object of a layer of many) as a new signal."
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
@@ -51,8 +52,10 @@ class SyntheticPatternWidget(PluginWidget):
         )
 
     def run(self) -> None:
-        surf = self._require(self.surface.value, "a Surface layer")
-        fr = L.layer_frame(surf, L.layer_time(self.viewer, surf), validate="none")
+        surf = self._require(self.surface.value, "a Surface layer in 'surface'")
+        frames = L.layer_frames(
+            surf, L.layer_time(self.viewer, surf), label="all" if L.is_multi(surf) else None
+        )
         kw = {
             "n_dots": int(self.n_dots.value),
             "area_fraction": float(self.area_fraction.value),
@@ -64,12 +67,17 @@ class SyntheticPatternWidget(PluginWidget):
         name = f"dots{kw['n_dots']}_{kw['placement']}_{kw['edge']}"
 
         def work(report):
-            report(0, 1)
-            return polka_dots(fr.mesh, **kw)
+            out = []
+            for j, fr in enumerate(frames):
+                report(j, len(frames))
+                out.append((fr, polka_dots(fr.mesh, **kw)))
+            return out
 
-        def done(values):
-            rows = None if fr.t is None else fr.vertex_slice
-            L.set_signal(surf, name, np.asarray(values, float), rows=rows)
+        def done(out):
+            for fr, values in out:
+                whole = fr.t is None and fr.label is None
+                rows = None if whole else fr.vertex_slice
+                L.set_signal(surf, name, np.asarray(values, float), rows=rows)
             return f"signal {name!r} painted on {surf.name!r}"
 
-        self.task.start(work, done, desc="polka dots", total=1)
+        self.task.start(work, done, desc="polka dots", total=len(frames))

@@ -1,4 +1,8 @@
-"""Dock widget: band-pass reconstruction of a signal -> a new Surface layer; error-ratio curve."""
+"""Dock widget: band-pass reconstruction of a signal -> a new Surface layer; error-ratio curve.
+
+On a layer holding many objects it reconstructs the chosen object (a new layer of it) or
+every object (a new layer of them all).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,12 @@ from magicgui.widgets import ComboBox, SpinBox
 from napari.layers import Surface
 
 from napari_usignal3d._napari import _layers as L
-from napari_usignal3d._napari._base import LAPLACIAN_CHOICES, LAPLACIAN_TIP, PluginWidget
+from napari_usignal3d._napari._base import (
+    LAPLACIAN_CHOICES,
+    LAPLACIAN_TIP,
+    ObjectCombo,
+    PluginWidget,
+)
 from napari_usignal3d._napari._canvas import ThemedCanvas, panel_axes
 from napari_usignal3d.harmonics.basis import compute_basis
 from napari_usignal3d.harmonics.spectra import reconstruct, reconstruction_error
@@ -35,19 +44,29 @@ class ReconstructWidget(PluginWidget):
 
     title = "Reconstruct / filter"
     run_text = "Reconstruct"
+    run_tip = (
+        "Rebuild 'signal' from the levels the filter keeps (low-pass, high-pass or band) as"
+        " a new Surface layer, and plot the reconstruction error ratio."
+    )
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
         self.surface = self._layer_combo(Surface, "surface")
+        self.object = ObjectCombo(self.surface)
         self.signal = self._signal_combo(self.surface)
         self.kind = ComboBox(label="filter", choices=["low-pass", "high-pass", "band"])
         self.low = SpinBox(label="low level", value=1, min=0, max=150)
         self.high = SpinBox(label="high level", value=10, min=0, max=150)
         self.max_level = SpinBox(label="basis max level (if not cached)", value=20, min=1, max=150)
         self.laplacian = ComboBox(label="Laplacian", choices=LAPLACIAN_CHOICES, value="cotan")
-        self.form.extend([self.surface, self.signal, self.kind, self.low, self.high])
+        self.form.extend([self.surface, self.object, self.signal, self.kind, self.low, self.high])
         self.add_section("Options", [self.max_level, self.laplacian], collapsed=True)
         self.tip(self.surface, "The Surface layer whose signal is filtered.")
+        self.tip(
+            self.object,
+            "The object of a layer of many (all labels): the one chosen (Results table row,"
+            " click), or every object.",
+        )
         self.tip(
             self.signal,
             "The signal to filter (it follows the one the layer shows until you pick one).",
@@ -71,7 +90,9 @@ class ReconstructWidget(PluginWidget):
         self._update_visibility()
         self.canvas = ThemedCanvas(napari_viewer, name="error_ratio")
         self.canvas.painter = self._paint_error
-        self.add_body(self.canvas, stretch=1)
+        self.add_plot(
+            "Reconstruction error", self.canvas, "error ratio of the reconstruction from k modes"
+        )
         self.result_layer = None
         self.error_ratio = None
         self._plot_info: tuple | None = None
@@ -84,64 +105,102 @@ class ReconstructWidget(PluginWidget):
         """The (lo, hi) level range of the chosen filter, clipped to ``max_level``."""
         return _filter_levels(self.kind.value, int(self.low.value), int(self.high.value), max_level)
 
+    def gui_names(self) -> dict[str, str]:
+        return {"max_level": "'basis max level'", "levels": "'low level' / 'high level'"}
+
     def run(self) -> None:
-        surf = self._require(self.surface.value, "a Surface layer")
-        fr = L.layer_frame(surf, L.layer_time(self.viewer, surf), validate="none")
+        surf = self._require(self.surface.value, "a Surface layer in 'surface'")
         lap = self.laplacian.value
         kind, lo, hi = self.kind.value, int(self.low.value), int(self.high.value)
         _filter_levels(kind, lo, hi, 10**6)  # reject a bad band before any work
         need = hi if kind != "high-pass" else max(lo, 1)
-        cached = L.best_basis(surf, fr)
-        # "auto" stands for what it chose on this mesh before (None: not known yet)
-        concrete = L.resolved_laplacian(surf, fr, lap) or lap
-        if cached is not None and (cached.laplacian != concrete or cached.max_level < need):
-            cached = L.cached_basis(surf, fr, lap, need)
+        label = self.object.value if L.is_multi(surf) else None
+        frames = L.layer_frames(surf, L.layer_time(self.viewer, surf), label=label)
         sig = self._signal_name(self.signal.value)
-        u = L.get_signal(surf, sig)[fr.vertex_slice]
         want = max(int(self.max_level.value), need)
         name = sig or L.state(surf).get("signal") or "values"
+        jobs = []
+        for fr in frames:
+            cached = L.best_basis(surf, fr)
+            # "auto" stands for what it chose on this mesh before (None: not known yet)
+            concrete = L.resolved_laplacian(surf, fr, lap) or lap
+            if cached is not None and (cached.laplacian != concrete or cached.max_level < need):
+                cached = L.cached_basis(surf, fr, lap, need)
+            jobs.append((fr, cached, L.get_signal(surf, sig)[fr.vertex_slice]))
 
         def work(report):
-            b = cached
-            if b is None:
-                b = compute_basis(
-                    fr.mesh,
-                    want,
-                    lap,
-                    cache=True,
-                    warn_resolution=False,
-                    progress=lambda d, t: report(d, t + 1, "basis"),
-                    **report.core_options(compute_basis),
-                )
-            levels = _filter_levels(kind, lo, hi, b.max_level)
-            rec = reconstruct(b, u, levels)
-            report(b.max_level + 1, b.max_level + 2, "error ratio")
-            # sum |u|: the same as eq. 4 for intensities, and defined for signed signals
-            err = reconstruction_error(b, u, denominator="abs") if np.any(u) else None
-            report.check()
-            return b, levels, rec, err
+            out = []
+            for j, (fr, cached, u) in enumerate(jobs):
+                b = cached
+                if b is None:
+                    b = compute_basis(
+                        fr.mesh,
+                        want,
+                        lap,
+                        cache=True,
+                        warn_resolution=False,
+                        progress=report.sub(j, len(jobs), "basis"),
+                        **report.core_options(compute_basis),
+                    )
+                levels = _filter_levels(kind, lo, hi, b.max_level)
+                rec = reconstruct(b, u, levels)
+                report(j, len(jobs), "error ratio")
+                # sum |u|: the same as eq. 4 for intensities, and defined for signed signals
+                err = reconstruction_error(b, u, denominator="abs") if np.any(u) else None
+                report.check()
+                out.append((fr, b, levels, rec, err))
+            return out
 
         self.task.start(
-            work, lambda res: self._show(surf, fr, name, *res, laplacian=lap), desc="reconstruct"
+            work,
+            lambda out: self._show(surf, name, out, laplacian=lap),
+            desc="reconstruct",
+            total=len(jobs),
         )
 
-    def _show(self, surf, fr, name, b, levels, rec, err, *, laplacian: str = "cotan") -> None:
-        L.store_basis(surf, fr, b, requested=laplacian)
-        lo, hi = levels
-        verts = L.frame_vertices_for_display(fr)
-        mesh = Mesh(fr.mesh.vertices, fr.mesh.faces, {f"{name} L{lo}-{hi}": rec}, validate="none")
-        data, kw, _ = L.surface_layer_data(
-            mesh, name=f"{surf.name} {name} L{lo}-{hi}", colormap=surf.colormap.name
-        )
-        lay = self.viewer.add_surface(
-            (verts, data[1], data[2]), scale=surf.scale, translate=surf.translate, **kw
-        )
+    def _show(self, surf, name, out, *, laplacian: str = "cotan") -> None:
+        for fr, b, *_ in out:
+            L.store_basis(surf, fr, b, requested=laplacian)
+        lo, hi = out[0][2]
+        signal = f"{name} L{lo}-{hi}"
+        if len(out) == 1 and out[0][0].label is None:
+            fr, rec = out[0][0], out[0][3]
+            verts = L.frame_vertices_for_display(fr)
+            mesh = Mesh(fr.mesh.vertices, fr.mesh.faces, {signal: rec}, validate="none")
+            data, kw, _ = L.surface_layer_data(
+                mesh, name=f"{surf.name} {signal}", colormap=surf.colormap.name
+            )
+            lay = self.viewer.add_surface(
+                (verts, data[1], data[2]), scale=surf.scale, translate=surf.translate, **kw
+            )
+        else:
+            lay = self._objects_layer(surf, signal, out)
         lay.metadata[L.META].update({"reconstructed_from": surf.name, "levels": (lo, hi)})
         self.result_layer = lay
-        self.error_ratio = err
+        errs = [err for *_, err in out if err is not None]
+        self.error_ratio = errs[0] if len(errs) == 1 else (errs or None)
         self._plot_info = (name, lo, hi)
         self.viewer.layers.selection.active = lay
         self.later(self.canvas.paint)  # after the new layer's frame, not in the same stall
+        self.later(lambda: self.show_plot(self.canvas))
+
+    def _objects_layer(self, surf, signal: str, out):
+        """A layer of the reconstructed objects (each object's rows of the reconstruction)."""
+        from napari_usignal3d._napari._labels_run import _common_limits
+
+        meshes = {fr.label: fr.mesh for fr, *_ in out}
+        v, f, table, labs = L.stack_objects(meshes)
+        values = np.concatenate([rec for *_, rec, _ in out])
+        data, kw, _ = L.surface_layer_data(
+            Mesh(v, f, {signal: values, L.LABEL: labs.astype(float)}, validate="none"),
+            name=f"{surf.name} {signal}" + ("" if len(out) > 1 else f" (label {out[0][0].label})"),
+            colormap=surf.colormap.name,
+            metadata={"objects": table, "labels_layer": L.state(surf).get("labels_layer")},
+        )
+        lim = _common_limits([rec for *_, rec, _ in out])
+        if lim is not None:
+            kw["contrast_limits"] = lim
+        return self.viewer.add_surface(data, scale=surf.scale, translate=surf.translate, **kw)
 
     def _paint_error(self, fig, colours, export: bool) -> None:
         if self._plot_info is None:
@@ -152,5 +211,13 @@ class ReconstructWidget(PluginWidget):
         if err is None:
             plot_no_signal(ax, f"no signal: '{name}' is zero on this surface")
             return
-        plot_error_ratio(ax, err, mark_levels=sorted({lo, hi} - {0}) or (1,))
+        marks = sorted({lo, hi} - {0}) or (1,)
+        if isinstance(err, list):  # every object: each curve thin, their mean marked
+            n = min(len(e) for e in err)
+            for e in err:
+                ax.plot(np.arange(1, n + 1), e[:n], color="0.6", lw=0.5)
+            plot_error_ratio(ax, np.mean([e[:n] for e in err], axis=0), mark_levels=marks)
+            ax.set_title(f"{name}: error ratio, {len(err)} objects (mean bold)", fontsize=9)
+            return
+        plot_error_ratio(ax, err, mark_levels=marks)
         ax.set_title(f"{name}: reconstruction error ratio", fontsize=9)

@@ -14,6 +14,7 @@ from napari_usignal3d._napari._base import (
     LAPLACIAN_CHOICES,
     LAPLACIAN_TIP,
     PluginWidget,
+    VoxelSize,
     ask,
     world_offset,
 )
@@ -107,10 +108,11 @@ def start_refine(
     from napari_usignal3d.harmonics.resolution import estimate_resolution
     from napari_usignal3d.mesh.container import Mesh
 
-    if L.is_timelapse(layer):
+    if L.is_timelapse(layer) or L.is_multi(layer):
+        what = "a time-lapse surface" if L.is_timelapse(layer) else "a layer of many objects"
         raise ValueError(
-            f"{layer.name!r} is a time-lapse surface: 'Refine mesh' works on a 3D surface;"
-            " make the surface again with a larger 'decimate to (vertices)'"
+            f"{layer.name!r} is {what}: 'Refine mesh' works on one 3D surface;"
+            " make the surfaces again with a larger 'decimate to (vertices)'"
         )
     fr = L.layer_frame(layer, validate="none")
     target = int(target_vertices)
@@ -137,9 +139,8 @@ def start_refine(
 
     def add(new: Mesh):
         shown = L.state(layer).get("signal")
-        md = {
-            k: v for k, v in L.state(layer).items() if k in ("source_image", "parameters", "group")
-        }
+        keep = ("source_image", "parameters", "group", "condition", "mask_layer", "label")
+        md = {k: v for k, v in L.state(layer).items() if k in (*keep, "voxel_size_um")}
         md["refined_from"] = layer.name
         data, kw, _ = L.surface_layer_data(
             new,
@@ -164,11 +165,16 @@ class SurfaceFromImageWidget(PluginWidget):
 
     title = "Cell surface from image"
     run_text = "Make surface"
+    run_tip = (
+        "Segment 'image' and mesh the cell (or, in mask mode, the chosen label or all labels)"
+        " as a closed surface in micrometres: a new Surface layer."
+    )
     mask: ComboBox  # type: ignore[assignment]  # the form's field, not QWidget.mask()
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
         self.image = self._layer_combo(Image, "image")
+        self.voxel = VoxelSize()
         self.mask = self._layer_combo(Labels, "mask (Labels)", nullable=True)
         self._label_fields()
         self.mode = ComboBox(
@@ -201,6 +207,7 @@ class SurfaceFromImageWidget(PluginWidget):
         self.form.extend(
             [
                 self.image,
+                *self.voxel.widgets,
                 self.mode,
                 self.threshold,
                 self.threshold_hint,
@@ -285,6 +292,12 @@ class SurfaceFromImageWidget(PluginWidget):
             " its layer scale is the voxel size in micrometres.",
         )
         self.tip(
+            self.voxel.field,
+            "The image's voxel size in micrometres (z, y, x), from its layer scale; areas,"
+            " volumes and radii follow it. A typed size becomes the layer's scale.",
+        )
+        self.tip(self.voxel.warning, "Shown when the voxel size is 1: no calibration.")
+        self.tip(
             self.mode,
             "otsu: global Otsu threshold; two_level: u-shape3D's inside + cell images;"
             " threshold: your value; mask: a Labels layer.",
@@ -341,11 +354,41 @@ class SurfaceFromImageWidget(PluginWidget):
             "smoothing_sigma_px=1": "'smoothing sigma (px)' = 1",
             "smoothing_sigma_px": "'smoothing sigma (px)'",
             "mask_sigma_px=1": "a smoother mask",
+            "us.refine_mesh": "'Refine mesh' (below)",
             "refine_mesh": "'Refine mesh' (below)",
             "target_vertices": "'decimate to (vertices)'",
             "threshold_scale": "the threshold ('threshold' mode)",
-            "voxel_size_um": "the image layer's scale",
+            "threshold": "'threshold (image units)'",
+            "voxel_size_um": "'voxel size (um, z y x)'",
+            "exclude_border=True": "'leave out objects on the border' on",
+            "exclude_border=False": "'leave out objects on the border' off",
+            "exclude_border": "'leave out objects on the border'",
+            "min_voxels": "'smallest object (voxels)'",
+            "max_level": "'max level L'",
+            "laplacian": "'Laplacian'",
+            "workers": "'worker processes'",
+            "mesh_smoothing_iterations": "'mesh smoothing iterations'",
+            "smoothing_iterations": "'mesh smoothing iterations'",
+            "wiener_w": "'Wiener w'",
+            "rl_iterations": "'Richardson-Lucy iterations'",
+            "deconvolution": "'deconvolution'",
+            "psf": "'PSF'",
+            "mode": "'segmentation'",
+            "mask": "'mask (Labels)'",
+            "label": "'label'",
+            "surface_from_image": "'Make surface'",
+            "us.surface_from_image": "'Make surface'",
         }
+
+    def confirm_uncalibrated(self, image) -> bool:
+        """Ask whether to analyse an image whose voxel size is 1 x 1 x 1 um (True: go on)."""
+        return ask(
+            self,
+            self.title,
+            f"The image {image.name!r} has voxel size 1 x 1 x 1 um: it carries no calibration,"
+            " and areas, volumes and radii would be in voxels, not micrometres.\n\nAnalyse it"
+            " anyway? (No: type its voxel size in 'voxel size (um, z y x)' first.)",
+        )
 
     # -- form logic -------------------------------------------------------------------------
     def _update_visibility(self, *_) -> None:
@@ -370,6 +413,7 @@ class SurfaceFromImageWidget(PluginWidget):
         if self.image.value is not self._hint_for:
             self._hint = None
             self._threshold_set = False
+        self.voxel.follow(self.image.value)
         self._update_visibility()
 
     # -- the label chooser ------------------------------------------------------------------
@@ -488,8 +532,6 @@ class SurfaceFromImageWidget(PluginWidget):
         self.threshold_hint.value = f"range {lo:.6g} .. {hi:.6g}, Otsu {otsu:.6g}"
         self._setting_threshold = True
         try:
-            self.threshold.min = min(lo, 0.0)
-            self.threshold.max = max(hi, 1.0)
             self.threshold.step = float(max((hi - lo) / 200, 1e-6))
             if not self._threshold_set:
                 self.threshold.value = otsu
@@ -525,28 +567,34 @@ class SurfaceFromImageWidget(PluginWidget):
 
     # -- running ----------------------------------------------------------------------------
     def run(self) -> None:
-        image = self._require(self.image.value, "an Image layer")
+        image = self._require(self.image.value, "an Image layer in 'image'")
         if image.rgb:
             raise ValueError(f"image {image.name!r} is RGB; use a single-channel 3D image")
-        voxel = tuple(float(s) for s in image.scale[-3:])
         ts = _time_points(
             image,
             self.time_points.value,
             _current_index(self.viewer, image) if image.ndim == 4 else None,
         )
+        self.voxel.follow(image)
+        if self.voxel.uncalibrated() and not self.confirm_uncalibrated(image):
+            self._set_status("not run: type the voxel size in 'voxel size (um, z y x)'")
+            return
+        voxel = self.voxel.checked(image)
         kw = self.parameters()
         if kw["mode"] == "threshold":
             self._check_threshold(image, kw["threshold"])
         self._params = dict(kw)
         if "deconvolution" in kw:
-            psf = self._require(self.psf.value, "a PSF image layer for deconvolution")
+            psf = self._require(self.psf.value, "a PSF image layer in 'PSF' for deconvolution")
             kw["psf"] = np.asarray(psf.data)
             kw["psf_voxel_size_um"] = tuple(float(x) for x in psf.scale[-3:])
         mask_layer = self.mask.value
         self._label_name = None
         if kw["mode"] == "mask":
             if mask_layer is None:
-                raise ValueError("segmentation 'mask' needs a Labels layer as mask")
+                raise ValueError(
+                    "segmentation 'mask' needs a Labels layer: choose one in 'mask (Labels)'"
+                )
             choice = self._which_labels(mask_layer)
             if choice is None:
                 return
@@ -655,9 +703,13 @@ class SurfaceFromImageWidget(PluginWidget):
                 },
             )
             msg = f"{len(meshes)} time points, {len(v)} vertices in all"
-        layer.metadata[L.META]["source_image"] = image.name
+        st = layer.metadata[L.META]
+        st["source_image"] = image.name
+        st["voxel_size_um"] = [float(x) for x in image.scale[-3:]]
         if "label" in params:
-            layer.metadata[L.META]["label"] = params["label"]
+            st["label"] = params["label"]
+        if params.get("mode") == "mask" and self.mask.value is not None:
+            st["mask_layer"] = self.mask.value.name  # the mask it was made from
         layer.metadata[L.META]["surface_info"] = {
             (-1 if t is None else t): {k: v for k, v in inf.items() if k != "segmentation"}
             for t, inf in infos.items()
@@ -689,13 +741,18 @@ class SurfaceFromImageWidget(PluginWidget):
         )
         index = self.viewer.layers.index(surface) if surface in self.viewer.layers else None
         self.viewer.layers.insert(len(self.viewer.layers) if index is None else index, lab)
+        st = L.state(surface)
+        if "mask_layer" not in st:  # the segmented cell: Measure intensity's cell mask
+            st["mask_layer"] = lab.name
         if surface in self.viewer.layers:  # the surface stays the selected layer
             self.viewer.layers.selection.active = surface
         self.reset_choices()
 
     def _refine_clicked(self, *_) -> None:
         try:
-            layer = self._require(self.refine_surface.value, "a Surface layer to refine")
+            layer = self._require(
+                self.refine_surface.value, "a Surface layer to refine in 'surface'"
+            )
             start_refine(
                 self,
                 layer,

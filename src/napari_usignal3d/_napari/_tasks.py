@@ -139,13 +139,14 @@ def _filters() -> list:
     return warnings.filters  # type: ignore[return-value]
 
 
-def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> None:
+def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> list[str]:
     """Show the collected warnings as one napari warning notification (each text once).
 
     ``translate(w)`` may return a GUI wording (``str``), a ``(message, actions)`` pair for a
     notification with buttons, or None to keep the core's message.  One notification for all
     of a task's warnings: each toast animates over napari's canvas, and every frame of a 3D
-    scene costs ~0.3 s.
+    scene costs ~0.3 s.  The first warning's text follows the title on the first line (a
+    notification shows one line until expanded); returns the texts shown.
     """
     texts: list[str] = []
     actions: list = []
@@ -159,13 +160,14 @@ def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> 
         if text not in texts:
             texts.append(text)
     if not texts:
-        return
-    body = texts[0] if len(texts) == 1 else "\n".join(f"- {t}" for t in texts)
-    sep = " " if len(texts) == 1 else "\n"
+        return texts
+    body = texts[0] if len(texts) == 1 else "\n".join(f"({i}) {t}" for i, t in enumerate(texts, 1))
+    message = f"{title}: {body}"
     if actions:
-        notify(f"{title}:{sep}{body}", "warning", actions=actions)
+        notify(message, "warning", actions=actions)
     else:
-        show_warning(f"{title}:{sep}{body}")
+        show_warning(message)
+    return texts
 
 
 class _PluginNotification(Notification):
@@ -293,6 +295,10 @@ class TaskRunner:
         self.last_done_at: float | None = None  # perf_counter() when the result arrived
         self.last_warnings: list[CaughtWarning] = []
         self.last_thread: threading.Thread | None = None
+        # the dock's GUI wording of an error message, and its box of messages in full
+        self.translate_error: Callable[[str], str] | None = None
+        self.show_messages: Callable[[list[str], str], None] | None = None
+        self.last_error_text: str | None = None
 
     @property
     def running(self) -> bool:
@@ -399,9 +405,13 @@ class TaskRunner:
 
         if caught:
             warned = list(caught)
-            QTimer.singleShot(
-                0, lambda: notify_warnings(self.title, warned, self.translate_warning)
-            )
+
+            def show() -> None:
+                texts = notify_warnings(self.title, warned, self.translate_warning)
+                if texts and self.show_messages is not None:
+                    self.show_messages(texts, "warning")
+
+            QTimer.singleShot(0, show)
 
     def cancel(self) -> None:
         """Drop the running task's result; the core stops at its next progress report."""
@@ -427,8 +437,13 @@ class TaskRunner:
             return
         self.last_error = exc
         msg = str(exc) or type(exc).__name__
+        if self.translate_error is not None:
+            msg = self.translate_error(msg)
+        self.last_error_text = msg
         self._set_status(f"error: {msg.splitlines()[0]}")
         self._set_progress(0, 1, "error")
+        if self.show_messages is not None:
+            self.show_messages([msg], "error")
         show_error(f"{self.title}: {msg}")
 
 

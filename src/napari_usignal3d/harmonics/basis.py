@@ -44,6 +44,7 @@ __all__ = [
     "n_pairs",
     "level_of_index",
     "default_cache_dir",
+    "load_cached_basis",
     "LAPLACIANS",
 ]
 
@@ -535,6 +536,41 @@ def compute_basis(
                 f"could not write the basis cache in {cache_dir}: {exc}", CacheWarning, stacklevel=2
             )
     return basis
+
+
+def load_cached_basis(
+    mesh_hash: str,
+    max_level: int,
+    laplacian: str = "cotan",
+    *,
+    cache: bool | str | os.PathLike = True,
+    dtype=np.float64,
+) -> Basis | None:
+    """The cached basis of the mesh whose :func:`~napari_usignal3d.mesh.container.mesh_hash`
+    is ``mesh_hash``, truncated to ``max_level``, or None; never computes one.
+
+    Parameters
+    ----------
+    mesh_hash : str
+        The cache key of the mesh (``Basis.mesh_hash`` of the basis once computed).
+    max_level : int
+        Levels wanted; an entry with fewer levels gives None.
+    laplacian : {"cotan", "robust"}
+        The Laplacian the basis was computed with.
+    cache : True or path
+        ``True``: :func:`default_cache_dir`; a path: that folder.
+    dtype : numpy dtype
+        Of the cached eigenvectors.
+
+    Returns
+    -------
+    Basis or None
+        A verified entry (its checksum and mesh hash checked), or None if there is none.
+    """
+    folder = default_cache_dir() if cache is True else Path(cache)
+    return _cached_basis(
+        _cache_file(folder, mesh_hash, laplacian, dtype), mesh_hash, int(max_level)
+    )
 
 
 def _cached_basis(f: Path, h: str, max_level: int) -> Basis | None:

@@ -25,9 +25,16 @@ __all__ = [
     "effect_sizes",
     "GroupComparison",
     "compare_groups",
+    "per_level_tests",
+    "small_groups",
+    "MIN_CELLS",
     "PairedComparison",
     "paired_comparison",
 ]
+
+
+#: cells a condition needs for its tests to mean something (fewer: a warning, no p-values drawn)
+MIN_CELLS = 3
 
 
 # -- group comparison -----------------------------------------------------------------------
@@ -189,6 +196,31 @@ def effect_sizes(x: npt.ArrayLike, y: npt.ArrayLike) -> dict[str, float]:
     }
 
 
+def small_groups(counts: dict[str, int]) -> str | None:
+    """The warning text when a condition holds fewer than :data:`MIN_CELLS` cells, else None.
+
+    ``counts`` maps each condition to its number of cells.
+    """
+    few = {c: n for c, n in counts.items() if n < MIN_CELLS}
+    if not few:
+        return None
+    which = ", ".join(f"{c!r} (n={n})" for c, n in few.items())
+    return (
+        f"too few cells for a test: {which}; with fewer than {MIN_CELLS} cells per condition"
+        " no p-value can reach significance and effect sizes are extreme by chance"
+    )
+
+
+def _warn_small(counts: dict[str, int]) -> None:
+    import warnings
+
+    from napari_usignal3d.warning_types import SmallSampleWarning
+
+    text = small_groups(counts)
+    if text:
+        warnings.warn(text, SmallSampleWarning, stacklevel=3)
+
+
 def _cumulative_distance(x: np.ndarray, y: np.ndarray) -> float:
     # largest gap between the cumulative mean curves: a KS distance over levels
     return float(np.max(np.abs(np.cumsum(x.mean(axis=0)) - np.cumsum(y.mean(axis=0)))))
@@ -204,6 +236,7 @@ class GroupComparison:
     ks : scipy KstestResult between the averaged curves (the paper's test)
     curve_test : (statistic, pvalue) of the per-cell permutation test on whole curves
         (largest difference of the cumulative mean curves)
+    per_level : DataFrame of :func:`per_level_tests` (one row per level)
     metrics : DataFrame, one row per summary number: group means/medians, permutation p-value,
         Mann-Whitney p-value and effect sizes
     per_cell : DataFrame of the per-cell summary numbers used
@@ -219,6 +252,17 @@ class GroupComparison:
     per_cell: pd.DataFrame
     n_permutations: int = 0
     info: dict = field(default_factory=dict)
+    per_level: pd.DataFrame | None = None
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Cells per condition."""
+        return {c: g.n for c, g in self.curves.items()}
+
+    @property
+    def small_sample(self) -> str | None:
+        """Why the tests mean little (a condition with fewer than 3 cells), or None."""
+        return small_groups(self.counts)
 
 
 def compare_groups(
@@ -253,12 +297,18 @@ def compare_groups(
     Returns
     -------
     GroupComparison
+
+    Warns
+    -----
+    SmallSampleWarning
+        When a condition holds fewer than 3 cells (the tests are still computed).
     """
     import pandas as pd
 
     a, b = _two_conditions(spectra, a, b, channel)
     pair = (a, b)
     curves = group_curves(spectra, value=value, channel=channel, time=time, conditions=pair)
+    _warn_small({c: g.n for c, g in curves.items()})
     index, levels, E = _cell_matrix(spectra, "energy", channel, time, pair)
     summ = curve_summaries(levels, E)
     per_cell = index.copy()
@@ -296,9 +346,136 @@ def compare_groups(
         n_permutations=n_permutations,
         seed=seed + len(metrics),
     )
+    per_level = _per_level(curves[a], curves[b], n_permutations, seed + len(metrics) + 1)
     return GroupComparison(
-        a, b, value, curves, ks, curve_test, pd.DataFrame(rows), per_cell, n_permutations
+        a,
+        b,
+        value,
+        curves,
+        ks,
+        curve_test,
+        pd.DataFrame(rows),
+        per_cell,
+        n_permutations,
+        per_level=per_level,
     )
+
+
+def _holm(p: np.ndarray) -> np.ndarray:
+    """Holm's step-down adjustment of p-values (family-wise error), in the given order."""
+    p = np.asarray(p, float)
+    order = np.argsort(p)
+    m = len(p)
+    adj = np.maximum.accumulate((m - np.arange(m)) * p[order])
+    out = np.empty(m)
+    out[order] = np.minimum(adj, 1.0)
+    return out
+
+
+def _permutation_columns(x: np.ndarray, y: np.ndarray, n_permutations: int, seed: int):
+    """:func:`permutation_test` of the mean difference for every column of ``x``/``y`` at
+    once (the same relabellings for every column): exact when the relabellings are at most
+    ``n_permutations``, else Monte Carlo."""
+    pooled = np.concatenate([x, y])
+    n, nx = len(pooled), len(x)
+    obs = y.mean(axis=0) - x.mean(axis=0)
+    tol = 1e-12 * np.maximum(1.0, np.abs(obs))
+    total = math.comb(n, nx)
+    exact = total <= n_permutations
+    count = np.zeros(x.shape[1])
+    rng = np.random.default_rng(seed)
+    combos = itertools.combinations(range(n), nx) if exact else None
+    todo = total if exact else int(n_permutations)
+    sums = pooled.sum(axis=0)
+    while todo > 0:
+        step = min(todo, max(1, 2_000_000 // max(n * x.shape[1], 1)))
+        if exact:
+            assert combos is not None
+            idx = np.array(list(itertools.islice(combos, step)), dtype=np.int64).reshape(step, nx)
+        else:
+            idx = np.argsort(rng.random((step, n)), axis=1)[:, :nx]
+        sx = pooled[idx].sum(axis=1)  # (step, L)
+        t = (sums - sx) / (n - nx) - sx / nx
+        count += (np.abs(t) >= np.abs(obs) - tol).sum(axis=0)
+        todo -= step
+    return count / total if exact else (1 + count) / (1 + int(n_permutations))
+
+
+def _per_level(ca: GroupCurves, cb: GroupCurves, n_permutations: int, seed: int):
+    import pandas as pd
+
+    st = _stats()
+    p_perm = _permutation_columns(ca.curves, cb.curves, n_permutations, seed)
+    rows = []
+    for j, level in enumerate(ca.levels):
+        x, y = ca.curves[:, j], cb.curves[:, j]
+        ks = st.ks_2samp(x, y, alternative="two-sided")
+        p = p_perm[j]
+        rows.append(
+            {
+                "level": int(level),
+                f"n_{ca.condition}": len(x),
+                f"n_{cb.condition}": len(y),
+                f"mean_{ca.condition}": float(x.mean()),
+                f"mean_{cb.condition}": float(y.mean()),
+                f"sd_{ca.condition}": float(x.std(ddof=1)) if len(x) > 1 else 0.0,
+                f"sd_{cb.condition}": float(y.std(ddof=1)) if len(y) > 1 else 0.0,
+                "ks_statistic": float(ks.statistic),
+                "p_ks": float(ks.pvalue),
+                "p_permutation": float(p),
+                "cliffs_delta": effect_sizes(x, y)["cliffs_delta"],
+            }
+        )
+    out = pd.DataFrame(rows)
+    out["p_ks_holm"] = _holm(out["p_ks"].to_numpy())
+    out["p_permutation_holm"] = _holm(out["p_permutation"].to_numpy())
+    return out
+
+
+def per_level_tests(
+    spectra: pd.DataFrame,
+    a: str | None = None,
+    b: str | None = None,
+    *,
+    value: str = "density",
+    channel: str | int | None = None,
+    time: int | None = None,
+    n_permutations: int = 9999,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """At every level, the two conditions' per-cell values compared.
+
+    Each level's values (one per cell; a cell's time points averaged unless ``time`` picks
+    one) go through a two-sided two-sample Kolmogorov-Smirnov test and a permutation test
+    of the mean difference, with Cliff's delta and Holm's adjustment over the levels.
+
+    Parameters
+    ----------
+    spectra : DataFrame
+        Tidy spectra table.
+    a, b : str, optional
+        Conditions (default: the two conditions of the table, sorted).
+    value : {"density", "energy"}
+    channel, time : optional
+        See :func:`spectra_matrix`.
+    n_permutations : int
+    seed : int
+
+    Returns
+    -------
+    DataFrame
+        One row per level: ``level, n_<a>, n_<b>, mean_<a>, mean_<b>, sd_<a>, sd_<b>,
+        ks_statistic, p_ks, p_permutation, cliffs_delta, p_ks_holm, p_permutation_holm``.
+
+    Warns
+    -----
+    SmallSampleWarning
+        When a condition holds fewer than 3 cells.
+    """
+    a, b = _two_conditions(spectra, a, b, channel)
+    curves = group_curves(spectra, value=value, channel=channel, time=time, conditions=(a, b))
+    _warn_small({c: g.n for c, g in curves.items()})
+    return _per_level(curves[a], curves[b], n_permutations, seed)
 
 
 def _two_conditions(spectra, a, b, channel):

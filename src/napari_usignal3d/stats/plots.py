@@ -135,8 +135,12 @@ def _single_axes(fig, ax, size):
     return fig, fig.add_subplot(1, 1, 1)
 
 
+#: the y label of an energy-density axis: what the number is
+DENSITY_LABEL = "energy density (fraction of total)"
+
+
 def _label(value: str) -> str:
-    return {"density": "energy density", "energy": "energy (mean per level)"}.get(value, value)
+    return {"density": DENSITY_LABEL, "energy": "energy (mean per level)"}.get(value, value)
 
 
 def _fmt_p(p: float) -> str:
@@ -291,13 +295,14 @@ def plot_error_ratio(
                 color="tab:red",
             )
     ax.set_xlabel("number of eigenvectors k")
-    ax.set_ylabel("absolute error ratio (eq. 4)")
+    ax.set_ylabel("absolute error ratio")
     ax.set_ylim(bottom=0)
     integer_ticks(ax.xaxis)
 
 
-def _project_mesh(vertices, faces, values, view_dir):
-    """Front-facing triangles of a mesh seen along ``view_dir``, sorted back to front (2D)."""
+def _project_mesh(vertices, faces, values, view_dir, *, cull: bool = True):
+    """Front-facing triangles of a mesh seen along ``view_dir``, sorted back to front (2D);
+    ``cull=False`` keeps the back faces too (drawn first, hidden by the front ones)."""
     v = vertices - vertices.mean(axis=0)
     d = np.asarray(view_dir, float)
     d /= np.linalg.norm(d)
@@ -310,11 +315,43 @@ def _project_mesh(vertices, faces, values, view_dir):
     # faces are outward in (x, y, z); our vertices are (z, y, x), which flips the sign
     front = (n @ d) > 0
     depth = (p @ d).mean(axis=1)
-    order = np.argsort(depth)
-    order = order[front[order]]
+    order = np.argsort(-depth)  # the viewer sits on the -view_dir side: far faces first
+    if cull:
+        order = order[front[order]]
     xy = np.stack([p @ right, p @ up], axis=-1)[order]
     fv = values[faces].mean(axis=1)[order]
     return xy, fv
+
+
+def _coarse_for_drawing(
+    vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, max_faces: int | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A mesh with about ``max_faces`` faces for drawing (vertex clustering on a grid), its
+    per-vertex ``values`` (columns) averaged per cluster; the mesh itself if it is smaller.
+
+    Drawing only: the clusters need not give a manifold, and nothing is computed on them.
+    """
+    v, f = np.asarray(vertices, float), np.asarray(faces)
+    vals = np.asarray(values, float).reshape(len(v), -1)
+    if max_faces is None or len(f) <= max_faces:
+        return v, f, vals
+    p = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
+    cell = np.sqrt(area / (max_faces / 2.0)) or 1.0
+    keys = np.floor((v - v.min(axis=0)) / cell).astype(np.int64)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    n = int(inverse.max()) + 1
+    count = np.bincount(inverse, minlength=n).astype(float)
+    coarse_v = np.column_stack([np.bincount(inverse, v[:, j], n) / count for j in range(3)])
+    coarse_vals = np.column_stack(
+        [np.bincount(inverse, vals[:, j], n) / count for j in range(vals.shape[1])]
+    )
+    cf = inverse[f]
+    ok = (cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])
+    cf = cf[ok]
+    _, first = np.unique(np.sort(cf, axis=1), axis=0, return_index=True)
+    return coarse_v, cf[np.sort(first)], coarse_vals
 
 
 def plot_pyramid(
@@ -326,11 +363,14 @@ def plot_pyramid(
     faces: np.ndarray,
     view_dir: Sequence[float] = (1.0, 0.3, 0.2),
     text_colour: str = "k",
+    max_faces: int | None = 1500,
 ) -> PolyCollection:
     """Eigenvectors arranged as a pyramid: level l on row l with its 2l+1 modes (Fig. 2C.i).
 
     All modes go into one axes as one PolyCollection (each mode scaled to [-1, 1]), which
-    draws in a fraction of the time of one axes per mode.
+    draws in a fraction of the time of one axes per mode.  A mesh with more than
+    ``max_faces`` faces is drawn simplified (vertex clustering, each eigenvector averaged
+    per cluster): the low levels of a pyramid are smooth, and a finer drawing costs seconds.
 
     Parameters
     ----------
@@ -346,6 +386,8 @@ def plot_pyramid(
         Direction the meshes are seen along (z, y, x).
     text_colour : str
         Colour of the ``L0, L1, ...`` row labels.
+    max_faces : int or None
+        Faces drawn per mode at most (None: every face).
 
     Returns
     -------
@@ -354,15 +396,18 @@ def plot_pyramid(
     from matplotlib.collections import PolyCollection
 
     n_levels = int(min(n_levels, basis.max_level + 1))
-    v = np.asarray(vertices, float)
+    modes = basis.eigenvectors[:, : n_levels * n_levels]
+    coarse = max_faces is not None and len(faces) > max_faces
+    v, faces, modes = _coarse_for_drawing(vertices, faces, modes, max_faces)
     size = 1.15 * float(np.ptp(v - v.mean(axis=0), axis=0).max() or 1.0)
     polys, colours = [], []
     for level in range(n_levels):
         for m in range(2 * level + 1):
             i = level * level + m
-            vals = basis.eigenvectors[:, i]
+            vals = modes[:, i]
             lim = max(float(np.abs(vals).max()), 1e-12)
-            xy, fv = _project_mesh(v, faces, vals / lim, view_dir)
+            # clusters can flip a face: the back faces fill what culling would leave open
+            xy, fv = _project_mesh(v, faces, vals / lim, view_dir, cull=not coarse)
             off = np.array([(m - level) * size, -level * size])
             polys.append(xy + off)
             colours.append(fv)
@@ -468,7 +513,7 @@ def plot_group_band(
     label : str
     band : {"minmax", "sd"}
         The band: the group's minimum to maximum, or the mean +- one standard deviation
-        (ddof 1).
+        (ddof 1; clipped at 0 when every curve is non-negative, as densities are).
     resolved_level : int, optional
         The mean is solid up to this level and dotted beyond it (the levels that some mesh
         of the group does not resolve); None draws it solid.
@@ -488,6 +533,8 @@ def plot_group_band(
         if band == "sd":
             sd = d.std(axis=0, ddof=1)
             lo, hi = mean - sd, mean + sd
+            if np.all(d >= 0):  # a density (or energy) is never negative: nor is its band
+                lo = np.maximum(lo, 0.0)
         elif band == "minmax":
             lo, hi = d.min(axis=0), d.max(axis=0)
         else:
@@ -581,7 +628,7 @@ def plot_spectra_table(
         if first_bad is not None:
             shade_unresolved(ax, first_bad - 1, int(table["level"].max()))
     ax.set_xlabel("frequency level")
-    ax.set_ylabel("energy density")
+    ax.set_ylabel(DENSITY_LABEL)
     integer_ticks(ax.xaxis)
     if not len(table) or legend == "none":
         return None
@@ -694,8 +741,14 @@ def plot_groups(
     seed: int = 0,
     ax: Axes | None = None,
 ) -> Figure:
-    """Mean curve per condition with its min-max band (light) and +-SD band (dark), annotated
-    with the paper's KS p-value and the per-cell permutation p-values (paper Fig. 5A.ii).
+    """Mean curve per condition with its spread, annotated with the tests (paper Fig. 5A.ii).
+
+    A condition of 3 cells or more gets its mean +- SD band (clipped at 0: a density is never
+    negative) and its minimum and maximum as dashed lines; a smaller one shows each cell's
+    curve instead, and then no p-value or effect size is drawn (the figure says why).  The
+    tests (the paper's KS test on the mean curves, the per-cell permutation tests) are
+    written above the axes, where they cover neither curves nor legend; every legend entry
+    states its n.
 
     Parameters
     ----------
@@ -718,6 +771,10 @@ def plot_groups(
     -------
     matplotlib.figure.Figure
     """
+    import warnings
+
+    from napari_usignal3d.warning_types import SmallSampleWarning
+
     if isinstance(data, an.GroupComparison):
         comp, curves = data, data.curves
     else:
@@ -726,51 +783,80 @@ def plot_groups(
             comp = None
             curves = an.group_curves(data, value=value, channel=channel, time=time)
         else:
-            comp = an.compare_groups(data, a, b, value=value, channel=channel, time=time, seed=seed)
+            with warnings.catch_warnings():  # said on the figure instead
+                warnings.simplefilter("ignore", SmallSampleWarning)
+                comp = an.compare_groups(
+                    data, a, b, value=value, channel=channel, time=time, seed=seed
+                )
             curves = comp.curves
     value = comp.value if comp is not None else value
-    fig, ax = _single_axes(fig, ax, (6.4, 4.2))
-    handles: list[Line2D] = []
-    for i, (cond, g) in enumerate(curves.items()):
-        col = f"C{i % 10}"
-        ax.fill_between(g.levels, g.minimum, g.maximum, color=col, alpha=0.15, lw=0)
-        ax.fill_between(g.levels, g.mean - g.sd, g.mean + g.sd, color=col, alpha=0.3, lw=0)
-        handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{cond} (n={g.n})")
+    fig, ax = _single_axes(fig, ax, (6.4, 4.6))
+    handles = _group_curves(ax, curves)
     ax.set_xlabel("frequency level")
     ax.set_ylabel(_label(value))
     integer_ticks(ax.xaxis)
     top = max(int(g.levels[-1]) for g in curves.values())
     ax.set_xlim(0, top)
+    ax.set_ylim(bottom=0)
     first_bad = _first_unresolved_level(data)
     shade_unresolved(ax, None if first_bad is None else first_bad - 1, top, note=True)
-    ax.legend(handles=handles, frameon=False)
-    if comp is not None:
-        m = comp.metrics.set_index("metric")
-        lines = [
-            f"KS (mean curves, paper): p = {_fmt_p(comp.ks.pvalue)}",
-            f"permutation (curves): p = {_fmt_p(comp.curve_test[1])}",
-        ]
-        if "median_level" in m.index:
-            r = m.loc["median_level"]
-            lines.append(
-                f"median level: p = {_fmt_p(r['p_permutation'])},"
-                f" Cliff's delta = {r['cliffs_delta']:.2f}"
-            )
-        ax.text(
-            0.98, 0.97, "\n".join(lines), transform=ax.transAxes, ha="right", va="top", fontsize=8
-        )
-        ax.set_title(f"{comp.b} vs {comp.a}")
-    ax.text(
-        0.98,
-        0.02,
-        "bands: min-max (light), mean +- SD (dark)",
-        transform=ax.transAxes,
-        ha="right",
-        va="bottom",
-        fontsize=7,
-        color="0.4",
+    few = an.small_groups({c: g.n for c, g in curves.items()})
+    caption = (
+        "band: mean +- SD (clipped at 0); dashed: min and max"
+        if any(g.n >= an.MIN_CELLS for g in curves.values())
+        else "thin lines: each cell"
     )
+    if few and any(g.n >= an.MIN_CELLS for g in curves.values()):
+        caption += f"; thin lines: each cell (n < {an.MIN_CELLS})"
+    ax.legend(handles=handles, frameon=False, fontsize=8, title=caption, title_fontsize=7)
+    n_text = ", ".join(f"{c}: n={g.n}" for c, g in curves.items())
+    if comp is None:
+        ax.set_title(f"{len(curves)} conditions ({n_text}); no test", fontsize=9, loc="left")
+        return fig
+    ax.set_title(f"{comp.b} vs {comp.a} ({n_text})", fontsize=9, loc="left")
+    ax.set_title(_test_lines(comp, few), fontsize=7, loc="right")
     return fig
+
+
+def _group_curves(ax: Axes, curves: dict) -> list[Line2D]:
+    """Each condition's mean (labelled with n) and its spread: a band, or its cells' curves."""
+    handles: list[Line2D] = []
+    for i, (cond, g) in enumerate(curves.items()):
+        col = f"C{i % 10}"
+        if g.n >= an.MIN_CELLS:
+            lo = g.mean - g.sd
+            if np.all(g.curves >= 0):
+                lo = np.maximum(lo, 0.0)
+            ax.fill_between(g.levels, lo, g.mean + g.sd, color=col, alpha=0.3, lw=0)
+            for edge in (g.minimum, g.maximum):
+                ax.plot(g.levels, edge, color=col, lw=0.8, ls="--", label="_min max")
+        else:
+            for c in g.curves:
+                ax.plot(g.levels, c, color=col, lw=0.8, alpha=0.7, label="_cell")
+        handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{cond} (n={g.n})")
+    return handles
+
+
+def _test_lines(comp: an.GroupComparison, few: str | None) -> str:
+    """The tests of a comparison as text, or why there are none to read."""
+    if few:
+        counts = " vs ".join(str(g.n) for g in comp.curves.values())
+        return (
+            f"n = {counts}: too few cells for a test\n"
+            f"(p-values and effect sizes need {an.MIN_CELLS} or more per condition)"
+        )
+    m = comp.metrics.set_index("metric")
+    lines = [
+        f"KS (mean curves, paper): p = {_fmt_p(comp.ks.pvalue)}",
+        f"permutation (per-cell curves): p = {_fmt_p(comp.curve_test[1])}",
+    ]
+    if "median_level" in m.index:
+        r = m.loc["median_level"]
+        lines.append(
+            f"median level: p = {_fmt_p(r['p_permutation'])},"
+            f" Cliff's delta = {r['cliffs_delta']:.2f}"
+        )
+    return "\n".join(lines)
 
 
 def plot_paired(
@@ -813,10 +899,10 @@ def plot_paired(
     ):
         tot = cur.sum(axis=1, keepdims=True)
         dens = np.divide(cur, tot, out=np.zeros_like(cur), where=tot > 0)
-        ax1.plot(lv, dens.mean(axis=0), color=col, lw=2, label=name)
+        ax1.plot(lv, dens.mean(axis=0), color=col, lw=2, label=f"{name} (n={len(cur)})")
         ax1.axvline(float(np.median(med)), color=col, ls="--", lw=1)
     ax1.set_xlabel("frequency level")
-    ax1.set_ylabel("energy density (mean over cells)")
+    ax1.set_ylabel(f"{DENSITY_LABEL}, mean over cells")
     integer_ticks(ax1.xaxis, ax3.xaxis)
     ax1.legend(frameon=False, fontsize=8)
     ax1.set_title("dashed: median level (median over cells)", fontsize=8)
@@ -843,6 +929,7 @@ def plot_paired(
         label=f"{int(round(pc.ci * 100))} % bootstrap band",
     )
     ax3.plot(lv, pc.mean_diff, color="C4", lw=2, label=f"mean (n={len(pc.cells)})")
+    ax3.set_title(f"differences per cell (n = {len(pc.cells)} cells)", fontsize=8)
     ax3.axhline(0, color="k", lw=0.5)
     ax3.set_xlabel("frequency level")
     ax3.set_ylabel(f"{_label(pc.value)}: {pc.after_condition} - {pc.before_condition}")
@@ -866,8 +953,12 @@ def plot_pca(
         if isinstance(data, an.ClusterResult)
         else an.cluster_spectra(data, value=value, channel=channel, time=time, seed=seed)
     )
-    fig = _figure(fig, (10, 4.2))
-    ax1, ax2 = fig.subplots(1, 2, width_ratios=(1.6, 1))
+    ks = sorted(res.silhouette)
+    fig = _figure(fig, (10, 4.2) if len(ks) > 1 else (6.4, 4.2))
+    if len(ks) > 1:
+        ax1, ax2 = fig.subplots(1, 2, width_ratios=(1.6, 1))
+    else:  # one k to try: a silhouette "curve" of one point says nothing
+        ax1, ax2 = fig.add_subplot(1, 1, 1), None
     idx = res.index
     markers = "osD^v<>pP*X"
     evr = res.pca.explained_variance_ratio
@@ -886,9 +977,13 @@ def plot_pca(
         )
     ax1.set_xlabel(f"PC1 ({100 * evr[0]:.0f} %)")
     ax1.set_ylabel(f"PC2 ({100 * evr[1]:.0f} %)" if len(evr) > 1 else "PC2")
-    ax1.set_title(f"k-means: k = {res.k} (colours); markers: condition", fontsize=9)
+    why = "" if ax2 is not None else f" (only k = {res.k} possible with {len(idx)} spectra)"
+    ax1.set_title(
+        f"k-means: k = {res.k}{why} (colours); markers: condition; n = {len(idx)}", fontsize=9
+    )
     ax1.legend(frameon=False, fontsize=8)
-    ks = sorted(res.silhouette)
+    if ax2 is None:
+        return fig
     ax2.plot(ks, [res.silhouette[k] for k in ks], "o-", color="0.3")
     ax2.plot([res.k], [res.silhouette[res.k]], "o", color="C3", ms=9, mfc="none")
     ax2.set_xlabel("number of clusters k")
@@ -909,15 +1004,20 @@ def plot_time(
     """Spectrogram (level x time) of one cell and the time course of its peak and median
     level; the other cells' median levels are drawn thin for context."""
     sg = an.spectrogram(data, cell, condition=condition, channel=channel, value=value)
+    if len(sg.times) < 2:
+        raise ValueError(
+            f"cell {sg.cell!r} has one time point ({int(sg.times[0])}) and so has every cell"
+            " in the table: a time plot needs a time-lapse; draw 'groups' or 'pca' instead"
+            if cell is None
+            else f"cell {sg.cell!r} has one time point ({int(sg.times[0])}): a time plot"
+            " needs a time-lapse; name another cell, or draw 'groups' or 'pca' instead"
+        )
     tc = an.time_course(data, channel=sg.channel)
     fig = _figure(fig, (11, 4.0))
     ax1, ax2 = fig.subplots(1, 2, width_ratios=(1.3, 1))
     t = sg.times
-    if len(t) > 1:
-        dt = np.diff(t).min() if len(t) > 1 else 1
-        extent = (t[0] - dt / 2, t[-1] + dt / 2, -0.5, sg.levels[-1] + 0.5)
-    else:
-        extent = (t[0] - 0.5, t[0] + 0.5, -0.5, sg.levels[-1] + 0.5)
+    dt = np.diff(t).min()
+    extent = (t[0] - dt / 2, t[-1] + dt / 2, -0.5, sg.levels[-1] + 0.5)
     im = ax1.imshow(
         sg.values,
         origin="lower",
@@ -930,7 +1030,7 @@ def plot_time(
     ax1.set_xlabel("time point")
     ax1.set_ylabel("frequency level")
     integer_ticks(ax1.yaxis)
-    ax1.set_title(f"spectrogram: {sg.condition}/{sg.cell}", fontsize=9)
+    ax1.set_title(f"spectrogram: {sg.condition}/{sg.cell} ({len(t)} time points)", fontsize=9)
     for (cond, c), g in tc.groupby(["condition", "cell"]):
         if (cond, c) != (sg.condition, sg.cell):
             ax2.plot(g["time"], g["median_level"], color="0.8", lw=0.7)

@@ -12,6 +12,10 @@ from pathlib import Path
 __all__ = ["run_demo"]
 
 
+#: the name of the demo's cell in its outputs
+DEMO_CELL = "synthetic blebby cell (sample data)"
+
+
 def run_demo(
     output_dir: str | os.PathLike = "usignal3d-demo",
     *,
@@ -77,7 +81,12 @@ def run_demo(
     staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, suffix=".part", dir=out))
     try:
         result.save(staging)
-        fig = plot_spectrum([spec], labels=["reporter"], error_ratio=err)
+        fig = plot_spectrum(
+            [spec],
+            labels=["reporter"],
+            error_ratio=err,
+            title=f"{DEMO_CELL}: reporter, peak level {spec.peak_level}",
+        )
         save_figure(fig, staging / "spectrum.png")
         _refuse_existing(out, overwrite)  # the user may have made one meanwhile
         paths = []

@@ -342,8 +342,9 @@ class _Run:
 
     def save_fig(self, fig, name: str) -> str:
         path = self.out / name
+        # a tight box: no label or legend cut at the figure's edge
         with atomic_path(path, overwrite=self.overwrite) as tmp:
-            fig.savefig(tmp, format="png", dpi=100)
+            fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight", pad_inches=0.1)
         self.files.append(path)
         return name
 
@@ -515,7 +516,8 @@ class _Figures:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
-        fig = Figure(figsize=figsize)
+        # constrained: axis labels and legends stay inside the saved figure
+        fig = Figure(figsize=figsize, layout="constrained")
         FigureCanvasAgg(fig)
         return fig
 
@@ -572,7 +574,7 @@ def _fine_sphere(run: _Run) -> _Fine:
     axes[1].set_title("smooth edges (Supp. 3B)")
     for ax in axes:
         ax.set_xlabel("level")
-        ax.set_ylabel("energy density")
+        ax.set_ylabel("energy density (fraction of total)")
         ax.legend(fontsize=7)
     name = run.save_fig(fig, "fig3a_sphere_dots.png")
     run.add_check(
@@ -609,7 +611,7 @@ def _check_area_fraction(run: _Run, fine: _Fine) -> None:
         )
     ax.set_xlim(0, min(cfg.fine_sphere_max_level, 4 * max(peaks) + 4))
     ax.set_xlabel("level")
-    ax.set_ylabel("energy density")
+    ax.set_ylabel("energy density (fraction of total)")
     ax.set_title(f"{n} dots, painted area fraction (Fig. 3B)")
     ax.legend(fontsize=7)
     name = run.save_fig(fig, "fig3b_area_fraction.png")
@@ -1015,7 +1017,7 @@ def _check_variants(run: _Run, fine: _Fine) -> None:
         ax.set_title(title)
         ax.set_xlabel("level")
         ax.legend(fontsize=7)
-    axes[0].set_ylabel("energy density")
+    axes[0].set_ylabel("energy density (fraction of total)")
     name = run.save_fig(fig, "supp6_variants.png")
     run.add_check(
         "5a",
@@ -1103,7 +1105,7 @@ def _check_noise(run: _Run, fine: _Fine) -> None:
     for ax in axes:
         ax.set_xlabel("level")
         ax.legend(fontsize=6) if ax is not axes[0] else None
-    axes[0].set_ylabel("energy density")
+    axes[0].set_ylabel("energy density (fraction of total)")
     name = run.save_fig(fig, "supp7_noise.png")
     run.add_check(
         "6a",
@@ -1178,7 +1180,7 @@ def _check_decimation(run: _Run) -> None:
             label=f"{f}x: {nv} vertices, r = {r:.3f} (levels 1-{sup})",
         )
     ax.set_xlabel("level")
-    ax.set_ylabel("energy density")
+    ax.set_ylabel("energy density (fraction of total)")
     ax.set_title("mesh decimation (Supp. 8A)")
     ax.legend(fontsize=7)
     name = run.save_fig(fig, "supp8a_decimation.png")
