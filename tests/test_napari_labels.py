@@ -2,9 +2,10 @@
 
 The label chooser of "Cell surface from image" (a label from the list or by clicking, or all
 labels), mask mode that never merges objects silently, the all-labels run (one Surface layer
-per object, named after its label) and the Results table dock (sort, filter, select, export)
-that fills from it and from "Cellular harmonics".  On a synthetic field of nuclei (touching
-and border objects) and on the 36 real Platynereis nuclei labels of ``tests/data``.
+holding every object, a per-vertex ``label`` feature) and the Results table dock (sort,
+filter, select, export) that fills from it and from "Cellular harmonics".  On a synthetic
+field of nuclei (touching and border objects) and on the 36 real Platynereis nuclei labels
+of ``tests/data``.
 """
 
 from __future__ import annotations
@@ -68,13 +69,15 @@ def surface_dock(viewer, img, lab, **form):
 
 
 def wait_layers(qtbot, widget, n, timeout=60_000):
-    """Until the task ended and its ``n`` label surfaces are all in the viewer and the table."""
+    """Until the task ended, the one layer of its ``n`` label surfaces is in the viewer and
+    the table lists them."""
     qtbot.waitUntil(lambda: not widget.task.running, timeout=timeout)
     assert widget.task.last_error is None, widget.task.last_error
     qtbot.waitUntil(
         lambda: (
-            len(widget.label_layers) == n
-            and all(x in widget.viewer.layers for x in widget.label_layers)
+            len(widget.label_layers) == 1
+            and widget.label_layers[0] in widget.viewer.layers
+            and len(L.objects_of(widget.label_layers[0])) == n
         ),
         timeout=10_000,
     )
@@ -191,18 +194,19 @@ def test_twenty_nuclei_to_a_filled_results_table_in_one_click(
     s.label.value = ALL
     s.run_button.click()  # the one click
     table = wait_layers(qtbot, s, 20)
-    # one surface layer per nucleus, named after its label, nothing merged
-    names = [x.name for x in s.label_layers]
-    assert names == [f"nuclei label {k}" for k in ids]
-    for layer, k in zip(s.label_layers, ids):
-        assert L.state(layer)["label"] == k
-        assert "envelope" in L.signal_names(layer)
+    # one surface layer holding every nucleus, each its label's own object, nothing merged
+    (layer,) = s.label_layers
+    assert layer.name == "nuclei: 20 surfaces" and not lab.visible  # the Labels layer hidden
+    assert sorted(L.objects_of(layer)) == ids
+    assert set(np.unique(layer.features[L.LABEL])) == set(ids)
+    assert "envelope" in L.signal_names(layer) and L.LABEL not in L.signal_names(layer)
+    for k in ids:
         own = np.count_nonzero(labels == k) * np.prod(vox)
-        assert abs(L.layer_frame(layer, validate="none").mesh.volume / own - 1) < 0.3
-    # the table: one row per surface, the analysis's columns plus the layer name
+        assert abs(L.object_frame(layer, k).mesh.volume / own - 1) < 0.3
+    # the table: one row per object, the analysis's columns plus the layer name
     api = table.shown
     assert table.n_rows == 20 and sorted(api["label"]) == ids
-    assert list(api["layer"]) == names
+    assert list(api["layer"]) == [layer.name] * 20
     for col in ("n_vertices", "area_um2", "volume_um3", "touches_border", "resolved_level"):
         assert col in table.model.columns
     for stat in ("peak_level", "median_level", "fwhm", "auc", "total_energy"):
@@ -220,8 +224,10 @@ def test_twenty_nuclei_to_a_filled_results_table_in_one_click(
     table.min_resolved.value = top
     assert 0 < table.n_rows <= 20 and (table.shown["resolved_level"] >= top).all()
     table.min_resolved.value = 0
-    table.name_filter.value = "label 1"  # 1, 10..19
-    assert set(table.shown["label"]) == {k for k in ids if str(k).startswith("1")}
+    table.name_filter.value = "nuclei"
+    assert table.n_rows == 20
+    table.name_filter.value = "cells"
+    assert table.n_rows == 0
     table.name_filter.value = ""
     # sort by a column, both ways (clicking its header twice)
     col = table.model.columns.index("area_um2")
@@ -229,20 +235,33 @@ def test_twenty_nuclei_to_a_filled_results_table_in_one_click(
     assert table.shown["area_um2"].is_monotonic_increasing
     table._on_header(col)
     assert table.shown["area_um2"].is_monotonic_decreasing
-    # selecting a row selects its layer and centres the camera on it
+    # selecting a row selects its layer, zooms to its object and highlights it
     v.dims.ndisplay = 3
+    camera = getattr(v, "scene", v).camera
+    v.reset_view()
+    zoom_all = camera.zoom  # the whole field in view
     table.select_row(3)
-    layer = table.shown.at[3, "_layer"]
+    k = int(table.shown.at[3, "label"])
     assert v.layers.selection.active is layer and list(v.layers.selection) == [layer]
-    centre = layer.vertices.mean(axis=0) + np.asarray(layer.translate)
-    np.testing.assert_allclose(getattr(v, "scene", v).camera.center, centre, atol=1e-6)
+    assert L.current_object(layer) == k
+    row = table.shown.iloc[3]
+    centre = np.array([row["centroid_z_um"], row["centroid_y_um"], row["centroid_x_um"]])
+    np.testing.assert_allclose(camera.center, centre + np.asarray(layer.translate), atol=1e-6)
+    assert camera.zoom > 2 * zoom_all  # one nucleus, not the field
+    colours = layer.vertex_colors
+    v0, v1, _, _ = L.objects_of(layer)[k]
+    others = np.ones(len(colours), bool)
+    others[v0:v1] = False
+    bright = colours[:, :3].max(axis=1)
+    assert bright[~others].mean() > 2 * bright[others].mean()  # the others dimmed
     v.dims.ndisplay = 2
     table.select_row(5)
-    layer = table.shown.at[5, "_layer"]
-    centre = layer.vertices.mean(axis=0) + np.asarray(layer.translate)
-    assert v.layers.selection.active is layer
-    np.testing.assert_allclose(getattr(v, "scene", v).camera.center[-2:], centre[1:], atol=1e-6)
+    row = table.shown.iloc[5]
+    centre = np.array([row["centroid_z_um"], row["centroid_y_um"], row["centroid_x_um"]])
+    np.testing.assert_allclose(camera.center[-2:], centre[1:] + layer.translate[1:], atol=1e-6)
     assert abs(v.dims.point[0] - centre[0]) <= vox[0]  # the slider shows its middle plane
+    table.view.clearSelection()
+    assert L.current_object(layer) is None and layer.vertex_colors is None
     # export what is shown, atomically, never over a file without asking
     table.border.value = BORDER_INSIDE
     out = table.export_csv(tmp_path / "nuclei.csv")
@@ -253,12 +272,11 @@ def test_twenty_nuclei_to_a_filled_results_table_in_one_click(
     with pytest.raises(OutputExistsError):
         table.export_csv(out)
     # a renamed layer is listed under its new name; a removed one leaves the table
-    layer = s.label_layers[0]
-    layer.name = "first nucleus"
+    layer.name = "nuclei of field 1"
     table.border.value = "any"
-    qtbot.waitUntil(lambda: "first nucleus" in list(table.shown["layer"]), timeout=2000)
-    v.layers.remove(s.label_layers[1])
-    qtbot.waitUntil(lambda: table.n_rows == 19, timeout=2000)
+    qtbot.waitUntil(lambda: set(table.shown["layer"]) == {"nuclei of field 1"}, timeout=2000)
+    v.layers.remove(layer)
+    qtbot.waitUntil(lambda: table.n_rows == 0, timeout=2000)
 
 
 def test_results_table_fills_from_harmonics(make_napari_viewer, wait_task, qtbot):
@@ -313,12 +331,20 @@ def test_label_surfaces_carry_their_basis_and_spectrum(
     table.show_skipped.value = False
     assert table.n_rows == 6
     h = dock(v, "Cellular harmonics")
-    layer = s.label_layers[2]
+    (layer,) = s.label_layers
+    k = sorted(L.objects_of(layer))[2]
     h.surface.value = layer
     h.max_level.value = 4
+    assert not h.object.native.isHidden() and h.object.value == "all"
+    assert len(h.spectra) == 6 and h.spectrum is None  # every object: their mean plot
+    labels_text = [
+        t.get_text() for t in h.canvases["spectrum"].figure.axes[0].get_legend().get_texts()
+    ]
+    assert any("(n=6)" in t for t in labels_text)
+    h.object.value = k
+    assert L.current_object(layer) == k  # the dock's choice is the layer's
     assert h.basis is not None and h.spectrum is not None  # no Compute needed
     assert not h.task.running
-    k = L.state(layer)["label"]
     from test_labels import _single_object
 
     _, spectra = _single_object(image[1][None], small, vox, k, 4)
@@ -370,9 +396,10 @@ def test_real_platynereis_nuclei_through_the_widget(make_napari_viewer, qtbot):
     assert rows["touches_border"].any() and not rows["touches_border"].all()
     # a nucleus's spectrum equals the single-object path on the whole image
     k = int(ids[np.argsort(sizes[ids])[len(ids) // 2]])
-    layer = next(x for x in s.label_layers if L.state(x)["label"] == k)
-    assert layer.name == f"platynereis label {k}"
-    spec = next(iter(L.state(layer)["spectra"].values()))
+    (layer,) = s.label_layers
+    assert layer.name == "platynereis: 36 surfaces"
+    fr = L.object_frame(layer, k)
+    spec = next(x for key, x in L.state(layer)["spectra"].items() if key[2] == fr.hash)
     _, spectra = _single_object(image[None], labels, vox, k, 4)
     np.testing.assert_allclose(spec.density, spectra["c0"].density, atol=1e-9)
 

@@ -155,7 +155,7 @@ def start_all_labels(
     channel = image.name
 
     def work(report):
-        return analyze_labels(
+        res = analyze_labels(
             img,
             lab,
             voxel_size_um=voxel,
@@ -164,10 +164,11 @@ def start_all_labels(
             **report.core_options(analyze_labels),
             **options,
         )
+        return res, layer_arrays(res, channel)  # the stacking here, not in the GUI thread
 
     widget.task.start(
         work,
-        lambda res: add_label_layers(widget, image, labels, res, t, done=done),
+        lambda out: add_label_layers(widget, image, labels, *out, t, done=done),
         desc=f"all labels ({n})",
         total=n,
         process=True,  # meshing holds the interpreter lock: the GUI would freeze
@@ -188,11 +189,30 @@ def objects_layer_name(labels: Labels, n: int, t: int | None = None) -> str:
     return name if t is None else f"{name} t={t}"
 
 
+def layer_arrays(res: LabelsAnalysis, channel: str) -> dict:
+    """What the layer of every object of ``res`` is made of: stacked vertices and faces, the
+    object table, per-vertex labels and signal, and each object's table row.
+
+    Computed where the analysis ran (a worker process), so that the GUI only wraps it.
+    """
+    items = res.results
+    v, f, table, labs = L.stack_objects({k: r.mesh for k, r in items.items()})
+    values = (
+        np.concatenate([np.asarray(r.intensities[channel], float) for r in items.values()])
+        if items
+        else np.zeros(0)
+    )
+    rows = {int(rec["label"]): rec for rec in res.table.to_dict("records")}
+    return {"vertices": v, "faces": f, "objects": table, "labels": labs, "values": values,
+            "rows": rows}  # fmt: skip
+
+
 def add_label_layers(
     widget: SurfaceFromImageWidget,
     image: Image,
     labels: Labels,
     res: LabelsAnalysis,
+    arrays: dict | None,
     t: int | None,
     *,
     done: Callable[[list], str | None] | None = None,
@@ -203,7 +223,7 @@ def add_label_layers(
     from napari_usignal3d._napari._results_widget import results_table, store_skipped
 
     viewer = widget.viewer
-    layer = objects_layer(image, labels, res, t) if res.results else None
+    layer = objects_layer(image, labels, res, t, arrays=arrays) if res.results else None
     store_skipped(layer if layer is not None else labels, res.skipped, image.name)
     widget.label_layers = [] if layer is None else [layer]
     if layer is not None:
@@ -216,8 +236,9 @@ def add_label_layers(
         widget.later(finish, _TURN_GAP_MS)
 
     def finish() -> None:
+        known = results_table(viewer) is not None
         table = results_table(viewer, open_it=True)
-        if table is not None:
+        if table is not None and known:  # a new table has read the rows already
             table.refresh()
         extra = done(widget.label_layers) if done is not None else None
         if extra:
@@ -227,9 +248,14 @@ def add_label_layers(
     return _summary(res)
 
 
-def objects_layer(image, labels, res: LabelsAnalysis, t: int | None = None):
+def objects_layer(
+    image, labels, res: LabelsAnalysis, t: int | None = None, *, arrays: dict | None = None
+):
     """The Surface layer of every label of ``res``: each object's mesh, signal, basis,
-    spectra and result row, and where it came from (image, Labels layer, voxel size, ...)."""
+    spectra and result row, and where it came from (image, Labels layer, voxel size, ...).
+
+    ``arrays`` are :func:`layer_arrays` of ``res`` (computed here if not given).
+    """
     import pandas as pd
     from napari.layers import Surface
 
@@ -237,8 +263,9 @@ def objects_layer(image, labels, res: LabelsAnalysis, t: int | None = None):
 
     items = res.results
     channel = image.name
-    v, f, table, labs = L.stack_objects({k: r.mesh for k, r in items.items()})
-    values = np.concatenate([np.asarray(r.intensities[channel], float) for r in items.values()])
+    arrays = arrays if arrays is not None else layer_arrays(res, channel)
+    v, f, table, labs = arrays["vertices"], arrays["faces"], arrays["objects"], arrays["labels"]
+    values = arrays["values"]
     voxel = [float(x) for x in image.scale[-3:]]
     meta = {
         "basis": {},
@@ -281,14 +308,16 @@ def objects_layer(image, labels, res: LabelsAnalysis, t: int | None = None):
         **kw,
     )
     lap = res.parameters.get("laplacian", "cotan")
-    spectra = L.state(layer)["spectra"]
+    st = L.state(layer)
+    auto = st.setdefault("auto_laplacian", {})
     for k, r in items.items():
-        fr = L.object_frame(layer, k)
-        b = r.basis
-        L.store_basis(layer, fr, b, requested=lap)
+        b = r.basis  # the object's mesh hash is its cache key (the layer holds the same data)
+        st["basis"][(b.mesh_hash, b.laplacian)] = b
+        if lap == "auto":
+            auto[b.mesh_hash] = b.laplacian
         for name, s in r.spectra.items():  # the Harmonics dock's cache keys
-            spectra[(name, None, b.mesh_hash, b.laplacian, b.max_level)] = s
-        row = r.row()
+            st["spectra"][(name, None, b.mesh_hash, b.laplacian, b.max_level)] = s
+        row = dict(arrays["rows"].get(int(k)) or r.row())
         if t is not None:
             row["t"] = int(t)
         L.set_result_row(layer, row, None, k)

@@ -220,7 +220,7 @@ def highlight_object(layer, label: int | None) -> None:
     keep = np.zeros(len(colours), bool)
     keep[v0:v1] = True
     # the others: a dark grey with a trace of their colour, so that they stay in view
-    colours[~keep, :3] = 0.25 * colours[~keep, :3] + 0.75 * 0.22
+    colours[~keep, :3] = 0.2 * colours[~keep, :3] + 0.1
     layer.vertex_colors = colours
 
 

@@ -520,10 +520,9 @@ class ResultsTableWidget(QWidget):
     def zoom_to(self, layer, row, label: int | None = None, *, zoom: bool = True) -> None:
         """Centre the camera on the row's surface (object) and zoom so that it fills the view."""
         lo, hi = _extent(layer, label)
-        centre = _row_centre(layer, row) if label is None else (lo + hi) / 2
-        if layer.ndim == 4 and len(centre) == 3:
-            t = None if row is None else row.get("t")
-            centre = np.concatenate([[0.0 if t is None or pd.isna(t) else float(t)], centre])
+        keys = ("centroid_z_um", "centroid_y_um", "centroid_x_um")
+        known = row is not None and all(k in row and pd.notna(row[k]) for k in keys)
+        centre = _row_centre(layer, row) if known or label is None else (lo + hi) / 2
         world = np.asarray(layer.data_to_world(centre), float)
         dims = self.viewer.dims
         point = np.asarray(dims.point, float)
@@ -542,6 +541,11 @@ class ResultsTableWidget(QWidget):
                 camera.zoom = _ZOOM_FILL * self._canvas_px() / extent
 
     def _canvas_px(self) -> float:
+        """The smaller side of napari's canvas in pixels (what napari's own fit uses)."""
+        canvas = getattr(self.viewer, "canvas", None)
+        size = getattr(canvas, "size", None)
+        if size is not None and min(size) > 10:
+            return float(min(size))
         main = self.window()
         central = main.centralWidget() if hasattr(main, "centralWidget") else None
         if central is None:

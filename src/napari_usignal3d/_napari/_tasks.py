@@ -293,6 +293,7 @@ class TaskRunner:
         self.last_seconds: float | None = None
         self.last_result_seconds: float | None = None  # GUI-thread time of on_result
         self.last_done_at: float | None = None  # perf_counter() when the result arrived
+        self.last_done_cpu: float | None = None  # thread_time() of the GUI thread then
         self.last_warnings: list[CaughtWarning] = []
         self.last_thread: threading.Thread | None = None
         # the dock's GUI wording of an error message, and its box of messages in full
@@ -375,6 +376,7 @@ class TaskRunner:
 
     def _done(self, job: _Job) -> None:
         self.last_done_at = time.perf_counter()
+        self.last_done_cpu = time.thread_time()  # the GUI thread's own clock
         box = job.box
         self._finish()
         self.last_seconds = box.get("seconds")
