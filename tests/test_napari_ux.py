@@ -390,32 +390,7 @@ def test_exports_publication_style(make_napari_viewer, wait_task, tmp_path):
     assert out.read_bytes()[:4] == b"\x89PNG"
 
 
-# -- 7. every dock fits a 1366 x 768 laptop screen -------------------------------------------
-def test_docks_fit_a_laptop_screen(make_napari_viewer, qtbot):
-    v = make_napari_viewer(show=True)
-    win = v.window._qt_window
-    win.resize(1366, 768)
-    qtbot.waitExposed(win)
-    for name in WIDGETS:
-        dock_widget, w = v.window.add_plugin_dock_widget(PLUGIN, name)
-        qtbot.wait(30)
-        hint = dock_widget.minimumSizeHint()
-        assert hint.height() <= 420, (name, hint.height())
-        assert hint.width() <= 420, (name, hint.width())
-        v.window.remove_dock_widget(dock_widget)
-    # the Surface dock above the Harmonics dock: the window keeps its height
-    v.window.add_plugin_dock_widget(PLUGIN, "Cell surface from image")
-    _, h = v.window.add_plugin_dock_widget(PLUGIN, "Cellular harmonics")
-    qtbot.wait(100)
-    assert win.height() <= 768, win.height()
-    layer_list = v.window._qt_viewer.layers
-    assert layer_list.isVisible() and layer_list.height() >= 100
-    # sections fold; the plots take the room
-    opts = h.sections["Options"]
-    assert opts.collapsed and not opts.body.isVisible()
-    opts.header.click()
-    assert not opts.collapsed and opts.body.isVisible()
-    assert h.tabs.height() >= h.scroll.height() // 2
+# -- 7. every dock fits a 1366 x 768 laptop screen: tests/test_napari_workflow.py -----------
 
 
 # -- 8. tooltips everywhere; only the fields that apply --------------------------------------
@@ -790,6 +765,10 @@ def test_event_loop_stalls_with_sample_data_in_3d(make_napari_viewer, qtbot, mon
     results["pattern"] = run(p)
     c = open_dock("Compare spectra")
     c.layers.value = [surf, r.result_layer]
+    c.signal.value = "(shown values)"
+    L.show_signal(surf, "reporter")  # one signal, shown on both (never averaged across two)
+    L.show_signal(r.result_layer, L.signal_names(r.result_layer)[0])
+    L.rename_signal(r.result_layer, L.signal_names(r.result_layer)[0], "reporter")
     c.max_level.value = 10
     results["compare"] = run(c)
     m = open_dock("Map signal to another cell")

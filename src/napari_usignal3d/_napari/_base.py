@@ -39,6 +39,7 @@ from qtpy.QtWidgets import (
     QPushButton,
     QScrollArea,
     QSizePolicy,
+    QSpacerItem,
     QToolButton,
     QVBoxLayout,
     QWidget,
@@ -253,6 +254,7 @@ class PluginWidget(QWidget):
     """
 
     title = "usignal3d"
+    tab_title: str | None = None  # the dock's short name on its tab ("3 Harmonics")
     run_text = "Run"
     run_tip = ""
     usignal3d_dock = True  # one of the plugin's docks (tabbed together, see _plot_area)
@@ -314,7 +316,8 @@ class PluginWidget(QWidget):
         lay = QVBoxLayout(self)
         lay.setContentsMargins(4, 4, 4, 4)
         lay.setSpacing(3)
-        lay.addWidget(self.scroll, 1)
+        # the form as tall as its fields, the buttons right under it, the room left below
+        lay.addWidget(self.scroll, 0)
         self.button_row = QHBoxLayout()
         self.button_row.addWidget(self.run_button)
         self.button_row.addWidget(self.cancel_button)
@@ -322,6 +325,8 @@ class PluginWidget(QWidget):
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
         lay.addWidget(self.messages)
+        self._tail = QSpacerItem(0, 0, QSizePolicy.Policy.Minimum, QSizePolicy.Policy.Expanding)
+        lay.addItem(self._tail)
         self._has_body = False
         self._limits: dict[int, tuple[Widget, float, float, str]] = {}
         self._plots: list[QWidget] = []
@@ -350,13 +355,15 @@ class PluginWidget(QWidget):
     def add_body(self, item: QWidget | QHBoxLayout, stretch: int = 0) -> None:
         """A row under the progress bar (``stretch=1``: it takes the remaining height)."""
         lay = self.layout()
+        at = lay.indexOf(self._tail) if lay.indexOf(self._tail) >= 0 else lay.count()
         if isinstance(item, QWidget):
-            lay.addWidget(item, stretch)
+            lay.insertWidget(at, item, stretch)
         else:
-            lay.addLayout(item, stretch)
+            lay.insertLayout(at, item, stretch)
         if stretch and not self._has_body:
             self._has_body = True
-            lay.setStretchFactor(self.scroll, 0)
+            self._tail.changeSize(0, 0, QSizePolicy.Policy.Minimum, QSizePolicy.Policy.Fixed)
+            lay.invalidate()
 
     def add_plot(self, title: str, page: QWidget, tip: str = "") -> None:
         """A plot of this dock: a tab of the viewer's plot area (in the dock without one)."""

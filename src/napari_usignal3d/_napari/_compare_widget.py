@@ -64,6 +64,7 @@ class CompareSpectraWidget(PluginWidget):
     """Overlay the spectra of several Surface layers or of a table file; export CSV/SVG/PDF."""
 
     title = "Compare spectra"
+    tab_title = "5 Compare"
     run_text = "Compare"
     run_tip = (
         "Overlay the spectra of 'signal' on the selected surfaces (each object of a layer of"
@@ -116,7 +117,7 @@ class CompareSpectraWidget(PluginWidget):
         self.add_body(row)
         self.canvas = ThemedCanvas(napari_viewer, height_in=3.4, name="spectra")
         self.canvas.painter = self._paint
-        self.add_plot("Compare spectra", self.canvas, "the spectra of the compared surfaces")
+        self.add_plot("Compare", self.canvas, "the spectra of the compared surfaces")
         self.objects.visible = False
         self.table = pd.DataFrame(columns=["group", "name", "signal", "level", "density"])
 

@@ -80,6 +80,7 @@ class HarmonicsWidget(PluginWidget):
     """Surface -> Laplace-Beltrami basis, spectrum plots, eigenvector viewer and pyramid."""
 
     title = "Cellular harmonics"
+    tab_title = "3 Harmonics"
     run_text = "Compute"
     run_tip = (
         "Compute the basis of the chosen surface (or object, or every object) up to 'max level"
@@ -187,8 +188,8 @@ class HarmonicsWidget(PluginWidget):
         self._last_t = None
 
     @property
-    def tabs(self) -> QTabWidget:
-        """The tabs of the plots (in the viewer's plot area)."""
+    def tabs(self) -> QTabWidget | None:
+        """The tabs of the plots (in the viewer's plot area; None once the dock is closed)."""
         return self.plot_tabs
 
     def gui_names(self) -> dict[str, str]:
@@ -617,6 +618,8 @@ class HarmonicsWidget(PluginWidget):
             fig.colorbar(pc, ax=ax, label="eigenvector (each scaled to [-1, 1])", shrink=0.6)
 
     def _on_tab(self, *_) -> None:
+        if self.tabs is None:  # the dock was closed
+            return
         page = self.tabs.currentWidget()
         if page in self.canvases.values():
             page.ensure_painted()
@@ -632,6 +635,7 @@ class HarmonicsWidget(PluginWidget):
         )
         if (
             b is None
+            or self.tabs is None
             or self.tabs.currentWidget() is not self.canvases["pyramid"]
             or key == self._pyramid_drawn
         ):

@@ -45,6 +45,7 @@ class MeasureIntensityWidget(PluginWidget):
     """Surface + Image (any channel) -> a named per-vertex signal on the Surface layer."""
 
     title = "Measure intensity"
+    tab_title = "2 Intensity"
     run_text = "Measure"
     run_tip = (
         "Measure 'image (channel)' around every vertex of 'surface' (inside 'cell mask') and"

@@ -19,6 +19,7 @@ class MapSignalWidget(PluginWidget):
     """Transfer a signal from one cell surface to another (orbifold Tutte embedding)."""
 
     title = "Map signal to another cell"
+    tab_title = "Map"
     run_text = "Map"
     run_tip = (
         "Carry 'source signal' from 'source surface' onto 'target surface' (orbifold Tutte"

@@ -20,6 +20,7 @@ class SyntheticPatternWidget(PluginWidget):
     """Paint polka dots (:func:`napari_usignal3d.polka_dots`) on a Surface layer as a new signal."""
 
     title = "Synthetic pattern"
+    tab_title = "Pattern"
     run_text = "Paint"
     run_tip = "Paint the polka dots on 'surface' (each object of a layer of many) as a new signal."
 

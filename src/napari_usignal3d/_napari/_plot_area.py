@@ -144,6 +144,8 @@ def join_dock_tabs(widget: QWidget) -> None:
 
     Stacked one above the other, every dock would get a share of the window's height (too
     little at 1366 x 768); as tabs each gets all of it, and the layer list stays in view.
+    The tabs carry the docks' short names (``widget.tab_title``: "1 Surface", "2 Intensity",
+    ...: the steps of the workflow) along the window's edge, where each has room.
     """
     dock = widget.parentWidget()
     if not isinstance(dock, QDockWidget):
@@ -151,7 +153,15 @@ def join_dock_tabs(widget: QWidget) -> None:
     main = dock.parentWidget()
     if not isinstance(main, QMainWindow) or dock.isFloating():
         return
+    short = getattr(widget, "tab_title", None)
+    if short:
+        dock.setWindowTitle(short)  # the tab's text; napari's title bar keeps the full name
     side = main.dockWidgetArea(dock)
+    if side in (Qt.DockWidgetArea.RightDockWidgetArea, Qt.DockWidgetArea.LeftDockWidgetArea):
+        east = side == Qt.DockWidgetArea.RightDockWidgetArea
+        main.setTabPosition(
+            side, QTabWidget.TabPosition.East if east else QTabWidget.TabPosition.West
+        )
     for other in main.findChildren(QDockWidget):
         if other is dock or other.isFloating() or not other.isVisible():
             continue

@@ -43,6 +43,7 @@ class ReconstructWidget(PluginWidget):
     """Band-pass reconstruction of a signal -> new Surface layer; error-ratio curve."""
 
     title = "Reconstruct / filter"
+    tab_title = "4 Filter"
     run_text = "Reconstruct"
     run_tip = (
         "Rebuild 'signal' from the levels the filter keeps (low-pass, high-pass or band) as"
@@ -91,7 +92,7 @@ class ReconstructWidget(PluginWidget):
         self.canvas = ThemedCanvas(napari_viewer, name="error_ratio")
         self.canvas.painter = self._paint_error
         self.add_plot(
-            "Reconstruction error", self.canvas, "error ratio of the reconstruction from k modes"
+            "Filter error", self.canvas, "error ratio of the reconstruction from k modes"
         )
         self.result_layer = None
         self.error_ratio = None

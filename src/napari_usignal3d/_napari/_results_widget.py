@@ -204,6 +204,7 @@ class ResultsTableWidget(QWidget):
     """
 
     title = TITLE
+    tab_title = "6 Results"
     usignal3d_dock = True
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
@@ -716,6 +717,15 @@ class ResultsTableWidget(QWidget):
     def _opened(self, layers: list) -> None:
         self.refresh()
         self.status.setText(f"analysis opened: {len(layers)} surface layers")
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt's name
+        super().showEvent(event)
+        if not getattr(self, "_joined", False):
+            self._joined = True
+            from napari_usignal3d._napari._base import call_later
+            from napari_usignal3d._napari._plot_area import join_dock_tabs
+
+            call_later(self, lambda: join_dock_tabs(self))
 
     def closeEvent(self, event) -> None:  # noqa: N802 - Qt's name
         self._disconnect()

@@ -122,6 +122,7 @@ class StatisticsWidget(PluginWidget):
     """Compare two conditions of the Results table's surfaces: groups plot and tests."""
 
     title = TITLE
+    tab_title = "7 Statistics"
     run_text = "Compare conditions"
     run_tip = (
         "Spectra of 'signal' for every surface of conditions A and B (up to 'max level L'),"

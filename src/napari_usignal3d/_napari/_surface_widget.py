@@ -164,6 +164,7 @@ class SurfaceFromImageWidget(PluginWidget):
     """Image layer (+ optional Labels mask) -> closed cell surface in micrometres."""
 
     title = "Cell surface from image"
+    tab_title = "1 Surface"
     run_text = "Make surface"
     run_tip = (
         "Segment 'image' and mesh the cell (or, in mask mode, the chosen label or all labels)"
