@@ -137,6 +137,10 @@ def gui_sentences(text: str, names: dict[str, str] | None = None) -> str:
 
 def default_text(widget: Widget) -> str | None:
     """The form's default of a field as the user reads it (None for layer and file fields)."""
+    from magicgui.widgets import PushButton
+
+    if isinstance(widget, PushButton):
+        return None
     value = getattr(widget, "value", None)
     if isinstance(widget, ComboBox):
         if value is None or not isinstance(value, (str, int, float, bool)):
@@ -334,6 +338,9 @@ class PluginWidget(QWidget):
         self._joined = False
         self.run_button.clicked.connect(self._run_clicked)
         self.cancel_button.clicked.connect(self.task.cancel)
+        # once the subclass has made its fields: narrow lists, names cut in the middle,
+        # typed values checked on Run
+        self.later(self._shrinkable_fields)
 
     # -- layout ---------------------------------------------------------------------------
     def add_section(
@@ -561,9 +568,18 @@ class PluginWidget(QWidget):
         """Core keyword -> the label of the field that sets it (used in warning texts)."""
         return {}
 
-    def tip(self, widget: Widget, text: str = "", *, source=None, param: str | None = None) -> None:
+    def tip(
+        self,
+        widget: Widget,
+        text: str = "",
+        *,
+        source=None,
+        param: str | None = None,
+        default: bool = True,
+    ) -> None:
         """Tooltip of a field: the core docstring sentence of ``param`` of ``source`` in the
-        dock's words, + ``text``, + the form's own default."""
+        dock's words, + ``text``, + the form's own default (``default=False``: none, for
+        choices that depend on the layers)."""
         parts = []
         if source is not None:
             if param is None:
@@ -573,9 +589,9 @@ class PluginWidget(QWidget):
                 parts.append(s)
         if text:
             parts.append(text)
-        default = default_text(widget)
-        if default is not None and not re.search(r"\bdefault\b", text, re.I):
-            parts.append(f"Default here: {default}.")
+        said = default_text(widget) if default else None
+        if said is not None and not re.search(r"\bdefault\b", text, re.I):
+            parts.append(f"Default here: {said}.")
         widget.tooltip = " ".join(parts)
 
     # -- layer and signal choices ---------------------------------------------------------
@@ -653,6 +669,9 @@ def elide_middle(box: QComboBox) -> None:
     """Cut long names in the middle (the list and the shown text); the whole name is the
     tooltip, before the field's own tooltip."""
     global _ELIDER
+    if box.property("usignal3d_elided"):
+        return
+    box.setProperty("usignal3d_elided", True)
     if _ELIDER is None:
         _ELIDER = _ElideMiddle()
     box.installEventFilter(_ELIDER)

@@ -97,7 +97,7 @@ class CompareSpectraWidget(PluginWidget):
         self.tip(
             self.group_by,
             "auto: one curve per surface up to 8, else mean +- SD per condition (assigned in"
-            " the Results table) or per name pattern ('ctrl_1', 'ctrl_2' -> 'ctrl').",
+            " the Results table) or per name pattern (names 'ctrl 1', 'ctrl 2' -> 'ctrl').",
         )
         self.tip(self.max_level, "(dimensionless)", source=compute_basis, param="max_level")
         row = QHBoxLayout()

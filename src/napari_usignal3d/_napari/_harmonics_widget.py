@@ -56,7 +56,6 @@ RESOLUTION_NAMES = {
     "max_level": "'max level L'",
     'laplacian="auto"': "Laplacian 'auto'",
     'laplacian="robust"': "Laplacian 'robust'",
-    "laplacian": "'Laplacian'",
     "us.repair_mesh": "a repaired mesh",
     "repair_mesh": "a repaired mesh",
 }

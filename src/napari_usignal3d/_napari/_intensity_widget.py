@@ -115,15 +115,12 @@ class MeasureIntensityWidget(PluginWidget):
         self.tip(self.surface, "The Surface layer that receives the signal.")
         self.tip(
             self.image,
-            "Any channel of the cell, on the same grid as the surface's image.",
-            source=src,
-            param="image",
+            "Any channel of the cell, on the same grid as the image the surface was made from.",
         )
         self.tip(
             self.mask,
-            "The cell mask; it defaults to the mask the surface was made from.",
-            source=src,
-            param="mask",
+            "Only the cell's voxels are averaged (and the background taken among them); it"
+            " defaults to the mask the surface was made from. None: every voxel counts.",
         )
         self.tip(
             self.mask_label,
@@ -193,13 +190,8 @@ class MeasureIntensityWidget(PluginWidget):
             "sampling_radius_um": "'sampling radius (um)'",
             "voxel_size_um": "'voxel size (um, z y x)'",
             "background='none'": "background 'none'",
-            "background": "'background'",
             "normalize='none'": "normalise 'none'",
-            "normalize": "'normalise'",
             "positive_only": "'positive voxels only'",
-            "convention": "'convention'",
-            "mask": "'cell mask'",
-            "image": "'image (channel)'",
         }
 
     # -- the cell mask: the one the surface was made from ------------------------------------

@@ -46,7 +46,11 @@ class SyntheticPatternWidget(PluginWidget):
             param="area_fraction",
         )
         self.tip(self.edge, "", source=polka_dots, param="edge")
-        self.tip(self.placement, "", source=polka_dots, param="placement")
+        self.tip(
+            self.placement,
+            "uniform: centres spread evenly over the surface; random: centres at random;"
+            " patchy: centres gathered on one side.",
+        )
         self.tip(self.distance, "", source=polka_dots, param="distance")
         self.tip(
             self.seed, "Seed of the random placement (integer).", source=polka_dots, param="seed"

@@ -91,9 +91,7 @@ class ReconstructWidget(PluginWidget):
         self._update_visibility()
         self.canvas = ThemedCanvas(napari_viewer, name="error_ratio")
         self.canvas.painter = self._paint_error
-        self.add_plot(
-            "Filter error", self.canvas, "error ratio of the reconstruction from k modes"
-        )
+        self.add_plot("Filter error", self.canvas, "error ratio of the reconstruction from k modes")
         self.result_layer = None
         self.error_ratio = None
         self._plot_info: tuple | None = None
@@ -164,12 +162,14 @@ class ReconstructWidget(PluginWidget):
             L.store_basis(surf, fr, b, requested=laplacian)
         lo, hi = out[0][2]
         signal = f"{name} L{lo}-{hi}"
-        if len(out) == 1 and out[0][0].label is None:
+        if len(out) == 1:  # one surface, or one object of many: an ordinary layer
             fr, rec = out[0][0], out[0][3]
             verts = L.frame_vertices_for_display(fr)
             mesh = Mesh(fr.mesh.vertices, fr.mesh.faces, {signal: rec}, validate="none")
+            tag = "" if fr.label is None else f" (label {fr.label})"
+            meta = {} if fr.label is None else {"label": int(fr.label)}
             data, kw, _ = L.surface_layer_data(
-                mesh, name=f"{surf.name} {signal}", colormap=surf.colormap.name
+                mesh, name=f"{surf.name} {signal}{tag}", colormap=surf.colormap.name, metadata=meta
             )
             lay = self.viewer.add_surface(
                 (verts, data[1], data[2]), scale=surf.scale, translate=surf.translate, **kw

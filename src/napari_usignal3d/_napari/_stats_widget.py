@@ -142,12 +142,13 @@ class StatisticsWidget(PluginWidget):
         self.seed = SpinBox(label="seed", value=0, min=0, max=2**31 - 1)
         self.form.extend([self.signal, self.cond_a, self.cond_b, self.max_level])
         self.add_section("Options", [self.value, self.permutations, self.seed], collapsed=True)
-        self.tip(self.signal, "The per-vertex signal whose spectra are compared.")
+        self.tip(self.signal, "The per-vertex signal whose spectra are compared.", default=False)
         self.tip(
             self.cond_a,
             "The reference condition (assign conditions to rows in the Results table).",
+            default=False,
         )
-        self.tip(self.cond_b, "The condition compared with A (B relative to A).")
+        self.tip(self.cond_b, "The condition compared with A (B relative to A).", default=False)
         self.tip(
             self.value,
             "density: each level's share of the total energy (shape of the spectrum); energy:"

@@ -305,12 +305,15 @@ class SurfaceFromImageWidget(PluginWidget):
         )
         self.tip(
             self.threshold,
-            "(image units; range and Otsu value below)",
-            source=seg,
-            param="threshold",
+            "Voxels brighter than this are the cell, in the image's own units (its range and"
+            " Otsu's value are shown below).",
         )
         self.tip(self.threshold_hint, "Range and Otsu threshold of the chosen image.")
-        self.tip(self.mask, "The cell as a Labels layer.", source=seg, param="mode")
+        self.tip(
+            self.mask,
+            "The Labels layer that holds the cell (or the cells: then choose a label, or all)"
+            " in mask mode.",
+        )
         self.tip(
             self.label,
             "The object of the Labels layer to mesh, or 'all labels': one surface per object"
@@ -326,8 +329,15 @@ class SurfaceFromImageWidget(PluginWidget):
         src = analyze_labels
         self.tip(self.max_level, "(dimensionless)", source=src, param="max_level")
         self.tip(self.laplacian, LAPLACIAN_TIP, source=src, param="laplacian")
-        self.tip(self.min_voxels, "(voxels)", source=src, param="min_voxels")
-        self.tip(self.exclude_border, "", source=src, param="exclude_border")
+        self.tip(
+            self.min_voxels,
+            "Labels with fewer voxels are left out (listed as too_small in the Results table).",
+        )
+        self.tip(
+            self.exclude_border,
+            "On: the labels that touch the image border are left out (listed in the Results"
+            " table); off: they are analysed and marked in its touches_border column.",
+        )
         self.tip(self.label_workers, "(processes)", source=src, param="workers")
         self.tip(self.time_points, "current: the time point the viewer shows; all: every one.")
         self.tip(self.deconvolution, "Deconvolve with a measured PSF before segmenting.")
@@ -340,13 +350,16 @@ class SurfaceFromImageWidget(PluginWidget):
         self.tip(self.mesh_smoothing, "(count)", source=mesh, param="smoothing_iterations")
         self.tip(
             self.target_vertices,
-            "0 keeps every marching-cubes vertex.",
-            source=mesh,
-            param="target_vertices",
+            "Simplify the surface to about this many vertices; 0 keeps every marching-cubes"
+            " vertex (a finer surface resolves more frequency levels).",
         )
         self.tip(self.add_mask, "Add the segmented cell as a (hidden) Labels layer.")
         self.tip(self.refine_surface, "The Surface layer to refine (a new layer is made).")
-        self.tip(self.refine_target, "(vertices)", source=refine_mesh, param="target_vertices")
+        self.tip(
+            self.refine_target,
+            "Vertices of the refined surface (more than the surface has; a finer mesh resolves"
+            " more frequency levels).",
+        )
         self.tip(self.refine_method, "", source=refine_mesh, param="method")
         self.tip(self.refine_button, "Subdivide the surface; its signals are interpolated.")
 
@@ -359,26 +372,18 @@ class SurfaceFromImageWidget(PluginWidget):
             "refine_mesh": "'Refine mesh' (below)",
             "target_vertices": "'decimate to (vertices)'",
             "threshold_scale": "the threshold ('threshold' mode)",
-            "threshold": "'threshold (image units)'",
             "voxel_size_um": "'voxel size (um, z y x)'",
             "exclude_border=True": "'leave out objects on the border' on",
             "exclude_border=False": "'leave out objects on the border' off",
             "exclude_border": "'leave out objects on the border'",
             "min_voxels": "'smallest object (voxels)'",
             "max_level": "'max level L'",
-            "laplacian": "'Laplacian'",
             "workers": "'worker processes'",
             "mesh_smoothing_iterations": "'mesh smoothing iterations'",
             "smoothing_iterations": "'mesh smoothing iterations'",
             "wiener_w": "'Wiener w'",
             "rl_iterations": "'Richardson-Lucy iterations'",
-            "deconvolution": "'deconvolution'",
-            "psf": "'PSF'",
-            "mode": "'segmentation'",
-            "mask": "'mask (Labels)'",
-            "label": "'label'",
-            "surface_from_image": "'Make surface'",
-            "us.surface_from_image": "'Make surface'",
+            "psf_voxel_size_um": "the PSF layer's scale",
         }
 
     def confirm_uncalibrated(self, image) -> bool:
@@ -513,6 +518,9 @@ class SurfaceFromImageWidget(PluginWidget):
         }
         if "target_vertices" in kw:
             options["target_vertices"] = kw["target_vertices"]
+        # the bases go to the basis cache, as the Harmonics dock's do: a saved analysis
+        # reopens with them
+        options["cache"] = True
         return options
 
     def _on_threshold(self, *_) -> None:
