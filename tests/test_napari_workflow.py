@@ -539,10 +539,11 @@ def test_error_popups_tab_switches_and_row_selection_keep_the_loop_free(
     win.resize(1366, 768)
     qtbot.waitExposed(win)
     v.dims.ndisplay = 3
-    s, table, layer, img, lab = labels_run(v, qtbot, image, labels, vox, max_level=8)
+    # max level 5: resolved, so no notification with a button (it would hold the dock)
+    s, table, layer, img, lab = labels_run(v, qtbot, image, labels, vox, max_level=5)
     h = dock(v, "Cellular harmonics")
     h.surface.value = layer
-    h.max_level.value = 8
+    h.max_level.value = 5
     h.object.value = sorted(L.objects_of(layer))[0]
     meter = StallMeter(v, monkeypatch)
     qtbot.wait(200)
@@ -559,14 +560,19 @@ def test_error_popups_tab_switches_and_row_selection_keep_the_loop_free(
             gc.unfreeze()
         own[what] = meter.gaps(time.perf_counter())[1]
 
-    empty = dock(v, "Measure intensity")
-    measure("error pop-up", lambda: empty.run_button.click())  # no image chosen
+    empty = dock(v, "Compare spectra")
+    empty.layers.value = []
+    measure("error pop-up", lambda: empty.run_button.click())  # no surface chosen
     assert empty.task.last_error is not None
     tabs = h.tabs
     measure("pyramid tab", lambda: tabs.setCurrentWidget(h.canvases["pyramid"]))
     measure("spectrum tab", lambda: tabs.setCurrentWidget(h.canvases["spectrum"]))
     measure("row selection", lambda: table.select_row(3))
     measure("another row", lambda: table.select_row(1))
+    from napari._qt.dialogs.qt_notification import NapariQtNotification
+
+    for toast in win.findChildren(NapariQtNotification):  # they hold the window until closed
+        toast.close()
     with capsys.disabled():
         print("\nplugin's own longest stall (s):", {k: round(x, 3) for k, x in own.items()})
     for what, x in own.items():

@@ -62,6 +62,8 @@ RESOLUTION_NAMES = {
 #: why 'max level L' starts at 1 (the refusal's reason)
 LEVEL_ZERO = "level 0 is the signal's mean alone: a spectrum needs level 1 or more"
 #: the plots of the dock, in tab order: key, tab title, tooltip
+# faces per mode of the pyramid on screen (exports draw more)
+_PYRAMID_FACES = 800
 PLOTS = (
     ("spectrum", "Spectrum", "energy density per frequency level (unresolved levels shaded)"),
     ("eigenvalues", "Eigenvalues", "the Laplace-Beltrami eigenvalues (unit-area normalised)"),
@@ -611,7 +613,10 @@ class HarmonicsWidget(PluginWidget):
             vertices=fr.mesh.vertices,
             faces=fr.mesh.faces,
             text_colour=colours["text"],
+            max_faces=2500 if export else _PYRAMID_FACES,  # on screen: a small drawing
         )
+        if not export:
+            self._pyramid_drawn = self._pyramid_key()
         ax.set_title("eigenvectors by level" + self._object_tag(), fontsize=9)
         if export:
             fig.colorbar(pc, ax=ax, label="eigenvector (each scaled to [-1, 1])", shrink=0.6)
@@ -620,27 +625,31 @@ class HarmonicsWidget(PluginWidget):
         if self.tabs is None:  # the dock was closed
             return
         page = self.tabs.currentWidget()
-        if page in self.canvases.values():
-            page.ensure_painted()
+        if page is self.canvases["pyramid"]:
             self._draw_pyramid()
+        elif page in self.canvases.values():
+            page.ensure_painted()
+
+    def _pyramid_key(self):
+        b = self.basis
+        if b is None:
+            return None
+        return (b.mesh_hash, b.laplacian, b.max_level, int(self.pyramid_levels.value))
 
     def _draw_pyramid(self, *_):
         """Draw the pyramid when its tab is shown and the basis changed (it is the slow one)."""
-        b = self.basis
-        key = (
-            None
-            if b is None
-            else (b.mesh_hash, b.laplacian, b.max_level, int(self.pyramid_levels.value))
-        )
-        if (
-            b is None
-            or self.tabs is None
-            or self.tabs.currentWidget() is not self.canvases["pyramid"]
-            or key == self._pyramid_drawn
-        ):
+        canvas = self.canvases["pyramid"]
+        if self.tabs is None or self.tabs.currentWidget() is not canvas:
+            if self._pyramid_key() != self._pyramid_drawn:
+                canvas._stale = True  # painted (once) when its tab is shown
             return
-        self.canvases["pyramid"].paint()
-        self._pyramid_drawn = key
+        if self._all_objects():
+            canvas.ensure_painted()
+            return
+        key = self._pyramid_key()
+        if key is None or (key == self._pyramid_drawn and not canvas._stale):
+            return
+        canvas.paint()  # the painter records what it drew
 
     def _on_dims(self, event=None) -> None:
         surf = self.surface.value

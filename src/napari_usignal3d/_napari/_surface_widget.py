@@ -384,6 +384,8 @@ class SurfaceFromImageWidget(PluginWidget):
             "wiener_w": "'Wiener w'",
             "rl_iterations": "'Richardson-Lucy iterations'",
             "psf_voxel_size_um": "the PSF layer's scale",
+            "surface_from_image": "a finer surface (a larger 'decimate to (vertices)')",
+            "(each result's info['warnings'] holds its own)": "",
         }
 
     def confirm_uncalibrated(self, image) -> bool:

@@ -437,6 +437,8 @@ class TaskRunner:
     def _report_error(self, exc: BaseException) -> None:
         if isinstance(exc, SolveCancelled):  # ours, or the core's after our cancel hook
             return
+        # the message is what is kept: a traceback would hold the dock (and the viewer) alive
+        exc.__traceback__ = None
         self.last_error = exc
         msg = str(exc) or type(exc).__name__
         if self.translate_error is not None:

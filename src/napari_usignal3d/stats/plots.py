@@ -429,7 +429,7 @@ def plot_pyramid(
         linewidths=0.3,
     )
     pc.set_clim(-1, 1)
-    ax.add_collection(pc)
+    ax.add_collection(pc, autolim=False)  # the limits are set below (no extents to compute)
     half = (n_levels - 0.5) * size
     ax.set_xlim(-half - 1.0 * size, half)
     ax.set_ylim(-(n_levels - 0.5) * size, 0.5 * size)
