@@ -32,6 +32,9 @@ contributions:
     - id: napari-usignal3d.make_stats_widget
       title: Conditions and statistics
       python_name: napari_usignal3d._napari._stats_widget:StatisticsWidget
+    - id: napari-usignal3d.make_shape_widget
+      title: Shape signals
+      python_name: napari_usignal3d._napari._shape_widget:ShapeSignalsWidget
     # --- readers -----------------------------------------------------------------------------
     - id: napari-usignal3d.get_mesh_reader
       title: Open a mesh with per-vertex values
@@ -85,6 +88,8 @@ contributions:
       display_name: Results table
     - command: napari-usignal3d.make_stats_widget
       display_name: Conditions and statistics
+    - command: napari-usignal3d.make_shape_widget
+      display_name: Shape signals
   readers:
     - command: napari-usignal3d.get_mesh_reader
       filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtu", "*.mat"]

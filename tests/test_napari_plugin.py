@@ -44,8 +44,8 @@ def test_manifest_validates():
     mf = manifest()
     assert mf.name == PLUGIN
     names = [w.display_name for w in mf.contributions.widgets]
-    assert {"Results table", "Conditions and statistics"} <= set(names)  # issues 16, 28
-    assert len(names) >= 9 and len(set(names)) == len(names)
+    assert {"Results table", "Shape signals", "Conditions and statistics"} <= set(names)
+    assert len(names) >= 10 and len(set(names)) == len(names)
     # every command resolves to a real callable
     for cmd in mf.contributions.commands:
         mod, _, attr = cmd.python_name.partition(":")

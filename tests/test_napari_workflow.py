@@ -208,9 +208,7 @@ def test_harmonics_compare_reconstruct_on_one_object_or_all(make_napari_viewer, 
     np.testing.assert_allclose(layer.vertex_values, layer.features["envelope"])
 
 
-def test_twenty_nuclei_add_in_well_under_a_second_of_gui_work(
-    make_napari_viewer, qtbot, capsys
-):
+def test_twenty_nuclei_add_in_well_under_a_second_of_gui_work(make_napari_viewer, qtbot, capsys):
     """20 nuclei: from the computation's end to a filled table and visible surfaces, the GUI
     thread's own clock (napari's and the plugin's work) stays under 2 s."""
     image, labels, vox = us.data.nuclei_field()
@@ -409,9 +407,7 @@ def test_errors_and_warnings_name_the_docks_controls_in_full(make_napari_viewer,
     assert "us.refine_mesh" not in h.messages.toPlainText()
 
 
-def test_long_names_are_cut_in_the_middle_with_the_whole_name_as_tooltip(
-    make_napari_viewer, qtbot
-):
+def test_long_names_are_cut_in_the_middle_with_the_whole_name_as_tooltip(make_napari_viewer, qtbot):
     v = make_napari_viewer(show=True)
     name = "experiment 2024-05-17 embryo 3 nuclei channel 2 " + "x" * 40 + " surface (otsu, 9k)"
     lay = _sphere(v, name=name)

@@ -29,7 +29,7 @@ from .imaging.intensity import (
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -45,6 +45,10 @@ from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
+from .shape.blebs import BlebClassifier, BlebResult, detect_blebs, train_bleb_classifier
+from .shape.curvature import gaussian_curvature, mean_curvature
+from .shape.regions import enrichment
+from .shape.signals import SHAPE_SIGNALS, shape_signals
 from .stats import plots as plots
 from .synthetic import cell_shapes as cell_shapes
 from .synthetic import patterns as patterns
@@ -64,6 +68,7 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -93,6 +98,7 @@ __all__ = [
     "measure_intensity",
     "measure_intensity_result",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
@@ -100,6 +106,15 @@ __all__ = [
     "DeconvolutionParams",
     "SegmentationParams",
     "MeshingParams",
+    "mean_curvature",
+    "gaussian_curvature",
+    "detect_blebs",
+    "BlebResult",
+    "BlebClassifier",
+    "train_bleb_classifier",
+    "enrichment",
+    "shape_signals",
+    "SHAPE_SIGNALS",
     "batch",
     "BatchParams",
     "BatchResult",
@@ -155,6 +170,7 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]

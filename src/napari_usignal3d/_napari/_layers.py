@@ -533,6 +533,20 @@ def set_result_row(layer, row: dict, t: int | None = None, label: int | None = N
     rows[key] = {**rows.get(key, {}), **row}
 
 
+def set_bleb_rows(layer, rows: list[dict], t: int | None = None, label: int | None = None) -> None:
+    """Replace the per-bleb rows of ``layer`` at time point ``t`` (and object ``label``): the
+    Results table shows them under the surface's own row, one per bleb, with a ``bleb``
+    column."""
+    blebs = state(layer).setdefault("bleb_rows", {})
+    blebs[row_key(t, label)] = [dict(r) for r in rows]
+
+
+def bleb_rows(layer) -> dict[tuple[int, int], list[dict]]:
+    """The per-bleb rows of a layer by ``(time point, object)`` (-1: none)."""
+    md = layer.metadata.get(META)
+    return dict(md.get("bleb_rows", {})) if isinstance(md, dict) else {}
+
+
 def result_rows(layer) -> dict[tuple[int, int], dict]:
     """The result rows of a layer by ``(time point, object)`` (-1: a 3D surface / no object)."""
     md = layer.metadata.get(META)

@@ -4,7 +4,8 @@ The rows live on the layers (:func:`._layers.set_result_row`): "Cell surface fro
 "all labels" makes one Surface layer holding every label, with one row per object (the columns
 of ``us.analyze_labels``'s table), and keeps the labels it left out with their reason;
 "Cellular harmonics" stores one row per surface (object) and time point it computed
-(geometry, resolved level, and the spectrum statistics of each signal analysed).  The table
+(geometry, resolved level, and the spectrum statistics of each signal analysed); "Shape
+signals" adds the cell's bleb count and one row per bleb (with its ``bleb`` id).  The table
 shows them with the layer's current name, sorts by any column (click its header), filters by
 border contact, resolved level and layer name, and exports what it shows to CSV.
 
@@ -58,12 +59,15 @@ _ZOOM_FILL = 0.6
 # columns before the per-signal ones (what a filter or a glance needs first, then the sizes);
 # the centroids and the skip message go last
 _FIRST = [
-    "layer", "t", "label", "condition", "skipped", "touches_border", "resolved_level",
+    "layer", "t", "label", "bleb", "condition", "skipped", "touches_border", "resolved_level",
     "n_vertices", "area_um2", "volume_um3", "n_voxels", "n_pieces",
 ]  # fmt: skip
 _LAST = [c for c in TABLE_COLUMNS if c.startswith("centroid_")] + ["message"]
 #: hidden columns: the layer object and the object label of a many-object layer
 HIDDEN = ("_layer", "_object")
+
+# what a bleb row takes from its cell's row (so that the filters keep or drop them together)
+_CELL_KEYS = ("label", "touches_border", "resolved_level")
 
 _TABLES: weakref.WeakSet = weakref.WeakSet()
 
@@ -112,13 +116,20 @@ def table_rows(viewer) -> pd.DataFrame:
     for lay in viewer.layers:
         if isinstance(lay, Surface):
             multi = L.is_multi(lay)
-            for (t, obj), row in sorted(L.result_rows(lay).items()):
+            rows, blebs = L.result_rows(lay), L.bleb_rows(lay)
+            for key in sorted(set(rows) | set(blebs)):
+                t, obj = key
                 label = None if obj < 0 else obj
-                rec = {"layer": lay.name, "t": None if t < 0 else t, **row}
+                base = {"layer": lay.name, "t": None if t < 0 else t}
                 cond = L.condition_of(lay, label if multi else None)
-                if cond is not None:
-                    rec["condition"] = cond
-                recs.append({**rec, "_layer": lay, "_object": label if multi else None})
+                extra = {"condition": cond} if cond is not None else {}
+                hidden = {"_layer": lay, "_object": label if multi else None}
+                if key in rows:
+                    recs.append({**base, **rows[key], **extra, **hidden})
+                # the blebs of "Shape signals": filtered with their cell
+                cell = {k: rows[key][k] for k in _CELL_KEYS if k in rows.get(key, {})}
+                for b in blebs.get(key, []):
+                    recs.append({**base, **cell, **b, **extra, **hidden})
         if isinstance(lay, (Surface, Labels)):
             for rec in L.state(lay).get("skipped_labels", []):
                 row = {k: v for k, v in rec.items() if k not in ("reason", "source")}
@@ -380,9 +391,12 @@ class ResultsTableWidget(QWidget):
         self.view.resizeColumnsToContents()
         self._restore_selection(selected)
         self._watch_layers()
-        n_surf = int(rows["_layer"].notna().sum()) if len(rows) else 0
-        n_skip = len(rows) - n_surf
-        text = f"{n_surf} surfaces" + (f", {n_skip} labels skipped" if n_skip else "")
+        on_layer = rows["_layer"].notna() if len(rows) else pd.Series([], dtype=bool)
+        n_bleb = int((on_layer & rows["bleb"].notna()).sum()) if "bleb" in rows else 0
+        n_surf = int(on_layer.sum()) - n_bleb
+        n_skip = len(rows) - n_surf - n_bleb
+        text = f"{n_surf} surfaces" + (f", {n_bleb} blebs" if n_bleb else "")
+        text += f", {n_skip} labels skipped" if n_skip else ""
         if len(self.shown) != len(rows):
             text += f"; {len(self.shown)} rows shown (filters)"
         self.status.setText(text)

@@ -10,8 +10,8 @@ The folder holds:
 - ``surfaces/<nn>_<name>.npz``: vertices (z, y, x micrometres, napari's order), faces and
   every per-vertex signal, exactly as in the layer (the bases' cache keys stay valid);
 - ``table.csv``: the Results table (every row, filters off), with the ``condition`` column;
-- ``spectra.csv``: the tidy spectra table (``cell, condition, time, channel, level, energy,
-  density``, one row per level; ``channel`` is the signal), which ``usignal3d plot FOLDER``
+- ``spectra.csv``: the tidy spectra table (``cell, condition, time, signal, level, energy,
+  density``, one row per level), which ``usignal3d plot FOLDER``
   reads as it reads a batch results folder.
 
 Reopening (the Results table's "Open analysis...", or ``File > Open Folder...``) adds the
@@ -39,7 +39,10 @@ FORMAT = "napari-usignal3d analysis"
 VERSION = 1
 MANIFEST = "analysis.json"
 # metadata entries that hold objects, not data (saved as cache keys instead)
-_NOT_SAVED = ("basis", "spectra", "results", "object", "label_colours", "signal_colormap")
+_NOT_SAVED = (
+    "basis", "spectra", "results", "bleb_rows", "bleb_outline", "object", "label_colours",
+    "signal_colormap", "saved_spectra",
+)  # fmt: skip
 # metadata dicts keyed by a number (JSON makes the keys text)
 _INT_KEYED = ("objects", "conditions", "surface_info", "frames")
 
@@ -111,6 +114,10 @@ def _layer_record(layer, file: str) -> dict:
         {"t": t, "object": obj, "row": _jsonable(row)}
         for (t, obj), row in sorted(L.result_rows(layer).items())
     ]
+    blebs = [
+        {"t": t, "object": obj, "rows": _jsonable(rows)}
+        for (t, obj), rows in sorted(L.bleb_rows(layer).items())
+    ]
     return {
         "name": layer.name,
         "file": file,
@@ -123,6 +130,7 @@ def _layer_record(layer, file: str) -> dict:
         "bases": bases,
         "spectra": spectra,
         "results": results,
+        "bleb_rows": blebs,
     }
 
 
@@ -149,7 +157,7 @@ def spectra_rows(layer) -> list[pd.DataFrame]:
                     "cell": cell,
                     "condition": cond,
                     "time": 0 if t is None else int(t),
-                    "channel": str(signal),
+                    "signal": str(signal),
                     "level": s.levels,
                     "energy": s.level_energy,
                     "density": s.density,
@@ -270,6 +278,9 @@ def read_analysis(folder: str | os.PathLike) -> list[tuple]:
             meta["intensity"] = {s: _int_keys(d) for s, d in meta["intensity"].items()}
         meta["results"] = {
             (int(r["t"]), int(r["object"])): dict(r["row"]) for r in rec.get("results", [])
+        }
+        meta["bleb_rows"] = {
+            (int(r["t"]), int(r["object"])): list(r["rows"]) for r in rec.get("bleb_rows", [])
         }
         meta["basis"] = {}
         meta["spectra"] = {}

@@ -323,7 +323,7 @@ class StatisticsWidget(PluginWidget):
         ax = fig.add_subplot(1, 1, 1)
         with COLLECTOR.collect():
             plot_groups(comp, ax=ax)
-        signal = self.spectra["channel"].iloc[0] if len(self.spectra) else ""
+        signal = self.spectra["signal"].iloc[0] if len(self.spectra) else ""
         ax.set_ylabel(f"{ax.get_ylabel()}\nsignal: {signal}", fontsize=8)
 
     # -- files ------------------------------------------------------------------------------
@@ -395,7 +395,7 @@ def _tidy(cell: str, condition: str, signal: str, s) -> pd.DataFrame:
             "cell": cell,
             "condition": condition,
             "time": 0,
-            "channel": signal,
+            "signal": signal,
             "level": s.levels,
             "energy": s.level_energy,
             "density": s.density,

@@ -740,15 +740,20 @@ def plot_groups(
     fig: Figure | None = None,
     seed: int = 0,
     ax: Axes | None = None,
+    beside: str | Sequence[str] | None = None,
 ) -> Figure:
     """Mean curve per condition with its spread, annotated with the tests (paper Fig. 5A.ii).
 
     A condition of 3 cells or more gets its mean +- SD band (clipped at 0: a density is never
-    negative) and its minimum and maximum as dashed lines; a smaller one shows each cell's
+    negative) and its minimum and maximum as dotted lines; a smaller one shows each cell's
     curve instead, and then no p-value or effect size is drawn (the figure says why).  The
     tests (the paper's KS test on the mean curves, the per-cell permutation tests) are
     written above the axes, where they cover neither curves nor legend; every legend entry
     states its n.
+
+    With ``beside``, the mean curves of other channels of the same cells (shape signals such as
+    ``"blebs"``) are drawn dashed in the colour of their condition, with their min-max band:
+    the molecular spectrum beside the morphology's, as in the paper's Fig. 4B.
 
     Parameters
     ----------
@@ -766,6 +771,9 @@ def plot_groups(
         Seed of the permutation tests.
     ax : Axes, optional
         Draw into these axes instead.
+    beside : str or sequence of str, optional
+        Channels drawn beside ``channel`` (a spectra DataFrame only; the tests compare the
+        conditions of ``channel`` alone).
 
     Returns
     -------
@@ -775,6 +783,11 @@ def plot_groups(
 
     from napari_usignal3d.warning_types import SmallSampleWarning
 
+    others = [beside] if isinstance(beside, str) else list(beside or [])
+    if others and isinstance(data, an.GroupComparison):
+        raise ValueError("beside= needs the spectra table, not a GroupComparison")
+    if others and channel is None:
+        raise ValueError("beside= draws other channels beside one: pick it with channel=")
     if isinstance(data, an.GroupComparison):
         comp, curves = data, data.curves
     else:
@@ -791,7 +804,8 @@ def plot_groups(
             curves = comp.curves
     value = comp.value if comp is not None else value
     fig, ax = _single_axes(fig, ax, (6.4, 4.6))
-    handles = _group_curves(ax, curves)
+    handles = _group_curves(ax, curves, channel if others else None)
+    handles += _beside_curves(ax, data, others, list(curves), value, time)
     ax.set_xlabel("frequency level")
     ax.set_ylabel(_label(value))
     integer_ticks(ax.xaxis)
@@ -802,7 +816,7 @@ def plot_groups(
     shade_unresolved(ax, None if first_bad is None else first_bad - 1, top, note=True)
     few = an.small_groups({c: g.n for c, g in curves.items()})
     caption = (
-        "band: mean +- SD (clipped at 0); dashed: min and max"
+        "band: mean +- SD (clipped at 0); dotted: min and max"
         if any(g.n >= an.MIN_CELLS for g in curves.values())
         else "thin lines: each cell"
     )
@@ -818,8 +832,9 @@ def plot_groups(
     return fig
 
 
-def _group_curves(ax: Axes, curves: dict) -> list[Line2D]:
-    """Each condition's mean (labelled with n) and its spread: a band, or its cells' curves."""
+def _group_curves(ax: Axes, curves: dict, channel: str | None = None) -> list[Line2D]:
+    """Each condition's mean (labelled with n, and ``channel`` if given) and its spread: a
+    band, or its cells' curves."""
     handles: list[Line2D] = []
     for i, (cond, g) in enumerate(curves.items()):
         col = f"C{i % 10}"
@@ -829,11 +844,12 @@ def _group_curves(ax: Axes, curves: dict) -> list[Line2D]:
                 lo = np.maximum(lo, 0.0)
             ax.fill_between(g.levels, lo, g.mean + g.sd, color=col, alpha=0.3, lw=0)
             for edge in (g.minimum, g.maximum):
-                ax.plot(g.levels, edge, color=col, lw=0.8, ls="--", label="_min max")
+                ax.plot(g.levels, edge, color=col, lw=0.8, ls=":", label="_min max")
         else:
             for c in g.curves:
                 ax.plot(g.levels, c, color=col, lw=0.8, alpha=0.7, label="_cell")
-        handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{cond} (n={g.n})")
+        lab = f"{cond}: {channel}" if channel else str(cond)
+        handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{lab} (n={g.n})")
     return handles
 
 
@@ -857,6 +873,29 @@ def _test_lines(comp: an.GroupComparison, few: str | None) -> str:
             f" Cliff's delta = {r['cliffs_delta']:.2f}"
         )
     return "\n".join(lines)
+
+
+def _beside_curves(ax: Axes, data, channels: list[str], conditions: list, value, time):
+    """The dashed mean curves (and min-max bands) of ``channels`` per condition."""
+    styles = ("--", "-.", (0, (5, 1, 1, 1)))  # dotted is the min-max of the main curves
+    handles: list[Line2D] = []
+    for j, ch in enumerate(channels):
+        curves = an.group_curves(data, value=value, channel=ch, time=time)
+        for i, cond in enumerate(conditions):
+            g = curves.get(cond)
+            if g is None:
+                continue
+            col = f"C{i % 10}"
+            ax.fill_between(g.levels, g.minimum, g.maximum, color=col, alpha=0.08, lw=0)
+            handles += ax.plot(
+                g.levels,
+                g.mean,
+                color=col,
+                lw=1.5,
+                ls=styles[j % len(styles)],
+                label=f"{cond}: {ch} (n={g.n})",
+            )
+    return handles
 
 
 def plot_paired(
