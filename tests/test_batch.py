@@ -316,11 +316,17 @@ def test_cli_batch_and_plot(dataset, tmp_path, capsys):
     )
     assert rc == 0
     assert "6 computed" in capsys.readouterr().out
-    for kind, ext in (("groups", "png"), ("pca", "svg"), ("paired", "png"), ("time", "png")):
+    for kind, ext in (("groups", "png"), ("pca", "svg"), ("paired", "png")):
         fig = tmp_path / f"{kind}.{ext}"
         assert main(["plot", str(out), "--kind", kind, "-o", str(fig)]) == 0
         head = fig.read_bytes()[:64]
         assert head.startswith(b"\x89PNG") if ext == "png" else b"<svg" in fig.read_bytes()
+    # one time point per cell: a time plot is refused with one line, not drawn as -0.4..0.4
+    capsys.readouterr()
+    assert main(["plot", str(out), "--kind", "time", "-o", str(tmp_path / "time.png")]) == 2
+    err = capsys.readouterr().err
+    assert "time-lapse" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "time.png").exists()
     assert main(["plot", str(out), "--kind", "groups", "-o", str(tmp_path / "groups.png")]) == 2
     assert "exists" in capsys.readouterr().err
     assert main(["batch", str(tmp_path / "none*.tif"), "-o", str(out), "--workers", "1"]) == 2

@@ -124,3 +124,152 @@ def test_plot_surface_uses_the_given_colormap_and_limits(basis):
     ax = Figure().add_subplot()
     plots.plot_no_signal(ax)
     assert "no signal" in ax.texts[0].get_text() and not ax.lines
+
+
+# -- issue 28: figures a reader can trust ---------------------------------------------------------
+def _texts_overlap(fig, artists) -> list:
+    """Pairs of the given text artists whose drawn boxes overlap."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    fig.canvas.draw()
+    boxes = [(a, a.get_window_extent()) for a in artists if a.get_text()]
+    return [
+        (a.get_text()[:30], b.get_text()[:30])
+        for i, (a, ba) in enumerate(boxes)
+        for b, bb in boxes[i + 1 :]
+        if ba.overlaps(bb)
+    ]
+
+
+def test_groups_plot_labels_do_not_collide(basis):
+    """'not resolved by the mesh' and the p-values used to print over each other."""
+    df = _population(basis, 4, 4)
+    df["resolved"] = df["level"] <= L - 3  # the mesh misses the top levels
+    fig = plots.plot_groups(df, "A", "B", seed=0)
+    ax = fig.axes[0]
+    note = [t for t in ax.texts if t.get_text() == plots.UNRESOLVED_LABEL]
+    assert note  # the band is explained
+    titles = [ax.title, ax._left_title, ax._right_title]
+    assert "p = " in ax._right_title.get_text()
+    assert not _texts_overlap(fig, [*note, *titles])
+    legend = ax.get_legend()
+    assert "(n=4)" in " ".join(t.get_text() for t in legend.get_texts())  # n on the plot
+    fig.canvas.draw()
+    box = legend.get_window_extent()
+    for t in [*note, ax._right_title]:
+        assert not box.overlaps(t.get_window_extent())
+
+
+def test_groups_plot_of_one_and_two_cells_draws_no_test(basis):
+    df = _population(basis, 1, 2)
+    with pytest.warns(us.USignal3DWarning, match="too few cells") as caught:
+        comp = an_compare(df)
+    assert {w.category.code for w in caught} == {"small_sample"}
+    assert comp.small_sample and "(n=1)" in comp.small_sample
+    fig = plots.plot_groups(df, "A", "B")  # says it on the figure, warns nothing
+    ax = fig.axes[0]
+    words = " ".join(t.get_text() for t in [*ax.texts, ax._left_title, ax._right_title])
+    assert "p = " not in words and "Cliff" not in words and "too few cells" in words
+    assert "A (n=1)" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert not ax.collections  # no band from 1 or 2 curves: the cells themselves
+    assert ax.get_legend().get_title().get_text() == "thin lines: each cell"
+
+
+def test_sd_band_of_a_density_stays_non_negative_and_is_captioned_right(basis):
+    rng = np.random.default_rng(3)
+    rows = []
+    for cond in ("A", "B"):
+        for i in range(3):
+            d = rng.dirichlet(np.full(L + 1, 0.3))  # spiky densities: the SD exceeds the mean
+            rows.append(
+                pd.DataFrame(
+                    {
+                        "cell": f"{cond}{i}",
+                        "condition": cond,
+                        "time": 0,
+                        "signal": "s",
+                        "level": np.arange(L + 1),
+                        "energy": d,
+                        "density": d,
+                    }
+                )
+            )
+    df = pd.concat(rows, ignore_index=True)
+    curves = an_curves(df)
+    assert any(np.any(g.mean - g.sd < 0) for g in curves.values())  # the band would dip
+    fig = plots.plot_groups(df, "A", "B")
+    ax = fig.axes[0]
+    for band in ax.collections:
+        ys = np.concatenate([p.vertices[:, 1] for p in band.get_paths()])
+        assert ys.min() >= 0
+    title = ax.get_legend().get_title().get_text()
+    assert title == "band: mean +- SD (clipped at 0); dotted: min and max"
+    assert ax.get_ylim()[0] == 0
+    dotted = [ln for ln in ax.lines if ln.get_linestyle() == ":"]
+    assert len(dotted) == 4  # min and max of each condition
+
+
+def test_time_plot_refuses_single_frame_data(basis):
+    df = _population(basis, 3, 3)
+    with pytest.raises(ValueError, match="time-lapse"):
+        plots.plot_time(df)
+
+
+def test_pca_of_three_cells_has_no_one_point_silhouette_panel(basis):
+    df = _population(basis, 2, 1)
+    fig = plots.plot_pca(df)
+    assert len(fig.axes) == 1
+    title = fig.axes[0].get_title()
+    assert "only k = 2" in title and "n = 3" in title
+    assert len(plots.plot_pca(_population(basis, 3, 3)).axes) == 2
+
+
+def test_validation_figures_keep_their_labels_inside(tmp_path):
+    from napari_usignal3d.workflows import validation
+
+    fig, axes = validation._plt().subplots(1, 2, figsize=(11, 3.6))
+    for ax in axes:  # as fig3a: level axis, density, legend
+        ax.plot(np.linspace(0, 1, 30), label="N = 16 (peak 4)")
+        ax.set_xlabel("level")
+        ax.set_ylabel("energy density (fraction of total)")
+        ax.legend(fontsize=7)
+    fig.canvas.draw()
+    frame = fig.bbox
+    for ax in axes:
+        for label in (ax.xaxis.label, ax.yaxis.label):
+            box = label.get_window_extent()
+            assert frame.x0 <= box.x0 and box.x1 <= frame.x1, label.get_text()
+            assert frame.y0 <= box.y0 and box.y1 <= frame.y1, label.get_text()
+
+
+def test_demo_figure_names_the_cell_and_its_units(tmp_path, monkeypatch):
+    from napari_usignal3d.stats import plots as P
+    from napari_usignal3d.workflows.demo import DEMO_CELL, run_demo
+
+    seen = []
+    real = P.save_figure
+    monkeypatch.setattr(
+        P, "save_figure", lambda fig, path, **kw: seen.append(fig) or real(fig, path, **kw)
+    )
+    run_demo(tmp_path / "demo", max_level=3, target_vertices=800)
+    (fig,) = seen
+    ax, err = fig.axes
+    assert ax.get_title().startswith(f"{DEMO_CELL}: ")
+    assert ax.get_ylabel() == "energy density (fraction of total)"
+    words = " ".join(
+        t.get_text() for a in fig.axes for t in a.texts + [a.xaxis.label, a.yaxis.label]
+    )
+    assert "eq. 4" not in words and "eq." not in err.get_ylabel()
+
+
+def an_compare(df):
+    from napari_usignal3d import stats as an
+
+    return an.compare_groups(df, "A", "B", n_permutations=99)
+
+
+def an_curves(df):
+    from napari_usignal3d import stats as an
+
+    return an.group_curves(df)

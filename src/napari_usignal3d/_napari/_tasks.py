@@ -420,12 +420,16 @@ class TaskRunner:
         job = self._job
         if job is None:
             return
+        from qtpy.QtCore import QTimer
+
         job.cancel.set()
         job.kill()
         self._finish()
         self._set_progress(0, 1, "cancelled")
         self._set_status("cancelled")
-        show_info(f"{self.title}: cancelled")
+        # the toast a turn later: Cancel itself returns at once (a toast over a 3D canvas
+        # costs frames)
+        QTimer.singleShot(0, lambda: show_info(f"{self.title}: cancelled"))
 
     def _finish(self) -> None:
         job = self._job

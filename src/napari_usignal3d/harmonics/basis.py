@@ -14,6 +14,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -543,7 +544,7 @@ def load_cached_basis(
     max_level: int,
     laplacian: str = "cotan",
     *,
-    cache: bool | str | os.PathLike = True,
+    cache: Literal[True] | str | os.PathLike = True,
     dtype=np.float64,
 ) -> Basis | None:
     """The cached basis of the mesh whose :func:`~napari_usignal3d.mesh.container.mesh_hash`
@@ -567,7 +568,7 @@ def load_cached_basis(
     Basis or None
         A verified entry (its checksum and mesh hash checked), or None if there is none.
     """
-    folder = default_cache_dir() if cache is True else Path(cache)
+    folder = default_cache_dir() if cache is True else Path(os.fspath(cache))
     return _cached_basis(
         _cache_file(folder, mesh_hash, laplacian, dtype), mesh_hash, int(max_level)
     )
