@@ -4,8 +4,10 @@ Runs the whole workflow on the synthetic blebby cell and the dotted sample shape
 the widgets as a user would, and saves a screenshot of the napari window after each step;
 then a Compare view of 20 cells in two conditions (grouped, mean +- SD), the Cell surface and
 Cellular harmonics docks together on a 1366 x 768 laptop screen, a spectrum exported in the
-publication style (surface, colour bar, spectrum), and the 20 nuclei of a synthetic field from
-a Labels layer ("all labels") with the Results table::
+publication style (surface, colour bar, spectrum), the 20 nuclei of a synthetic field from
+a Labels layer ("all labels") with the Results table, and a full session on a 1366 x 768
+screen with every dock open (the nuclei in two conditions, the groups plot made in the GUI,
+which is exported too)::
 
     xvfb-run -s "-screen 0 1600x1000x24" python scripts/make_screenshots.py
     python scripts/make_screenshots.py --out docs/screenshots --overwrite
@@ -182,9 +184,13 @@ def main(argv=None) -> int:
     _laptop(viewer, app, save, out, args.overwrite)
     _close_docks(viewer)
 
-    # 8. many nuclei in one image: all labels, one surface each, the Results table
+    # 8. many nuclei in one image: all labels, one layer of surfaces, the Results table
     viewer.window._qt_window.resize(*args.size)
     _all_labels(viewer, app, save)
+    _close_docks(viewer)
+
+    # 9. a whole session at 1366 x 768: every dock, conditions, the groups plot
+    _full_session(viewer, app, save, out, args.overwrite)
     viewer.close()
     cache.cleanup()
     return 0
@@ -306,9 +312,85 @@ def _all_labels(viewer, app, save) -> None:
     viewer.reset_view()
     camera = getattr(viewer, "scene", viewer).camera
     camera.angles = (0, 0, 90)
-    table.select_row(0)  # the camera centres on the largest nucleus; closer to it
-    camera.zoom *= 1.6
+    table.select_row(0)  # the camera zooms to the largest nucleus, the others dimmed
     save("all_labels_results_table")
+
+
+def _pump(app, seconds: float = 0.3) -> None:
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        app.processEvents()
+        time.sleep(0.01)
+
+
+def _full_session(viewer, app, save, out: Path, overwrite: bool) -> None:
+    """Every dock open on a 1366 x 768 screen: 20 nuclei, two conditions, the groups plot."""
+    import npe2
+
+    import napari_usignal3d as us
+    from napari_usignal3d._napari._labels_run import ALL
+    from napari_usignal3d._napari._results_widget import results_table
+
+    viewer.layers.clear()
+    win = viewer.window._qt_window
+    win.resize(1366, 768)
+    image, labels, vox = us.data.nuclei_field()
+    img = viewer.add_image(image[1], name="envelope", scale=vox, colormap="gray", opacity=0.5)
+    lab = viewer.add_labels(labels, name="nuclei", scale=vox, opacity=0.4)
+    viewer.dims.ndisplay = 3
+    names = [
+        w.display_name for w in npe2.PluginManifest.from_distribution(PLUGIN).contributions.widgets
+    ]
+    docks = {name: viewer.window.add_plugin_dock_widget(PLUGIN, name) for name in names}
+    _pump(app)
+    s = docks["Cell surface from image"][1]
+    s.reset_choices()
+    s.image.value, s.mode.value, s.mask.value = img, "mask", lab
+    s.label.value = ALL
+    s.max_level.value = 10
+    s.add_mask.value = False
+    s.run_button.click()
+    _wait(app, s)
+    t0 = time.perf_counter()
+    while results_table(viewer) is None or results_table(viewer).n_rows < 20:
+        app.processEvents()
+        time.sleep(0.01)
+        if time.perf_counter() - t0 > 120:
+            raise TimeoutError("the Results table did not fill")
+    table = results_table(viewer)
+    # two conditions a biologist would check first: whole nuclei against those the image cuts
+    rows = table.shown
+    cut = [i for i in range(len(rows)) if bool(rows.at[i, "touches_border"])]
+    whole = [i for i in range(len(rows)) if i not in cut]
+    table.assign_condition("whole", whole)
+    table.assign_condition("cut by the border", cut)
+    st = docks["Conditions and statistics"][1]
+    st.reset_choices()
+    st.signal.value = "envelope"
+    st.cond_a.value, st.cond_b.value = "whole", "cut by the border"
+    st.max_level.value = 10
+    st.run_button.click()
+    _wait(app, st)
+    img.visible = False
+    for toast in win.findChildren(_notification_class()):
+        toast.close()
+    docks["Results table"][0].raise_()
+    _pump(app)
+    table.select_row(0)  # a nucleus highlighted, the others dimmed
+    _pump(app)
+    viewer.reset_view()
+    getattr(viewer, "scene", viewer).camera.angles = (0, 0, 90)
+    st.show_plot(st.canvas)
+    save("session_1366x768")
+    path = out / "groups_plot.png"
+    st.export_figure(path, overwrite=overwrite)
+    print(f"wrote {path}")
+
+
+def _notification_class():
+    from napari._qt.dialogs.qt_notification import NapariQtNotification
+
+    return NapariQtNotification
 
 
 if __name__ == "__main__":

@@ -58,8 +58,10 @@ def test_harmonics_end_to_end(viewer3d, wait_task, notifications, canvas_not_bla
     w.tabs.setCurrentWidget(w.canvases["pyramid"])
     pax = w.canvases["pyramid"].figure.axes[0]
     assert [t.get_text() for t in pax.texts] == ["L0", "L1", "L2", "L3"]
-    n_front = len(pax.collections[0].get_array())
-    assert 16 * 0.4 * len(lay.faces) < n_front < 16 * 0.6 * len(lay.faces)
+    # one collection; on screen each mode is drawn from at most 800 faces (a simplified
+    # copy of a finer mesh, front and back faces painted back to front)
+    n_drawn = len(pax.collections[0].get_array())
+    assert 16 * 0.4 * min(len(lay.faces), 800) < n_drawn <= 16 * 800
 
     # changing the signal is instant: the basis comes from the layer cache, no worker
     w.signal.value = "bumpy"

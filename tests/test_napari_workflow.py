@@ -201,11 +201,15 @@ def test_harmonics_compare_reconstruct_on_one_object_or_all(make_napari_viewer, 
     qtbot.waitUntil(lambda: not r.task.running, timeout=60_000)
     assert sorted(L.objects_of(r.result_layer)) == objs
     assert isinstance(r.error_ratio, list) and len(r.error_ratio) == len(objs)
-    # colour by label, and back to the signal
-    L.show_signal(layer, L.LABEL)
+    # colour by label (the Intensity dock's 'show signal'), and back to the signal
+    mi = dock(v, "Measure intensity")
+    mi.surface.value = layer
+    assert L.LABEL in mi.shown.choices
+    mi.shown.value = L.LABEL
     assert len(np.unique(np.round(layer.vertex_values, 6))) == len(objs)
-    L.show_signal(layer, "envelope")
+    mi.shown.value = "envelope"
     np.testing.assert_allclose(layer.vertex_values, layer.features["envelope"])
+    assert layer.colormap.name == "viridis"
 
 
 def test_twenty_nuclei_add_in_well_under_a_second_of_gui_work(make_napari_viewer, qtbot, capsys):

@@ -603,8 +603,10 @@ class PluginWidget(QWidget):
     def _layer_combo(self, kind: type, label: str, *, nullable: bool = False) -> ComboBox:
         return ComboBox(label=label, choices=self._layer_choices(kind), nullable=nullable)
 
-    def _signal_combo(self, surface_combo: ComboBox, label: str = "signal") -> SignalCombo:
-        return SignalCombo(surface_combo, label=label)
+    def _signal_combo(
+        self, surface_combo: ComboBox, label: str = "signal", **kw: Any
+    ) -> SignalCombo:
+        return SignalCombo(surface_combo, label=label, **kw)
 
     @staticmethod
     def _signal_name(value: Any) -> str | None:
@@ -744,8 +746,12 @@ class SignalCombo(ComboBox):
     ``(shown values)`` stays a choice: the layer's values whatever they are.
     """
 
-    def __init__(self, surface_combo: ComboBox, *, label: str = "signal") -> None:
+    def __init__(
+        self, surface_combo: ComboBox, *, label: str = "signal", colour_by_label: bool = False
+    ) -> None:
         self._surface_combo = surface_combo
+        # a many-object layer can be coloured by object too ("label": a colour per object)
+        self.colour_by_label = colour_by_label
         self._setting = False
         self.user_picked = False
         self._watched = None
@@ -756,13 +762,18 @@ class SignalCombo(ComboBox):
 
     def _choices(self, widget=None) -> list[str]:
         lay = self._surface_combo.value
-        return [SHOWN] if lay is None else [*L.signal_names(lay), SHOWN]
+        if lay is None:
+            return [SHOWN]
+        extra = [L.LABEL] if self.colour_by_label and L.is_multi(lay) else []
+        return [*L.signal_names(lay), *extra, SHOWN]
 
     def shown_signal(self) -> str:
         """The name of the signal the chosen layer shows (``SHOWN`` if it is not a stored one)."""
         lay = self._surface_combo.value
         if lay is None:
             return SHOWN
+        if self.colour_by_label and L.state(lay).get("label_colours"):
+            return L.LABEL
         name = L.state(lay).get("signal")
         return name if name in L.signal_names(lay) else SHOWN
 

@@ -96,7 +96,7 @@ class MeasureIntensityWidget(PluginWidget):
         )
 
         # the signals stored on the surface: show, rename, delete
-        self.shown = self._signal_combo(self.surface, "show signal")
+        self.shown = self._signal_combo(self.surface, "show signal", colour_by_label=True)
         self.shown.changed.connect(self._show_signal)
         self.new_name = LineEdit(label="new name", value="")
         self.rename_button = PushButton(text="Rename")
@@ -138,7 +138,11 @@ class MeasureIntensityWidget(PluginWidget):
         self.tip(self.normalize, "", source=src, param="normalize")
         self.tip(self.signal_name, "Name of the new signal (blank: the image layer's name).")
         self.tip(self.time_points, "current: the time point shown; all: every time point.")
-        self.tip(self.shown, "The signal the surface shows as colour.")
+        self.tip(
+            self.shown,
+            "The signal the surface shows as colour ('label', for a layer of many objects: a"
+            " colour per object).",
+        )
         self.tip(self.new_name, "New name of the signal chosen in 'show signal'.")
         self.tip(self.rename_button, "Rename the chosen signal to 'new name'.")
         self.tip(self.delete_button, "Remove the chosen signal from the surface (asks first).")
@@ -250,7 +254,9 @@ class MeasureIntensityWidget(PluginWidget):
     def _show_signal(self, value=None) -> None:
         lay = self.surface.value
         name = self._signal_name(self.shown.value)
-        if lay is not None and name is not None and name in L.signal_names(lay):
+        if lay is None or name is None:
+            return
+        if name in L.signal_names(lay) or (name == L.LABEL and L.is_multi(lay)):
             L.show_signal(lay, name)
 
     # -- signals ----------------------------------------------------------------------------
@@ -261,9 +267,9 @@ class MeasureIntensityWidget(PluginWidget):
             self.task._report_error(exc)
 
     def _chosen_signal(self) -> tuple:
-        lay = self._require(self.surface.value, "a Surface layer")
+        lay = self._require(self.surface.value, "a Surface layer in 'surface'")
         name = self._signal_name(self.shown.value)
-        if name is None:
+        if name is None or name not in L.signal_names(lay):
             raise ValueError("choose a stored signal in 'show signal' first")
         return lay, name
 
@@ -298,7 +304,10 @@ class MeasureIntensityWidget(PluginWidget):
         surf = self._require(self.surface.value, "a Surface layer in 'surface'")
         image = self._require(self.image.value, "an Image layer in 'image (channel)'")
         if image.ndim not in (3, 4):
-            raise ValueError(f"image {image.name!r} must be (Z, Y, X) or (T, Z, Y, X)")
+            raise ValueError(
+                f"image {image.name!r} must be (Z, Y, X) or (T, Z, Y, X): choose another in"
+                " 'image (channel)'"
+            )
         self.voxel.follow(image)
         voxel = self.voxel.checked(image)
         # surface vertices -> micrometres relative to the image origin

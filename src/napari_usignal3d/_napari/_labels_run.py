@@ -219,20 +219,28 @@ def add_label_layers(
 ) -> str:
     """One Surface layer holding every analysed label (an object each, a per-vertex ``label``
     feature), added at once; the Labels layer is hidden; then the Results table (opened if
-    needed) lists the objects and the labels left out."""
+    needed) lists the objects and the labels left out.
+
+    Each step has its own turn of the event loop (making the layer, napari adding it, hiding
+    the Labels layer, filling the table), so that no turn holds the viewer long.
+    """
     from napari_usignal3d._napari._results_widget import results_table, store_skipped
 
     viewer = widget.viewer
     layer = objects_layer(image, labels, res, t, arrays=arrays) if res.results else None
     store_skipped(layer if layer is not None else labels, res.skipped, image.name)
     widget.label_layers = [] if layer is None else [layer]
-    if layer is not None:
-        viewer.add_layer(layer)
-        labels.visible = False  # the surfaces, not the painted labels over them
 
-    def select() -> None:  # its own turn: a selection swaps napari's layer controls (~0.2 s)
-        if layer is not None and layer in viewer.layers:
-            viewer.layers.selection.active = layer
+    def add() -> None:
+        if layer is not None:
+            viewer.add_layer(layer)  # napari selects it
+        widget.later(hide, _TURN_GAP_MS)
+
+    def hide() -> None:
+        if layer is not None:
+            labels.visible = False  # the surfaces, not the painted labels over them
+            if layer in viewer.layers and viewer.layers.selection.active is not layer:
+                viewer.layers.selection.active = layer
         widget.later(finish, _TURN_GAP_MS)
 
     def finish() -> None:
@@ -244,7 +252,7 @@ def add_label_layers(
         if extra:
             widget._set_status(extra)
 
-    widget.later(select, _TURN_GAP_MS)
+    widget.later(add)
     return _summary(res)
 
 

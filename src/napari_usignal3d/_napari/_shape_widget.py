@@ -55,7 +55,12 @@ class ShapeSignalsWidget(PluginWidget):
     """Curvature and blebs of a Surface layer as per-vertex signals, outlines and table rows."""
 
     title = "Shape signals"
+    tab_title = "Shape"
     run_text = "Compute"
+    run_tip = (
+        "Compute the chosen shape signals (curvature, blebs) of 'surface' as new signals; with"
+        " blebs, their rows in the Results table."
+    )
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
@@ -133,7 +138,7 @@ class ShapeSignalsWidget(PluginWidget):
         return names, curv, blebs
 
     def run(self) -> None:
-        surf = self._require(self.surface.value, "a Surface layer")
+        surf = self._require(self.surface.value, "a Surface layer in 'surface'")
         names, curv, bleb_opts = self.options()
         fr = L.layer_frame(surf, L.layer_time(self.viewer, surf), validate="none")
 

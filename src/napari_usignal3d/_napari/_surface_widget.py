@@ -463,7 +463,7 @@ class SurfaceFromImageWidget(PluginWidget):
             self._stop_picking("stopped picking")
             return
         try:
-            lay = self._require(self.mask.value, "a Labels layer as mask")
+            lay = self._require(self.mask.value, "a Labels layer in 'mask (Labels)'")
         except ValueError as exc:
             self.task._report_error(exc)
             return

@@ -338,6 +338,15 @@ def _coarse_for_drawing(
     p = v[f]
     area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
     cell = np.sqrt(area / (max_faces / 2.0)) or 1.0
+    for _ in range(4):  # the grid's count is near the target; a coarser grid when above it
+        out = _clustered(v, f, vals, cell)
+        if len(out[1]) <= max_faces:
+            break
+        cell *= np.sqrt(len(out[1]) / max_faces) * 1.02
+    return out
+
+
+def _clustered(v: np.ndarray, f: np.ndarray, vals: np.ndarray, cell: float):
     keys = np.floor((v - v.min(axis=0)) / cell).astype(np.int64)
     _, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.ravel()
