@@ -613,3 +613,28 @@ def test_a_deferred_call_after_its_dock_is_gone_does_nothing(make_napari_viewer,
     gc.collect()
     qtbot.wait(150)  # no "wrapped C/C++ object has been deleted"
     assert called == []
+
+
+def test_a_closed_dock_hears_nothing_more(make_napari_viewer, qtbot, wait_task):
+    """Closing a dock while its surface lives on: layer and viewer events reach nothing gone
+    (a redraw of its deleted plots crashed napari)."""
+    v = make_napari_viewer()
+    lay = _sphere(v)
+    h = dock(v, "Cellular harmonics")
+    h.surface.value = lay
+    h.max_level.value = 4
+    h.run()
+    wait_task(h)
+    r = dock(v, "Reconstruct / filter")
+    r.surface.value = lay
+    for w in (h, r):
+        v.window.remove_dock_widget(w.parentWidget())
+    qtbot.wait(50)
+    assert h.closed and r.closed
+    L.set_signal(lay, "new", np.ones(len(lay.vertices)))  # the signal boxes' layer changes
+    L.show_signal(lay, "polar")
+    _sphere(v, name="another")  # napari resets the closed docks' choices
+    v.dims.ndisplay = 3
+    qtbot.wait(50)
+    area = plot_area(v)
+    assert not [p for p in area.pages() if p in h.canvases.values()]

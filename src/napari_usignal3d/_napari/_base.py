@@ -332,6 +332,7 @@ class PluginWidget(QWidget):
         self._tail = QSpacerItem(0, 0, QSizePolicy.Policy.Minimum, QSizePolicy.Policy.Expanding)
         lay.addItem(self._tail)
         self._has_body = False
+        self.closed = False  # the dock was closed (napari took the widget out of it)
         self._limits: dict[int, tuple[Widget, float, float, str]] = {}
         self._plots: list[QWidget] = []
         self._plot_area = None
@@ -415,11 +416,22 @@ class PluginWidget(QWidget):
         return super().event(ev)
 
     def _take_plots_away(self) -> None:
+        """The dock was closed: its plots go, and nothing outside reaches it any more (layer
+        and viewer events would otherwise redraw plots that are gone)."""
+        self.closed = True
         area = self._plot_area
         if area is not None and not is_deleted(area) and area is not getattr(self, "_own", None):
             area.remove(id(self))
         self._plots = []
         self._plot_area = None
+        for f in self.fields():
+            detach = getattr(f, "detach", None)
+            if detach is not None:
+                detach()
+        self.detach()
+
+    def detach(self) -> None:
+        """Disconnect what the dock listens to outside itself (subclasses add theirs)."""
 
     def _shrinkable_fields(self) -> None:
         """Drop-down lists as narrow as the dock: a long layer name is cut in the middle, not
@@ -443,6 +455,8 @@ class PluginWidget(QWidget):
 
     def reset_choices(self, event: Any = None) -> None:
         """Refresh the layer choices (napari calls it when layers are added, removed, renamed)."""
+        if self.closed:
+            return
         self.form.reset_choices()
         for box in getattr(self, "_extra_forms", []):
             box.reset_choices()
@@ -738,6 +752,12 @@ def call_later(owner: QWidget, fn: Callable[[], Any], delay_ms: int = 0, *, on_e
     timer.start(int(delay_ms))
 
 
+class _NoLayer:
+    """What a detached signal or object box looks at: no layer."""
+
+    value = None
+
+
 class SignalCombo(ComboBox):
     """The signals of the Surface chosen in ``surface_combo``, defaulting to the shown one.
 
@@ -816,6 +836,11 @@ class SignalCombo(ComboBox):
                 self._watched = lay
             self.user_picked = False
         self.reset_choices()
+
+    def detach(self) -> None:
+        """Stop following the layer (its dock was closed)."""
+        self._unwatch()
+        self._surface_combo = _NoLayer()
 
     def _unwatch(self) -> None:
         old = self._watched
@@ -962,6 +987,13 @@ class ObjectCombo(ComboBox):
         finally:
             self._setting = False
         self.follow()
+
+    def detach(self) -> None:
+        """Stop following the layer (its dock was closed)."""
+        if self._watched is not None:
+            self._watched.events.metadata.disconnect(self.follow)
+        self._watched = None
+        self._surface_combo = _NoLayer()
 
     def _on_surface(self, *_: Any) -> None:
         lay = self._surface_combo.value

@@ -148,9 +148,17 @@ class ThemedCanvas(QWidget):
             self.style_axes(ax)
         self.request_draw()
 
+    def _gone(self) -> bool:
+        """True once the canvas's Qt side is deleted (its dock was closed)."""
+        from napari_usignal3d._napari._base import is_deleted
+
+        return is_deleted(self) or is_deleted(self.toolbar)
+
     def clear(self) -> None:
         """Remove every axes (the canvas is redrawn on the next :meth:`draw`)."""
         self._stale = False
+        if self._gone():
+            return
         self.figure.clear()
 
     def ensure_painted(self) -> None:
@@ -177,6 +185,8 @@ class ThemedCanvas(QWidget):
         """
         if painter is not None:
             self.painter = painter
+        if self._gone():
+            return
         if self.isHidden():
             self._stale = True
             return
@@ -194,6 +204,8 @@ class ThemedCanvas(QWidget):
 
     def request_draw(self) -> None:
         """Render when Qt is idle; a hidden canvas (another tab) renders when it is shown."""
+        if self._gone():
+            return
         if self.isVisible():
             self._dirty = False
             self.canvas.draw_idle()

@@ -351,8 +351,13 @@ class HarmonicsWidget(PluginWidget):
             ]
         return cache[key]
 
+    def detach(self) -> None:
+        self.viewer.dims.events.current_step.disconnect(self._on_dims)
+
     def refresh(self) -> None:
         """Redraw the plots from the cached bases (instant; no recomputation)."""
+        if self.closed:
+            return
         if self._all_objects():
             self._refresh_all()
             return
@@ -418,9 +423,10 @@ class HarmonicsWidget(PluginWidget):
         results_changed(self.viewer)
 
     def _publish_row(self, surf, fr: L.Frame, b: Basis, *, refresh: bool = True) -> None:
-        """The surface's (object's) row of the Results table: geometry, resolution, spectrum."""
+        """The surface's (object's) row of the Results table: geometry, quality, resolution
+        and this spectrum (a row that has its geometry gets only the spectrum's columns)."""
         from napari_usignal3d._napari._results_widget import results_changed
-        from napari_usignal3d.workflows.label_analysis import surface_row
+        from napari_usignal3d.workflows.label_analysis import CHANNEL_STATS, surface_row
 
         key = (fr.t, fr.label)
         cached = (self.signal_label(surf), fr.t, b.mesh_hash, b.laplacian, b.max_level)
@@ -428,17 +434,24 @@ class HarmonicsWidget(PluginWidget):
         spectra: dict[str, Spectrum] = {}
         if s is not None and not is_constant(s):
             spectra[s.name or "values"] = s
-        row = surface_row(fr.mesh, spectra, b.resolution.resolved_level)
         st = L.state(surf)
-        label = fr.label if fr.label is not None else st.get("label")
-        if label is not None:
-            row["label"] = int(label)
         infos = st.get("surface_info", {})
         info = infos.get(fr.label if fr.label is not None else (-1 if fr.t is None else fr.t), {})
-        if "touches_border" in info:
-            tb = info["touches_border"]
-            row["touches_border"] = bool(any(tb) if isinstance(tb, (list, tuple)) else tb)
         old = L.result_rows(surf).get(L.row_key(*key), {})
+        resolved = b.resolution.resolved_level
+        if old.get("n_vertices") == fr.mesh.n_vertices and old.get("resolved_level") == resolved:
+            row: dict = {}  # 500 objects: no geometry recomputed on every refresh
+            for name, sp in spectra.items():
+                summ = sp.summary()
+                row.update({f"{name}_{stat}": summ[stat] for stat in CHANNEL_STATS})
+        else:
+            row = surface_row(fr.mesh, spectra, resolved, info)
+            label = fr.label if fr.label is not None else st.get("label")
+            if label is not None:
+                row["label"] = int(label)
+            if "touches_border" in info:
+                tb = info["touches_border"]
+                row["touches_border"] = bool(any(tb) if isinstance(tb, (list, tuple)) else tb)
         if any(old.get(k, np.nan) != v for k, v in row.items()):
             L.set_result_row(surf, row, *key)
             if refresh:
