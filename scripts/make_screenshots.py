@@ -374,12 +374,17 @@ def _full_session(viewer, app, save, out: Path, overwrite: bool) -> None:
     img.visible = False
     for toast in win.findChildren(_notification_class()):
         toast.close()
-    docks["Results table"][0].raise_()
+    from qtpy.QtCore import Qt
+
+    dock = docks["Results table"][0]
+    dock.raise_()
+    win.resizeDocks([dock], [430], Qt.Orientation.Horizontal)  # the docks' usual width
     _pump(app)
-    table.select_row(0)  # a nucleus highlighted, the others dimmed
+    camera = getattr(viewer, "scene", viewer).camera
+    camera.angles = (0, 0, 90)
+    table.select_row(4)  # the camera on one nucleus, highlighted; the others dimmed
     _pump(app)
-    viewer.reset_view()
-    getattr(viewer, "scene", viewer).camera.angles = (0, 0, 90)
+    camera.zoom *= 0.45  # its neighbours in view
     st.show_plot(st.canvas)
     save("session_1366x768")
     path = out / "groups_plot.png"

@@ -85,10 +85,8 @@ def test_every_dock_at_once_fits_a_laptop_screen(make_napari_viewer, qtbot, caps
     qtbot.waitExposed(win)
     v.open_sample(PLUGIN, "blebby_cell_mesh")
     docks = {}
-    for name in widget_names():
-        d, w = v.window.add_plugin_dock_widget(PLUGIN, name)
-        docks[name] = (d, w)
-        pump(qtbot, 20)
+    for name in widget_names():  # all at once, no event processed in between
+        docks[name] = v.window.add_plugin_dock_widget(PLUGIN, name)
     pump(qtbot, 300)
     assert win.width() <= 1366 and win.height() <= 768, (win.width(), win.height())
     layers = v.window._qt_viewer.layers
@@ -281,9 +279,7 @@ def test_conditions_and_statistics_in_the_gui(make_napari_viewer, qtbot, field, 
     assert "small_sample" in codes, codes
     assert "too few cells" in st.messages.toPlainText()
     texts = " ".join(t.get_text() for t in st.canvas.figure.axes[0].texts)
-    titles = " ".join(
-        st.canvas.figure.axes[0].get_title(loc) for loc in ("left", "center", "right")
-    )
+    titles = st.canvas.figure.axes[0].get_title()
     assert "p =" not in texts + titles and "too few cells" in titles
 
 
@@ -638,3 +634,18 @@ def test_a_closed_dock_hears_nothing_more(make_napari_viewer, qtbot, wait_task):
     qtbot.wait(50)
     area = plot_area(v)
     assert not [p for p in area.pages() if p in h.canvases.values()]
+
+
+def test_the_plot_area_comes_back_when_a_dock_shows_a_plot(make_napari_viewer, wait_task):
+    v = make_napari_viewer()
+    lay = _sphere(v)
+    h = dock(v, "Cellular harmonics")
+    area = plot_area(v)
+    v.window.remove_dock_widget(area.dock())  # the user closed the plot area
+    assert area.dock() is None
+    h.surface.value = lay
+    h.max_level.value = 4
+    h.run()
+    wait_task(h)
+    h.show_plot(h.canvases["spectrum"])
+    assert area.dock() is not None and area.tabs.currentWidget() is h.canvases["spectrum"]

@@ -146,19 +146,24 @@ def test_groups_plot_labels_do_not_collide(basis):
     """'not resolved by the mesh' and the p-values used to print over each other."""
     df = _population(basis, 4, 4)
     df["resolved"] = df["level"] <= L - 3  # the mesh misses the top levels
-    fig = plots.plot_groups(df, "A", "B", seed=0)
+    long = {"A": "whole nuclei of the field", "B": "nuclei cut by the image border"}
+    df["condition"] = df["condition"].map(long)
+    fig = plots.plot_groups(df, long["A"], long["B"], seed=0)
     ax = fig.axes[0]
     note = [t for t in ax.texts if t.get_text() == plots.UNRESOLVED_LABEL]
     assert note  # the band is explained
     titles = [ax.title, ax._left_title, ax._right_title]
-    assert "p = " in ax._right_title.get_text()
+    assert "p = " in ax.title.get_text() and long["B"] in ax.title.get_text()
     assert not _texts_overlap(fig, [*note, *titles])
     legend = ax.get_legend()
     assert "(n=4)" in " ".join(t.get_text() for t in legend.get_texts())  # n on the plot
     fig.canvas.draw()
     box = legend.get_window_extent()
-    for t in [*note, ax._right_title]:
+    frame = fig.bbox
+    for t in [*note, ax.title]:
         assert not box.overlaps(t.get_window_extent())
+    title = ax.title.get_window_extent()
+    assert frame.x0 <= title.x0 and title.x1 <= frame.x1  # the whole title in the figure
 
 
 def test_groups_plot_of_one_and_two_cells_draws_no_test(basis):
@@ -169,7 +174,7 @@ def test_groups_plot_of_one_and_two_cells_draws_no_test(basis):
     assert comp.small_sample and "(n=1)" in comp.small_sample
     fig = plots.plot_groups(df, "A", "B")  # says it on the figure, warns nothing
     ax = fig.axes[0]
-    words = " ".join(t.get_text() for t in [*ax.texts, ax._left_title, ax._right_title])
+    words = " ".join(t.get_text() for t in [*ax.texts, ax.title, ax._left_title, ax._right_title])
     assert "p = " not in words and "Cliff" not in words and "too few cells" in words
     assert "A (n=1)" in [t.get_text() for t in ax.get_legend().get_texts()]
     assert not ax.collections  # no band from 1 or 2 curves: the cells themselves

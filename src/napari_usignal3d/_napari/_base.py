@@ -315,6 +315,8 @@ class PluginWidget(QWidget):
         self.scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.scroll.setWidget(self._sections_box)
         self.scroll.setMinimumHeight(_FORM_MIN_HEIGHT)
+        # as tall as the fields (its size hint), shrinking to two rows: the room left goes below
+        self.scroll.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Preferred)
         self.add_section("Input", self.form)
 
         lay = QVBoxLayout(self)
@@ -391,9 +393,21 @@ class PluginWidget(QWidget):
         return None if self._plot_area is None else self._plot_area.tabs
 
     def show_plot(self, page: QWidget) -> None:
-        """Bring one of this dock's plots to the front of the plot area."""
-        if self._plot_area is not None:
-            self._plot_area.show_page(page)
+        """Bring one of this dock's plots to the front of the plot area (docked again if the
+        user closed it)."""
+        from napari_usignal3d._napari._plot_area import plot_area
+
+        if self._plot_area is None or self.closed:
+            return
+        if self._plot_area.dock() is None and self._plot_area.viewer is not None:
+            plot_area(self.viewer)
+        self._plot_area.show_page(page)
+
+    def show_own_plots(self) -> None:
+        """Bring this dock's plots to the front, unless one of them is shown already."""
+        if self._plots and not self.closed:
+            if self._plot_area.tabs.currentWidget() not in self._plots:
+                self.show_plot(self._plots[0])
 
     def _relayout(self) -> None:
         self.scroll.updateGeometry()
@@ -405,7 +419,8 @@ class PluginWidget(QWidget):
             self._joined = True
             from napari_usignal3d._napari._plot_area import join_dock_tabs
 
-            self.later(lambda: join_dock_tabs(self))
+            # at once: docks opened together must not stack (the window would grow first)
+            join_dock_tabs(self)
         elif self._plot_area is not None:  # the dock's tab came to the front: its plots too
             self._plot_area.show_owner(id(self))
 

@@ -256,6 +256,7 @@ class HarmonicsWidget(PluginWidget):
                 where = "" if fr.label is None else f"label {fr.label}: "
                 self._notes.append(CaughtWarning(ResolutionWarning, where + msg))
         self.refresh()
+        self.show_own_plots()
         if laplacian == "auto":
             used = sorted({b.laplacian for _, b in out})
             return f"Laplacian 'auto' used {' and '.join(used)}"

@@ -736,10 +736,9 @@ class ResultsTableWidget(QWidget):
         super().showEvent(event)
         if not getattr(self, "_joined", False):
             self._joined = True
-            from napari_usignal3d._napari._base import call_later
             from napari_usignal3d._napari._plot_area import join_dock_tabs
 
-            call_later(self, lambda: join_dock_tabs(self))
+            join_dock_tabs(self)
 
     def closeEvent(self, event) -> None:  # noqa: N802 - Qt's name
         self._disconnect()

@@ -757,8 +757,8 @@ def plot_groups(
     negative) and its minimum and maximum as dotted lines; a smaller one shows each cell's
     curve instead, and then no p-value or effect size is drawn (the figure says why).  The
     tests (the paper's KS test on the mean curves, the per-cell permutation tests) are
-    written above the axes, where they cover neither curves nor legend; every legend entry
-    states its n.
+    written in the title, under the comparison, where they cover neither curves nor legend;
+    every legend entry states its n.
 
     With ``beside``, the mean curves of other channels of the same cells (shape signals such as
     ``"blebs"``) are drawn dashed in the colour of their condition, with their min-max band:
@@ -832,12 +832,11 @@ def plot_groups(
     if few and any(g.n >= an.MIN_CELLS for g in curves.values()):
         caption += f"; thin lines: each cell (n < {an.MIN_CELLS})"
     ax.legend(handles=handles, frameon=False, fontsize=8, title=caption, title_fontsize=7)
-    n_text = ", ".join(f"{c}: n={g.n}" for c, g in curves.items())
     if comp is None:
-        ax.set_title(f"{len(curves)} conditions ({n_text}); no test", fontsize=9, loc="left")
+        ax.set_title(f"{len(curves)} conditions; no test", fontsize=9)
         return fig
-    ax.set_title(f"{comp.b} vs {comp.a} ({n_text})", fontsize=9, loc="left")
-    ax.set_title(_test_lines(comp, few), fontsize=7, loc="right")
+    # one centred title, the tests under the comparison: nothing beside it to run into
+    ax.set_title(f"{comp.b} vs {comp.a}\n{_test_lines(comp, few)}", fontsize=8)
     return fig
 
 
@@ -872,13 +871,13 @@ def _test_lines(comp: an.GroupComparison, few: str | None) -> str:
         )
     m = comp.metrics.set_index("metric")
     lines = [
-        f"KS (mean curves, paper): p = {_fmt_p(comp.ks.pvalue)}",
-        f"permutation (per-cell curves): p = {_fmt_p(comp.curve_test[1])}",
+        f"KS (mean curves, paper): p = {_fmt_p(comp.ks.pvalue)};"
+        f" permutation (per-cell curves): p = {_fmt_p(comp.curve_test[1])}"
     ]
     if "median_level" in m.index:
         r = m.loc["median_level"]
         lines.append(
-            f"median level: p = {_fmt_p(r['p_permutation'])},"
+            f"median level: permutation p = {_fmt_p(r['p_permutation'])},"
             f" Cliff's delta = {r['cliffs_delta']:.2f}"
         )
     return "\n".join(lines)
