@@ -649,3 +649,22 @@ def test_the_plot_area_comes_back_when_a_dock_shows_a_plot(make_napari_viewer, w
     wait_task(h)
     h.show_plot(h.canvases["spectrum"])
     assert area.dock() is not None and area.tabs.currentWidget() is h.canvases["spectrum"]
+
+
+def test_a_warning_toast_opens_to_its_whole_text(make_napari_viewer, qtbot):
+    from napari._qt.dialogs.qt_notification import NapariQtNotification
+
+    from napari_usignal3d._napari._tasks import CaughtWarning, notify_warnings
+    from napari_usignal3d.warning_types import ResolutionWarning
+
+    v = make_napari_viewer(show=True)
+    win = v.window._qt_window
+    qtbot.waitExposed(win)
+    texts = ["first warning, long enough to need more than one line " * 3, "second warning"]
+    notify_warnings("Cellular harmonics", [CaughtWarning(ResolutionWarning, t) for t in texts])
+    qtbot.wait(300)
+    toasts = win.findChildren(NapariQtNotification)
+    assert toasts and toasts[-1].property("expanded")
+    assert all(t.strip() in toasts[-1].message.text() for t in texts)
+    for toast in toasts:
+        toast.close()

@@ -167,7 +167,27 @@ def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> 
         notify(message, "warning", actions=actions)
     else:
         show_warning(message)
+    _expand_toast(message)
     return texts
+
+
+def _expand_toast(message: str) -> None:
+    """Open napari's toast of ``message`` to its whole text (it shows one line until asked).
+
+    The toast is napari's own widget: if its interface changes, it stays folded (the dock's
+    message box has the whole text anyway).
+    """
+    try:
+        from napari._qt.dialogs.qt_notification import NapariQtNotification
+    except ImportError:  # pragma: no cover - napari without Qt
+        return
+    for toast in reversed(list(getattr(NapariQtNotification, "_instances", []))):
+        try:
+            if toast.message.text() == message and not toast.property("expanded"):
+                toast.expand()
+                return
+        except (AttributeError, RuntimeError):
+            return
 
 
 class _PluginNotification(Notification):
