@@ -171,10 +171,14 @@ def copies(viewer, app, image, labels, vox, options, k: int) -> None:
         app.processEvents()
     c0, t0 = time.thread_time(), time.perf_counter()
     layer = objects_layer(img, lab, big, arrays=arrays)
-    viewer.add_layer(layer)
+    c1 = time.thread_time()
+    viewer.add_layer(layer)  # napari: the vispy node (normals, upload), controls, list item
+    c2 = time.thread_time()
     lab.visible = False
     table = results_table(viewer, open_it=True)
+    c3 = time.thread_time()
     table.refresh()
+    c4 = time.thread_time()
     while table.n_rows < len(items):
         app.processEvents()
     for _ in range(5):
@@ -182,7 +186,9 @@ def copies(viewer, app, image, labels, vox, options, k: int) -> None:
     print(f"{len(items)} nuclei ({np.sum([r.mesh.n_vertices for r in items.values()])}"
           f" vertices) in one layer: layer made in the worker in {worker:.2f} s; GUI thread"
           f" {time.thread_time() - c0:.2f} s CPU ({time.perf_counter() - t0:.2f} s wall) to"
-          " the filled table")  # fmt: skip
+          f" the filled table, of which the plugin's own {c1 - c0 + c4 - c3:.2f} s (the layer"
+          f" {c1 - c0:.2f} s, the table's {len(items)} rows {c4 - c3:.2f} s) and napari's"
+          f" add_layer {c2 - c1:.2f} s, its dock {c3 - c2:.2f} s and frames the rest")  # fmt: skip
 
 
 if __name__ == "__main__":
