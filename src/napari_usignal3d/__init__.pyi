@@ -14,6 +14,7 @@ from .harmonics.basis import (
     n_pairs,
 )
 from .harmonics.laplacian import cotan_stiffness, laplacian_matrices, lumped_mass, robust_matrices
+from .harmonics.memory import MemoryLimitError, estimate_basis_memory
 from .harmonics.resolution import ResolutionReport, estimate_resolution
 from .harmonics.spectra import (
     Spectrum,
@@ -23,9 +24,12 @@ from .harmonics.spectra import (
     spectrum,
     spectrum_from_coefficients,
 )
+from .imaging.bleach import BleachCorrection, bleach_correction
+from .imaging.cell_segmenters import label_cells
 from .imaging.intensity import (
     IntensityInfo,
     IntensityResult,
+    depth_normalize,
     measure_intensity,
     measure_intensity_result,
 )
@@ -68,6 +72,7 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    SignalRangeWarning,
     TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
@@ -97,6 +102,10 @@ __all__ = [
     "decimate_mesh",
     "measure_intensity",
     "measure_intensity_result",
+    "depth_normalize",
+    "bleach_correction",
+    "BleachCorrection",
+    "label_cells",
     "read_image",
     "image_layout",
     "refine_mesh",
@@ -121,6 +130,7 @@ __all__ = [
     "read_results",
     "Basis",
     "Mesh",
+    "MemoryLimitError",
     "MeshError",
     "MeshReadError",
     "MeshReport",
@@ -135,6 +145,7 @@ __all__ = [
     "cotan_stiffness",
     "default_cache_dir",
     "ellipsoid",
+    "estimate_basis_memory",
     "estimate_resolution",
     "icosphere",
     "laplacian_matrices",
@@ -170,6 +181,7 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "SignalRangeWarning",
     "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",

@@ -10,7 +10,9 @@ the scripting API (``overwrite=True``) that the library's messages use.
 from __future__ import annotations
 
 import argparse
+import errno
 import functools
+import os
 import re
 import sys
 import warnings
@@ -56,8 +58,12 @@ AXIS_ORDERS = ("xyz", "zyx")
 # shape.signals.SHAPE_SIGNALS, spelled out for the same reason
 SHAPE_SIGNALS = ("curvature", "gaussian_curvature", "blebs", "bleb_base", "bleb_height")
 _MESH_HELP = (
-    "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu, columns (x, y, z) um; or a u-shape3D"
+    "mesh file: .ply/.obj/.off/.stl/.vtk/.vtu/.dae, columns (x, y, z) um; or a u-shape3D"
     " surface_<c>_<t>.mat (with --voxel-size)"
+)
+_MAX_LEVEL_HELP = (
+    "highest frequency level of the spectrum: (L+1)^2 eigenpairs; 30-50 for cells, the"
+    " resolution guard warns when the mesh is too coarse for it"
 )
 _LAPLACIAN_HELP = (
     "cotan (default), robust (tufted: accepts non-manifold meshes and small holes, with a"
@@ -81,7 +87,8 @@ def _axes(text: str) -> str:
 
 _AXES_HELP = (
     "axis order of TIFFs without ImageJ or OME metadata, as stored: CZYX, TZYX, TCZYX, ZCYX,"
-    " ZYX, ... (a plain 4D or 5D stack is refused without it; see docs/tiff-layouts.md)"
+    " ZYX, ... (default: the file's metadata; a plain 4D or 5D stack is refused without it;"
+    " see docs/tiff-layouts.md)"
 )
 
 
@@ -135,21 +142,41 @@ def _add_mesh_input(p) -> None:
         help="column order of the file (default: what the file declares, else xyz; zyx for"
         " dumps of napari Surface data)",
     )
-    _add_voxel_size(p, ".mat surfaces: pixel size of the isotropic image in um (1 or 3 numbers)")
+    _add_voxel_size(
+        p,
+        ".mat surfaces (and .dae files in pixels): pixel size of their image in um, 1 or 3"
+        " numbers (default: none; other mesh files are in um already)",
+    )
 
 
 def _load_input(args, validate: str):
     """The mesh of a ``mesh`` argument, read with ``--axis-order`` and ``--voxel-size``."""
+    from napari_usignal3d.mesh.collada import COLLADA_EXTENSION
     from napari_usignal3d.mesh.io import load_mesh
     from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION
 
+    _refuse_image_as_mesh(args.mesh)
     vox = _voxel_size(args.voxel_size)
-    if vox is not None and Path(args.mesh).suffix.lower() != USHAPE3D_EXTENSION:
+    pixels = (USHAPE3D_EXTENSION, COLLADA_EXTENSION)
+    if vox is not None and Path(args.mesh).suffix.lower() not in pixels:
         raise CLIError(
-            f"{args.mesh}: --voxel-size is for u-shape3D .mat surfaces (pixel coordinates);"
-            " mesh files are already in micrometres"
+            f"{args.mesh}: --voxel-size is for u-shape3D .mat and Collada .dae surfaces in"
+            " pixels; other mesh files are already in micrometres"
         )
     return load_mesh(args.mesh, validate=validate, axis_order=args.axis_order, voxel_size_um=vox)
+
+
+# workflows.batches.IMAGE_EXTENSIONS, spelled out (import time)
+IMAGE_EXTENSIONS = (".tif", ".tiff")
+
+
+def _refuse_image_as_mesh(path: str) -> None:
+    """A mesh command given an image: name the command that takes images."""
+    if Path(path).suffix.lower() in IMAGE_EXTENSIONS:
+        raise CLIError(
+            f"{path} is an image, not a mesh file; `usignal3d analyze {path} -o FOLDER`"
+            " segments it and computes its spectrum (`usignal3d batch` for many images)"
+        )
 
 
 # -- spectrum -------------------------------------------------------------------------------
@@ -157,9 +184,13 @@ def _add_spectrum(sub) -> None:
     p = sub.add_parser("spectrum", help="energy spectrum of a per-vertex signal on a mesh file")
     _add_mesh_input(p)
     p.add_argument("--signal", help="name of the per-vertex field (default: the only one)")
-    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
-    p.add_argument("--cache", help="folder for cached bases (default: no cache)")
+    p.add_argument(
+        "--cache",
+        help="folder for cached bases; a cached basis of a lower --max-level grows"
+        " (default: no cache)",
+    )
     p.add_argument(
         "--workers",
         type=_positive_int,
@@ -186,6 +217,35 @@ def _whole_number(minimum: int, meaning: str = "") -> Callable[[str], int]:
 
 _positive_int = _whole_number(1)
 _cluster_size = _whole_number(0, " (or 0: one per core)")
+
+
+def _positive_seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0 < x < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return x
+
+
+def _check_paths(args) -> None:
+    """Refuse an output or cache path that is a loop of symbolic links (it cannot be written
+    or resolved: Python raises a bare ``RuntimeError`` deep in ``pathlib``)."""
+    for flag in ("output", "cache"):
+        value = getattr(args, flag, None)
+        if not value:
+            continue
+        try:
+            os.stat(value)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise CLIError(
+                    f"{value}: a loop of symbolic links (a link that points, maybe through"
+                    f" others, back to itself); remove it or give another path to"
+                    f" {'-o' if flag == 'output' else '--cache'}"
+                ) from None
 
 
 def _output_path(output: str, inputs, suffixes: tuple[str, ...], overwrite: bool) -> Path:
@@ -238,18 +298,206 @@ def _cmd_spectrum(args) -> int:
     return 0
 
 
+# -- analyze --------------------------------------------------------------------------------
+def _add_analyze(sub) -> None:
+    p = sub.add_parser(
+        "analyze",
+        help="one cell in a 3D image: surface, intensities, basis, spectrum, figure, tables",
+        description="Segments one channel into a closed surface mesh, measures the other"
+        " channels at every vertex, computes the cellular harmonics and the spectrum of each"
+        " measured channel, and writes them into one folder: mesh.ply (surface with the"
+        " intensities), basis.npz, spectrum.csv, summary.csv (each CSV with its .json"
+        " provenance), parameters.json, spectrum.png. Many images: usignal3d batch.",
+    )
+    p.add_argument("image", help="3D TIFF (ZYX, CZYX, or a time-lapse with --time-point)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--axes", type=_axes, help=_AXES_HELP)
+    _add_voxel_size(
+        p,
+        "voxel size in um, DZ DY DX or one number when isotropic (default: the file's; a file"
+        " without one needs it)",
+    )
+    p.add_argument("--surface-channel", type=_whole_number(0), default=0, help="channel to segment")
+    p.add_argument(
+        "--channel",
+        type=_whole_number(0),
+        action="append",
+        help="channel to measure (repeatable; default: every channel)",
+    )
+    p.add_argument(
+        "--channel-name",
+        action="append",
+        metavar="NAME",
+        help="name of each measured channel, in --channel order (repeatable; default: the"
+        " file's names, else c0, c1, ...)",
+    )
+    p.add_argument(
+        "--time-point",
+        type=_whole_number(0),
+        help="time point of a time-lapse (no default: required for one; every time point:"
+        " usignal3d batch)",
+    )
+    p.add_argument(
+        "--target-vertices",
+        type=_positive_int,
+        help="vertex count of the surface mesh (default: as segmented)",
+    )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the mesh until it resolves --max-level (default: warn only)",
+    )
+    p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
+    p.add_argument(
+        "--sampling-radius",
+        type=float,
+        default=1.0,
+        metavar="UM",
+        help="intensity of a vertex: mean of the cell's voxels within this radius (um)",
+    )
+    p.add_argument(
+        "--intensity-convention",
+        choices=["paper", "u-signal3d"],
+        default="paper",
+        help="'paper' subtracts the median inside the cell; 'u-signal3d' measures as the"
+        " original code (isotropic grid, median outside subtracted)",
+    )
+    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
+    p.add_argument("--cache", help="folder for cached bases (default: no cache)")
+    p.add_argument(
+        "--no-basis", action="store_true", help="do not write basis.npz (8 N (L+1)^2 bytes)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_segmentation_options(p)
+
+
+def _analyze_options(args) -> dict:
+    """The keywords of analyze_image from the flags, checked before any work."""
+    if args.channel_name and len(args.channel_name) != len(args.channel or []):
+        raise CLIError("give one --channel-name per --channel, in the same order")
+    surface = _segmentation_options(args)
+    if args.target_vertices is not None:
+        surface["target_vertices"] = args.target_vertices
+    return {
+        "segmentation_channel": args.surface_channel,
+        "channels": args.channel,
+        "channel_names": args.channel_name,
+        "time_point": args.time_point,
+        "max_level": args.max_level,
+        "laplacian": args.laplacian,
+        "sampling_radius_um": args.sampling_radius,
+        "intensity_convention": args.intensity_convention,
+        "refine_for_max_level": args.refine,
+        "cache": args.cache,
+        **surface,
+    }
+
+
+def _read_analyze_image(args):
+    from napari_usignal3d.imaging.io import read_image
+
+    path = Path(args.image)
+    if path.suffix.lower() not in IMAGE_EXTENSIONS:
+        raise CLIError(
+            f"{path}: usignal3d analyze takes a TIFF image (.tif, .tiff); a mesh with values"
+            " goes to usignal3d spectrum"
+        )
+    image = read_image(path, voxel_size_um=_voxel_size(args.voxel_size), axes=args.axes)
+    if image.voxel_size_um is None:
+        raise CLIError(f"{path} holds no voxel size; pass --voxel-size DZ DY DX (um)")
+    if "T" in image.axes:
+        n_t = image.data.shape[image.axes.index("T")]
+        if args.time_point is None:
+            raise CLIError(
+                f"{path} is a time-lapse of {n_t} time points; pick one with --time-point,"
+                " or analyse them all with usignal3d batch"
+            )
+        if args.time_point >= n_t:
+            raise CLIError(f"--time-point {args.time_point}: {path} has {n_t} time points")
+    elif args.time_point is not None:
+        raise CLIError(f"{path} is not a time-lapse (axes {image.axes}); drop --time-point")
+    return image
+
+
+def _stage_bar(enabled: bool):
+    """A progress callback for analyze_image(progress=) and the bar it draws."""
+    from tqdm import tqdm
+
+    # share of the run of each stage, roughly: the basis is most of it
+    spans = {"surface": (0, 25), "intensity": (25, 35), "basis": (35, 98), "spectrum": (98, 100)}
+    bar = tqdm(
+        total=100,
+        desc="analyze",
+        file=sys.stderr,
+        leave=False,
+        disable=not enabled,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
+    )
+
+    def progress(stage: str, frac: float) -> None:
+        lo, hi = spans.get(stage, (bar.n, bar.n))
+        bar.set_description(stage)
+        bar.n = int(lo + (hi - lo) * min(max(frac, 0.0), 1.0))
+        bar.refresh()
+
+    return bar, progress
+
+
+def _cmd_analyze(args) -> int:
+    from napari_usignal3d.workflows.analysis_folder import refuse_existing, write_analysis
+    from napari_usignal3d.workflows.image_analysis import analyze_image
+
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"{out} is a file; -o takes a folder")
+    if not args.overwrite:
+        refuse_existing(out, basis=not args.no_basis)
+    options = _analyze_options(args)
+    image = _read_analyze_image(args)
+    bar, progress = _stage_bar(not args.no_progress)
+    try:
+        result = analyze_image(image, progress=progress, **options)
+    finally:
+        bar.close()
+    paths = write_analysis(result, out, overwrite=args.overwrite, basis=not args.no_basis)
+    mesh = result.mesh
+    print(
+        f"{args.image}: {mesh.n_vertices} vertices, area {mesh.area:.1f} um^2, volume"
+        f" {mesh.volume:.1f} um^3; resolved up to level {result.basis.resolution.resolved_level}"
+    )
+    for name, spec in result.spectra.items():
+        s = spec.summary()
+        print(
+            f"  {name}: peak level {s['peak_level']}, median level {s['median_level']},"
+            f" FWHM {s['fwhm']:.1f} levels"
+        )
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
 # -- demo -----------------------------------------------------------------------------------
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo", help="run the whole pipeline on the built-in sample data (or on --image)"
     )
-    p.add_argument("-o", "--output", default="usignal3d-demo", help="output folder")
-    p.add_argument("--max-level", type=int, default=20)
     p.add_argument(
-        "--image", help="a TIFF of your own instead of the sample cell (one cell, 3D or 4D)"
+        "-o", "--output", default="usignal3d-demo", help="output folder (default: usignal3d-demo)"
+    )
+    p.add_argument(
+        "--max-level", type=_positive_int, default=20, help=_MAX_LEVEL_HELP + " (default 20)"
+    )
+    p.add_argument(
+        "--image",
+        help="a TIFF of your own instead of the sample cell (one cell, 3D or 4D; default: the"
+        " sample cell)",
     )
     p.add_argument("--axes", type=_axes, help="--image: " + _AXES_HELP)
-    _add_voxel_size(p, "--image: voxel size in um when the file lacks it (DZ DY DX, or one)")
+    _add_voxel_size(
+        p,
+        "--image: voxel size in um when the file lacks it (DZ DY DX, or one; default: the file's)",
+    )
     p.add_argument("--surface-channel", type=int, default=0, help="--image: channel to segment")
     p.add_argument(
         "--channel", type=int, action="append", help="--image: channel to measure (default: all)"
@@ -290,14 +538,18 @@ def _add_batch(sub) -> None:
     )
     p.add_argument("inputs", nargs="+", help='files, folders or quoted globs ("data/**/*.tif")')
     p.add_argument("-o", "--output", required=True, help="results folder")
-    p.add_argument("--max-level", type=int, default=30)
+    p.add_argument(
+        "--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP + " (default 30)"
+    )
     p.add_argument(
         "--channel",
         type=int,
         action="append",
         help="image channel to measure (repeatable; default: all)",
     )
-    p.add_argument("--surface-channel", type=int, help="image channel to segment")
+    p.add_argument(
+        "--surface-channel", type=int, help="image channel to segment (default: channel 0)"
+    )
     p.add_argument(
         "--signal",
         action="append",
@@ -306,7 +558,8 @@ def _add_batch(sub) -> None:
     _add_voxel_size(
         p,
         "voxel size in um when image files lack it (DZ DY DX, or one number when isotropic);"
-        " u-shape3D .mat surfaces: the pixel size of their isotropic image",
+        " u-shape3D .mat surfaces: the pixel size of their isotropic image (default: each"
+        " file's own)",
     )
     p.add_argument(
         "--axis-order",
@@ -332,8 +585,27 @@ def _add_batch(sub) -> None:
     )
     p.add_argument(
         "--normalize",
-        choices=["mean", "none"],
-        help="image inputs: divide the intensities by their mean (default) or not",
+        choices=list(NORMALIZE_MODES),
+        help="image inputs: divide the intensities by their mean over the vertices (mean,"
+        " default), by the cell's mean (inside_mean) or not (none)",
+    )
+    p.add_argument(
+        "--region",
+        choices=list(REGIONS),
+        help="image inputs: voxels averaged: inside the cell (default), outside it (a second"
+        " channel around the cell) or all",
+    )
+    p.add_argument(
+        "--depth-normalize",
+        action="store_true",
+        help="image inputs: divide every voxel by the mean at its distance from the cell"
+        " surface first (u-signal3D's intensityInsideDepthNormal)",
+    )
+    p.add_argument(
+        "--bleach-correction",
+        choices=list(BLEACH_METHODS),
+        help="image time-lapses: correct the measured channels for photobleaching (simple"
+        " ratio, exponential fit or histogram matching) before measuring (default: none)",
     )
     p.add_argument(
         "--target-vertices",
@@ -346,16 +618,26 @@ def _add_batch(sub) -> None:
         metavar="NAMES",
         help="shape signals analysed beside the molecular ones, comma-separated, of: "
         + ", ".join(SHAPE_SIGNALS)
-        + " (e.g. curvature,blebs); with a bleb signal every cell folder also gets blebs.csv",
+        + " (e.g. curvature,blebs; default: none); with a bleb signal every cell folder also"
+        " gets blebs.csv",
     )
+    _add_segmentation_options(p)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument(
         "--conditions",
         help="CSV with columns file, condition[, cell][, time]"
         " (default: conditions from folder names)",
     )
-    p.add_argument("--cache", help="folder for cached bases shared by the cells (default: none)")
-    p.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786)")
+    p.add_argument(
+        "--cache",
+        help="folder for cached bases shared by the cells; one of a lower --max-level grows"
+        " (default: none)",
+    )
+    p.add_argument(
+        "--scheduler",
+        help="address of a running Dask scheduler, e.g. tcp://host:8786 (default: a local"
+        " cluster, see --workers)",
+    )
     p.add_argument(
         "--workers",
         type=_cluster_size,
@@ -363,7 +645,7 @@ def _add_batch(sub) -> None:
     )
     p.add_argument(
         "--cell-timeout",
-        type=float,
+        type=_positive_seconds,
         metavar="SECONDS",
         help="stop a cell that runs longer and record it in errors.json (default: no limit)",
     )
@@ -372,8 +654,137 @@ def _add_batch(sub) -> None:
         action="store_true",
         help="recompute finished cells (and cells computed with other parameters)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_label_options(p)
+
+
+# imaging.segmentation.SEGMENTATION_MODES, spelled out (the CLI imports no science module
+# to start); "mask" is --labels
+SEGMENTATION_MODES = (
+    "otsu",
+    "two_level",
+    "threshold",
+    "three_level",
+    "surface_filter",
+    "active_contour",
+    "otsu_multicell",
+)
+# imaging.intensity.REGIONS / NORMALIZE_MODES and imaging.bleach.BLEACH_METHODS
+REGIONS = ("inside", "outside", "all")
+NORMALIZE_MODES = ("mean", "inside_mean", "none")
+BLEACH_METHODS = ("ratio", "exponential", "histogram")
+
+
+def _add_segmentation_options(p) -> None:
+    """Image inputs: the segmentation mode and its options (SegmentationParams)."""
+    g = p.add_argument_group(
+        "segmentation (image inputs)", "see docs/segmentation.md for every mode and option"
+    )
+    g.add_argument(
+        "--mode",
+        choices=list(SEGMENTATION_MODES),
+        help="segmentation mode (default otsu); otsu_multicell meshes one cell of a field"
+        " (--multicell-index; every cell: `usignal3d label-cells`, then --labels)",
+    )
+    g.add_argument(
+        "--threshold",
+        type=float,
+        help="--mode threshold: intensity in image units (no default: required there)",
+    )
+    g.add_argument("--threshold-scale", type=float, help="factor on the Otsu threshold (default 1)")
+    g.add_argument(
+        "--smoothing-sigma",
+        type=float,
+        help="Gaussian sigma in pixels before segmenting (default 0: none)",
+    )
+    g.add_argument(
+        "--filter-scales",
+        type=float,
+        nargs="+",
+        metavar="PX",
+        help="three_level/surface_filter: surface-filter sigmas in pixels (default 1.5 2 4)",
+    )
+    g.add_argument(
+        "--filter-n-std",
+        type=float,
+        help="three_level/surface_filter: threshold at mean + N SD of the response (default 2)",
+    )
+    g.add_argument(
+        "--contour-method",
+        choices=["chan_vese", "geodesic"],
+        help="active_contour: Chan-Vese (default) or geodesic",
+    )
+    g.add_argument(
+        "--contour-iterations", type=_positive_int, help="active_contour: steps (default 150)"
+    )
+    g.add_argument(
+        "--multicell-index",
+        type=_positive_int,
+        help="otsu_multicell: which cell by total brightness (default 1, the brightest)",
+    )
+    g.add_argument(
+        "--multicell-min-volume",
+        type=float,
+        metavar="UM3",
+        help="otsu_multicell: smallest cell in um^3 (default 1000)",
+    )
+    g.add_argument(
+        "--segmentation-option",
+        action="append",
+        metavar="NAME=VALUE",
+        help="any other field of SegmentationParams, e.g. inside_erode_px=4 (repeatable;"
+        " default: the mode's own)",
+    )
+
+
+_SEGMENTATION_FLAGS = {
+    "mode": "mode",
+    "threshold": "threshold",
+    "threshold_scale": "threshold_scale",
+    "smoothing_sigma": "smoothing_sigma_px",
+    "filter_scales": "filter_scales_px",
+    "filter_n_std": "filter_n_std",
+    "contour_method": "contour_method",
+    "contour_iterations": "contour_iterations",
+    "multicell_index": "multicell_index",
+    "multicell_min_volume": "multicell_min_volume_um3",
+}
+
+
+def _option_value(text: str):
+    """``--segmentation-option`` values: numbers, booleans, lists of numbers or words."""
+    import ast
+
+    try:
+        v = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        low = text.strip().lower()
+        return {"true": True, "false": False}.get(low, text.strip())
+    return tuple(v) if isinstance(v, list) else v
+
+
+def _segmentation_options(args) -> dict:
+    """The surface keywords of the segmentation flags (checked by BatchParams)."""
+    out = {}
+    for flag, key in _SEGMENTATION_FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            out[key] = tuple(value) if isinstance(value, list) else value
+    for item in getattr(args, "segmentation_option", None) or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise CLIError(f"--segmentation-option takes NAME=VALUE, got {item!r}")
+        from napari_usignal3d.imaging.params import SegmentationParams
+
+        fields = sorted(SegmentationParams.keywords())
+        if name.strip() not in fields:
+            raise CLIError(
+                f"--segmentation-option {name.strip()}: no such option; known: {', '.join(fields)}"
+            )
+        out[name.strip()] = _option_value(value)
+    if out.get("mode") == "threshold" and "threshold" not in out:
+        raise CLIError("--mode threshold needs --threshold (an intensity in image units)")
+    return out
 
 
 def _add_label_options(p) -> None:
@@ -387,14 +798,16 @@ def _add_label_options(p) -> None:
         "--labels",
         metavar="LABELS",
         help="label image of every input: a file, or a pattern with {stem} (the image name"
-        ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"',
+        ' without extension) and {parent} (its folder), e.g. "masks/{stem}_cp_masks.tif"'
+        " (default: one cell per image)",
     )
     g.add_argument("--labels-axes", type=_axes, help="the label images' " + _AXES_HELP)
     g.add_argument(
         "--labels-channel",
         type=_whole_number(0),
         metavar="C",
-        help="read the labels from channel C of each image (the other channels are measured)",
+        help="read the labels from channel C of each image (the other channels are measured;"
+        " default: no label channel)",
     )
     g.add_argument(
         "--min-voxels",
@@ -453,9 +866,15 @@ def _batch_params(args) -> dict:
             intensity["background"] = args.background
     if args.normalize is not None:
         intensity["normalize"] = args.normalize
+    if args.region is not None:
+        intensity["region"] = args.region
+    if args.depth_normalize:
+        intensity["depth_normalize"] = True
     if intensity:
         params["intensity_options"] = intensity
-    surface = _topology_options(args)
+    if args.bleach_correction is not None:
+        params["bleach_correction"] = args.bleach_correction
+    surface = {**_topology_options(args), **_segmentation_options(args)}
     if args.target_vertices is not None:
         surface["target_vertices"] = args.target_vertices
     if surface:
@@ -498,33 +917,123 @@ def _cmd_batch(args) -> int:
     return 1 if res.n_failed else 0
 
 
+# -- label-cells ----------------------------------------------------------------------------
+def _add_label_cells(sub) -> None:
+    p = sub.add_parser(
+        "label-cells",
+        help="every cell of an image as a label image (otsu_multicell), for batch --labels",
+        description="Otsu on the smoothed image, connected components of at least"
+        " --multicell-min-volume um^3, each cell refined with its own Otsu threshold; label 1"
+        " is the brightest cell (of each time point). Then: usignal3d batch IMAGE --labels"
+        " LABELS.tif",
+    )
+    p.add_argument("image", help="3D or 4D (time-lapse) TIFF")
+    p.add_argument("-o", "--output", required=True, help="label image (.tif)")
+    p.add_argument("--channel", type=int, default=0, help="channel to segment (default 0)")
+    _add_voxel_size(
+        p, "voxel size in um when the file lacks it (DZ DY DX, or one number; default: the file's)"
+    )
+    p.add_argument("--threshold-scale", type=float, default=1.0, help="factor on Otsu")
+    p.add_argument(
+        "--smoothing-sigma", type=float, default=0.0, help="Gaussian sigma in pixels first"
+    )
+    p.add_argument(
+        "--multicell-min-volume",
+        type=float,
+        default=1000.0,
+        metavar="UM3",
+        help="smallest cell in um^3 (default 1000)",
+    )
+    p.add_argument(
+        "--keep-border", action="store_true", help="keep cells that touch the image border"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+
+
+def _cmd_label_cells(args) -> int:
+    import numpy as np
+    import tifffile
+
+    from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.imaging.cell_segmenters import label_cells
+    from napari_usignal3d.imaging.io import read_image
+
+    out = _output_path(args.output, [args.image], (".tif", ".tiff"), args.overwrite)
+    img = read_image(args.image, voxel_size_um=_voxel_size(args.voxel_size))
+    if img.voxel_size_um is None:
+        raise CLIError(f"{args.image} holds no voxel size: pass --voxel-size DZ DY DX")
+    if "Z" not in img.axes:
+        raise CLIError(f"{args.image}: the image has axes {img.axes!r} (no Z); it must be 3D")
+    stacks = []
+    for t in range(img.n_timepoints):
+        channel = args.channel if img.n_channels > 1 else None
+        stacks.append(
+            label_cells(
+                img.stack(time_point=t, channel=channel),
+                img.voxel_size_um,
+                threshold_scale=args.threshold_scale,
+                smoothing_sigma_px=args.smoothing_sigma,
+                multicell_min_volume_um3=args.multicell_min_volume,
+                multicell_exclude_border=not args.keep_border,
+            )
+        )
+    labels = np.stack(stacks) if "T" in img.axes else stacks[0]
+    if labels.max() > np.iinfo(np.uint16).max:
+        raise CLIError(f"{labels.max()} cells: more than a 16-bit label image holds")
+    dz, dy, dx = img.voxel_size_um
+    meta = {"axes": "TZYX" if labels.ndim == 4 else "ZYX", "spacing": dz, "unit": "um"}
+    with atomic_path(out, overwrite=args.overwrite) as tmp:
+        tifffile.imwrite(
+            tmp, labels.astype(np.uint16), imagej=True, metadata=meta, resolution=(1 / dx, 1 / dy)
+        )
+    n = [int(s.max()) for s in stacks]
+    found = f"{n[0]} cells" if len(n) == 1 else f"{min(n)}-{max(n)} cells per time point"
+    print(f"{out}: {found} (label 1 = the brightest)")
+    return 0
+
+
 # -- plot -----------------------------------------------------------------------------------
 def _add_plot(sub) -> None:
     p = sub.add_parser("plot", help="figures of batch results: groups, paired, pca, time")
     p.add_argument("results", help="results folder of `usignal3d batch` (or a spectra table)")
-    p.add_argument("--kind", required=True, choices=["groups", "paired", "pca", "time"])
+    p.add_argument(
+        "--kind",
+        required=True,
+        choices=["groups", "paired", "pca", "time"],
+        help="groups: two conditions' mean spectra and tests; paired: each cell before/after"
+        " treatment; pca: PCA and k-means of the spectra; time: spectrogram of one cell",
+    )
     p.add_argument("-o", "--output", required=True, help="figure file (.png, .svg or .pdf)")
     p.add_argument(
         "--value",
         choices=["density", "energy"],
         help="curve to draw (default: density; energy for paired differences)",
     )
-    p.add_argument("--channel", help="channel to use when the results hold several")
+    p.add_argument(
+        "--channel", help="channel to use when the results hold several (default: the only one)"
+    )
     p.add_argument("--time", type=int, help="time point (groups/paired/pca; default: all)")
     p.add_argument(
         "--beside",
         action="append",
         metavar="CHANNEL",
         help="groups: also draw this channel's curves, dashed (repeatable), e.g. --channel c1"
-        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B)",
+        " --beside blebs: a molecule's spectrum beside the blebs' (paper Fig. 4B; default:"
+        " none)",
     )
-    p.add_argument("--a", help="groups: first condition")
-    p.add_argument("--b", help="groups: second condition")
-    p.add_argument("--before", help="paired: condition before treatment")
-    p.add_argument("--after", help="paired: condition after treatment")
+    p.add_argument("--a", help="groups: first condition (default: the first in the table)")
+    p.add_argument("--b", help="groups: second condition (default: the second)")
+    p.add_argument(
+        "--before", help="paired: condition before treatment (default: the first in the table)"
+    )
+    p.add_argument("--after", help="paired: condition after treatment (default: the second)")
     p.add_argument("--cell", help="time: cell to draw (default: the longest time-lapse)")
-    p.add_argument("--condition", help="time: condition of that cell")
-    p.add_argument("--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means")
+    p.add_argument(
+        "--condition", help="time: condition of that cell (default: the only one with it)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of permutations/bootstrap/k-means (default 0)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing figure")
 
 
@@ -635,7 +1144,7 @@ def _add_validate(sub) -> None:
         help="reproduce the paper's polka-dot validation (Fig. 3, Supp. 3-8) as a report",
     )
     p.add_argument("-o", "--output", required=True, help="report folder (report.md + PNG/CSV)")
-    p.add_argument("--quick", action="store_true", help="a smaller, faster run (smoke test)")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster run (about a minute)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report")
 
 
@@ -661,11 +1170,13 @@ def _cmd_validate(args) -> int:
 
 
 COMMANDS: dict[str, tuple[Callable, Callable]] = {
+    "analyze": (_add_analyze, _cmd_analyze),
     "spectrum": (_add_spectrum, _cmd_spectrum),
     "demo": (_add_demo, _cmd_demo),
     "check": (_add_check, _cmd_check),
     "repair": (_add_repair, _cmd_repair),
     "batch": (_add_batch, _cmd_batch),
+    "label-cells": (_add_label_cells, _cmd_label_cells),
     "plot": (_add_plot, _cmd_plot),
     "validate": (_add_validate, _cmd_validate),
 }
@@ -677,11 +1188,28 @@ def build_parser() -> argparse.ArgumentParser:
         description="Cellular harmonics: morphology-invariant spectra of 3D cell-surface signals",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show full tracebacks")
+    parser.add_argument(
+        "--debug", action="store_true", help="show full tracebacks instead of one-line errors"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for add, _ in COMMANDS.values():
         add(sub)
+    for command in sub.choices.values():
+        command.formatter_class = HelpFormatter
     return parser
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless the help already names it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = "default" in text.lower() or "%(default)" in text
+        default = action.default
+        unset = default is None or default is False or default == argparse.SUPPRESS
+        if shown or unset or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -694,6 +1222,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("default")
         warnings.showwarning = functools.partial(_show_warning, command=args.command)
         try:
+            _check_paths(args)
             return int(run(args) or 0)
         except KeyboardInterrupt:
             msg = "usignal3d: interrupted; finished outputs are kept, re-run to resume"
@@ -766,6 +1295,9 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"us\.largest_component\(mesh\)", _REPAIR),
     (r"mesh\.flipped\(\)", _REPAIR),
     (r"\bshape_signals=", "--shape-signals"),
+    (r"us\.decimate_mesh", "a coarser mesh"),
+    (r"\bmemory_limit_gb= or ", ""),
+    (r"\bworkers=(\d+)", r"--workers \1"),
     (r"\bmax_level=(\d+)", r"--max-level \1"),
     (r"\bmax_level\b", "--max-level"),
 ]
@@ -781,6 +1313,11 @@ def cli_wording(message: str, command: str) -> str:
         text = text.replace(LOWER_ADVICE, _MEMORY_FLAGS.get(command, _MEMORY_FLAGS["batch"]))
     for pattern, repl in _CLI_WORDS:
         text = re.sub(pattern, repl, text)
+    # two pieces of API advice can become one command: "(usignal3d repair ... or usignal3d
+    # repair ...)", "flip the faces (usignal3d repair ...) or run usignal3d repair ..."
+    rep = re.escape(_REPAIR)
+    text = re.sub(rf"\({rep}\) or run {rep}", f"with {_REPAIR}", text)
+    text = re.sub(rf"{rep} or {rep}", _REPAIR, text)
     return text
 
 

@@ -29,6 +29,7 @@ from napari_usignal3d._napari._base import (
 from napari_usignal3d._napari._canvas import ThemedCanvas, panel_axes
 from napari_usignal3d._napari._tasks import COLLECTOR, CaughtWarning, notify_warnings
 from napari_usignal3d.harmonics.basis import compute_basis, level_of_index
+from napari_usignal3d.harmonics.memory import MemoryLimitError
 from napari_usignal3d.harmonics.spectra import spectrum as compute_spectrum
 from napari_usignal3d.stats.plots import (
     plot_eigenvalues,
@@ -58,6 +59,15 @@ RESOLUTION_NAMES = {
     'laplacian="robust"': "Laplacian 'robust'",
     "us.repair_mesh": "a repaired mesh",
     "repair_mesh": "a repaired mesh",
+}
+# ... and those of the memory check (MemoryLimitError)
+MEMORY_NAMES = {
+    **RESOLUTION_NAMES,
+    "us.decimate_mesh, or target_vertices= for images": "a coarser surface ('decimate to' in"
+    " the 'Cell surface from image' dock)",
+    "workers=1": "USIGNAL3D_WORKERS=1 before starting napari",
+    "memory_limit_gb= or USIGNAL3D_MEMORY_LIMIT_GB": "USIGNAL3D_MEMORY_LIMIT_GB before"
+    " starting napari",
 }
 #: why 'max level L' starts at 1 (the refusal's reason)
 LEVEL_ZERO = "level 0 is the signal's mean alone: a spectrum needs level 1 or more"
@@ -216,7 +226,12 @@ class HarmonicsWidget(PluginWidget):
             frames = [L.layer_frame(surf, t, validate="none") for t in sorted(L.frames_of(surf))]
         else:
             frames = self.chosen_frames(L.layer_time(self.viewer, surf))
-        todo = [fr for fr in frames if L.cached_basis(surf, fr, lap, L_max) is None]
+        # a lower level grows (the layer's basis of that mesh and Laplacian)
+        todo = [
+            (fr, L.stored_basis(surf, fr, lap))
+            for fr in frames
+            if L.cached_basis(surf, fr, lap, L_max) is None
+        ]
         if not todo:
             self.refresh()
             self._set_status("basis from the layer cache")
@@ -225,19 +240,23 @@ class HarmonicsWidget(PluginWidget):
 
         def work(report):
             out = []
-            for j, fr in enumerate(todo):
+            for j, (fr, prev) in enumerate(todo):
                 text = f"basis L={L_max}" + ("" if fr.t is None else f" t={fr.t}")
                 if fr.label is not None:
                     text += f" label {fr.label}"
-                b = compute_basis(
-                    fr.mesh,
-                    L_max,
-                    lap,
-                    cache=cache,
-                    progress=report.sub(j, len(todo), text),
-                    warn_resolution=False,
-                    **report.core_options(compute_basis),
-                )
+                try:
+                    b = compute_basis(
+                        fr.mesh,
+                        L_max,
+                        lap,
+                        cache=cache,
+                        reuse=prev,
+                        progress=report.sub(j, len(todo), text),
+                        warn_resolution=False,
+                        **report.core_options(compute_basis),
+                    )
+                except MemoryLimitError as exc:  # refused before the solve: in the dock's words
+                    raise ValueError(gui_wording(str(exc), MEMORY_NAMES)) from None
                 out.append((fr, b))
             return out
 

@@ -58,6 +58,7 @@ from napari_usignal3d.atomic_files import (
     atomic_path,
     write_json,
 )
+from napari_usignal3d.mesh.collada import COLLADA_EXTENSION
 from napari_usignal3d.mesh.io import AXIS_ORDERS, MESH_EXTENSIONS
 from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION, is_ushape3d_surface
 from napari_usignal3d.warning_types import MissingDependencyWarning
@@ -170,6 +171,11 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    bleach_correction : {None, "ratio", "exponential", "histogram"}
+        Image inputs with a T axis: correct the measured channels for photobleaching before
+        measuring, fitted on every time point of the file
+        (:func:`napari_usignal3d.bleach_correction`); each cell's ``params.json`` records
+        the fit.  An image with one time point is left as it is.
     axes : str, optional
         Image inputs: the axis letters of the stored arrays (``"CZYX"``, ``"TZYX"``,
         ``"TCZYX"``, ``"ZCYX"``, ...), for TIFFs without ImageJ or OME metadata (see
@@ -196,6 +202,7 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    bleach_correction: str | None = None
     axes: str | None = None
     labels_axes: str | None = None
     shape_signals: tuple[str, ...] = ()
@@ -228,6 +235,14 @@ class BatchParams:
         self.surface_options = _surface_options(self.surface_options)
         self.intensity_options = dict(self.intensity_options or {})
         _check_convention(self.intensity_convention, self.intensity_options)
+        if self.bleach_correction is not None:
+            from napari_usignal3d.imaging.bleach import BLEACH_METHODS
+
+            if self.bleach_correction not in BLEACH_METHODS:
+                raise ValueError(
+                    f"bleach_correction must be one of {list(BLEACH_METHODS)} or None, got"
+                    f" {self.bleach_correction!r}"
+                )
         from napari_usignal3d.shape.signals import check_shape_signals
 
         self.shape_signals = check_shape_signals(self.shape_signals)
@@ -269,6 +284,8 @@ class BatchParams:
             d["shape_signals"] = list(d["shape_signals"])
         else:  # absent without shape signals: earlier versions' keys and records stay
             del d["shape_signals"]
+        if d["bleach_correction"] is None:  # absent, as in earlier versions' records
+            del d["bleach_correction"]
         return d
 
     def key(self) -> str:
@@ -291,6 +308,12 @@ def _check_convention(convention, intensity_options: dict) -> None:
         raise ValueError(
             "give the intensity convention once, as intensity_convention=, not in intensity_options"
         )
+    from napari_usignal3d.imaging.intensity import _background_mode, _check_mode
+
+    o = intensity_options
+    region = o.get("region", "inside")
+    _check_mode(convention, region, o.get("depth_normalize", False), o.get("normalize", "mean"))
+    _background_mode(o.get("background", "auto"), convention, region)
 
 
 def _surface_options(options) -> dict:
@@ -342,7 +365,7 @@ class CellTask:
 
 def _kind(path: Path) -> str | None:
     ext = path.suffix.lower()
-    if ext in MESH_EXTENSIONS or is_ushape3d_surface(path):
+    if ext in MESH_EXTENSIONS or ext == COLLADA_EXTENSION or is_ushape3d_surface(path):
         return "mesh"
     if ext in IMAGE_EXTENSIONS:
         return "image"
@@ -732,6 +755,7 @@ def _image_signals(task: CellTask, params: BatchParams):
             convention=params.intensity_convention,
             **params.intensity_options,
         ),
+        bleach_correction=params.bleach_correction,
     )
 
 
