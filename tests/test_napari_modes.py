@@ -81,7 +81,11 @@ def test_all_cells_of_a_field_become_labels_and_surfaces(make_napari_viewer, qtb
     # two tasks: the cells, then the all-labels run of their Labels layer
     from napari_usignal3d._napari._results_widget import results_table
 
-    qtbot.waitUntil(lambda: len(s.label_layers) == 3, timeout=120_000)
+    # one layer holding the 3 cells' surfaces
+    qtbot.waitUntil(
+        lambda: len(s.label_layers) == 1 and len(L.objects_of(s.label_layers[0])) == 3,
+        timeout=120_000,
+    )
     assert s.task.last_error is None, s.task.last_error
     qtbot.waitUntil(lambda: all(x in v.layers for x in s.label_layers), timeout=10_000)
     qtbot.waitUntil(lambda: results_table(v) is not None, timeout=5_000)
