@@ -92,6 +92,7 @@ nav:
       - Intensity modes: intensity-modes.md
       - Input checks and limits: input-checks.md
       - Growing a basis, and its memory: basis-growth-and-memory.md
+      - "napari: a whole analysis in one window": napari-workflow.md
       # phase 2: the pages being written alongside (add each as it lands; strict mode fails
       # on a page left out of this list)
   - For users of u-signal3D (MATLAB): matlab-users.md
