@@ -668,3 +668,13 @@ def test_a_warning_toast_opens_to_its_whole_text(make_napari_viewer, qtbot):
     assert all(t.strip() in toasts[-1].message.text() for t in texts)
     for toast in toasts:
         toast.close()
+
+
+def test_a_reopened_results_table_is_the_one_that_fills(make_napari_viewer, qtbot, field):
+    image, labels, vox, _ = field
+    v = make_napari_viewer()
+    first = dock(v, "Results table")
+    v.window.remove_dock_widget(first.parentWidget())  # closed, still referenced here
+    assert results_table(v) is None
+    s, table, layer, img, lab = labels_run(v, qtbot, image, labels, vox)
+    assert table is not first and table.n_rows == len(L.objects_of(layer))

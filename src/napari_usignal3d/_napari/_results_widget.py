@@ -77,18 +77,27 @@ def _same_viewer(a, b) -> bool:
     return getattr(a, "__wrapped__", a) is getattr(b, "__wrapped__", b)
 
 
+def _open_tables(viewer) -> list[ResultsTableWidget]:
+    """The viewer's Results tables still docked (a closed one is left for the collector)."""
+    from napari_usignal3d._napari._base import is_deleted
+
+    return [
+        t
+        for t in list(_TABLES)
+        if _same_viewer(t.viewer, viewer) and not t.closed and not is_deleted(t)
+    ]
+
+
 def results_changed(viewer) -> None:
     """Tell the viewer's open Results tables that rows changed (they refresh once, soon)."""
-    for table in list(_TABLES):
-        if _same_viewer(table.viewer, viewer):
-            table.refresh_later()
+    for table in _open_tables(viewer):
+        table.refresh_later()
 
 
 def results_table(viewer, *, open_it: bool = False) -> ResultsTableWidget | None:
     """The viewer's Results table dock; with ``open_it``, docked first if it is not open."""
-    for table in list(_TABLES):
-        if _same_viewer(table.viewer, viewer):
-            return table
+    for table in _open_tables(viewer):
+        return table
     if not open_it:
         return None
     _, widget = viewer.window.add_plugin_dock_widget(PLUGIN, TITLE)
@@ -281,6 +290,7 @@ class ResultsTableWidget(QWidget):
 
         self.sort_by: str | None = None
         self.ascending = True
+        self.closed = False  # napari took it out of its dock
         self._pending = False
         self._selecting = False
         self._faded: dict[int, tuple[Any, float]] = {}
@@ -748,6 +758,7 @@ class ResultsTableWidget(QWidget):
         from qtpy.QtCore import QEvent
 
         if ev.type() == QEvent.Type.ParentChange and self.parentWidget() is None:
+            self.closed = True
             self._disconnect()
         return super().event(ev)
 

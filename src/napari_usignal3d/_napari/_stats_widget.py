@@ -42,7 +42,7 @@ def _same_viewer(a, b) -> bool:
 
 
 def _docks(viewer) -> list[StatisticsWidget]:
-    return [d for d in list(_DOCKS) if _same_viewer(d.viewer, viewer)]
+    return [d for d in list(_DOCKS) if _same_viewer(d.viewer, viewer) and not d.closed]
 
 
 def conditions_changed(viewer) -> None:
