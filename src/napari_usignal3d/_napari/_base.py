@@ -894,8 +894,12 @@ class VoxelSize:
             label=VOXEL_LABEL,
             options={"min": 0.0, "max": 10_000.0, "step": 0.01},
         )
+        from qtpy.QtWidgets import QAbstractSpinBox
+
         for w in self.field:
             w.native.setDecimals(4)
+            # three numbers in a row: room for their digits, not for +/- buttons
+            w.native.setButtonSymbols(QAbstractSpinBox.ButtonSymbols.NoButtons)
         self.warning = Label(label="", value="")
         self.warning.native.setWordWrap(True)
         self.warning.native.setStyleSheet("color: #e8a33d;")
