@@ -237,7 +237,10 @@ t0 = time.process_time()
 try:
     read_image(sys.argv[1])
 except ValueError as exc:
-    print("refused", time.process_time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    # VmHWM is this image's own peak: ru_maxrss keeps the forking parent's peak across exec
+    with open("/proc/self/status") as fh:
+        hwm = next(int(line.split()[1]) for line in fh if line.startswith("VmHWM:"))
+    print("refused", time.process_time() - t0, hwm)
     print(exc)
 """
 
