@@ -297,7 +297,7 @@ class CompareSpectraWidget(PluginWidget):
         right = 12 if export or not wide else 200
         ax = panel_axes(fig, export, below_px=0 if wide else 14 * rows + 18, right_px=right)
         signal = self.signal_title()
-        plot_spectra_table(
+        leg = plot_spectra_table(
             ax,
             self.table,
             band="sd",
@@ -306,6 +306,12 @@ class CompareSpectraWidget(PluginWidget):
             signal=signal,
             legend_columns=1 if wide else cols,
         )
+        if leg is not None and wide and not export:  # the axes leave the legend its width
+            get = getattr(fig.canvas, "get_renderer", None)
+            if get is not None:
+                width = leg.get_window_extent(get()).width + 24
+                w_px = fig.get_size_inches()[0] * fig.dpi
+                fig.subplots_adjust(right=max(0.45, 1 - width / w_px))
         if len(self.table):
             n = self.table["name"].nunique()
             what = f"signal '{signal}'" if signal else "signals as in the legend"
