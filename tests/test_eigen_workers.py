@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from napari_usignal3d import settings
+from napari_usignal3d import processes, settings
 from napari_usignal3d.harmonics import eigen as es
 from napari_usignal3d.harmonics.basis import compute_basis
 from napari_usignal3d.harmonics.eigen import shared
@@ -107,7 +107,7 @@ def test_workers_are_pooled_between_spawn_solves(pencil):
     """A second spawn solve reuses the first one's processes (their start is paid once)."""
     W, A = pencil
     es.solve_eigenpairs(W, A, K, method="slicing", workers=2, start_method="spawn")
-    pool = ew._pool("spawn")
+    pool = processes.worker_pool("spawn")
     idle, started = {w.proc.pid for w in pool.idle}, pool.started
     assert len(idle) >= 2
     running: list[set] = []
@@ -160,7 +160,7 @@ def test_a_killed_spawned_worker_is_a_clear_error_and_leaves_no_shared_memory(pe
     # the other worker was stopped too, unless it had finished its share (then it is kept)
     alive = {p.pid for p in ew.multiprocessing.active_children()}
     assert killed[0] not in alive
-    assert alive <= {w.proc.pid for w in ew._pool("spawn").idle}
+    assert alive <= {w.proc.pid for w in processes.worker_pool("spawn").idle}
 
 
 def test_a_dying_forked_worker_names_itself_and_its_exit_code(pencil, monkeypatch):
@@ -237,7 +237,7 @@ def test_workers_are_the_same_on_every_platform(monkeypatch):
     for platform in ("darwin", "win32"):
         monkeypatch.setattr(sys, "platform", platform)
         assert es.default_workers(100_000, 2601) == linux
-    assert linux == max(1, min(ew._usable_cores(), 4))
+    assert linux == max(1, min(processes.usable_cores(), 4))
 
 
 def test_start_method_setting_and_argument(pencil, monkeypatch):
@@ -315,7 +315,7 @@ def test_cancel_stops_the_workers_within_half_a_second(pencil, method, block_nam
     assert latency < 0.5, latency
     assert seen[0] == (2 if workers == 2 else 0)  # the workers were running when cancelled
     assert not ew.multiprocessing.active_children()
-    assert not ew._pool("spawn").idle  # cancelled workers are not kept
+    assert not processes.worker_pool("spawn").idle  # cancelled workers are not kept
     assert not _left_in_dev_shm(block_names)
 
 
