@@ -28,7 +28,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.output) if args.output else Path(tmp) / "report"
         t0 = time.perf_counter()
-        res = run_validation(out, quick=not args.full, overwrite=True, progress=print)
+        res = run_validation(out, quick=not args.full, overwrite=True, log=print)
         wall = time.perf_counter() - t0
         print(res.summary_table())
         for k, v in res.timings_s.items():

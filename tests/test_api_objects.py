@@ -143,22 +143,19 @@ def test_analysis_records_every_surface_parameter(tmp_path, small_sphere):
     assert surface["deconvolution"]["method"] is None
 
 
-# -- result objects and deprecated flags ----------------------------------------------------
-def test_surface_result_unpacks_and_return_info_is_deprecated(small_sphere):
+# -- result objects -------------------------------------------------------------------------
+def test_surface_result_unpacks(small_sphere):
     img, vox, _ = small_sphere
     res = us.surface_from_image(img, voxel_size_um=vox)
     assert isinstance(res, us.SurfaceResult)
     mesh, mask = res
     assert mesh is res.mesh and mask is res.mask and res[0] is mesh and len(res) == 2
     assert res.info["genus"] == 0 and set(res.info["seconds"]) >= {"segment", "mesh", "total"}
-    with pytest.warns(DeprecationWarning, match=r"result\.info"):
-        out = us.surface_from_image(img, voxel_size_um=vox, return_info=True)
-    assert isinstance(out, tuple) and len(out) == 3
-    np.testing.assert_array_equal(out[0].vertices, mesh.vertices)
-    assert out[2]["n_vertices"] == res.info["n_vertices"]
+    with pytest.raises(TypeError, match="return_info"):  # the pre-release flag is gone
+        us.surface_from_image(img, voxel_size_um=vox, return_info=True)
 
 
-def test_intensity_result_and_deprecated_return_info(small_sphere):
+def test_intensity_result(small_sphere):
     img, vox, _ = small_sphere
     mesh, mask = us.surface_from_image(img, voxel_size_um=vox)
     res = us.measure_intensity_result(img, mesh, mask, voxel_size_um=vox, background="none")
@@ -166,15 +163,11 @@ def test_intensity_result_and_deprecated_return_info(small_sphere):
     plain = us.measure_intensity(img, mesh, mask, voxel_size_um=vox, background="none")
     np.testing.assert_array_equal(res.values, plain)
     assert res.info.n_vertices == mesh.n_vertices and res.info.background == 0.0
-    with pytest.warns(DeprecationWarning, match="measure_intensity_result"):
-        vals, info = us.measure_intensity(
-            img, mesh, mask, voxel_size_um=vox, background="none", return_info=True
-        )
-    np.testing.assert_array_equal(vals, plain)
-    assert info == res.info
+    with pytest.raises(TypeError, match="return_info"):
+        us.measure_intensity(img, mesh, mask, voxel_size_um=vox, return_info=True)
 
 
-def test_mapped_signal_and_deprecated_return_map():
+def test_mapped_signal():
     src, tgt = us.icosphere(2), us.ellipsoid((1.0, 1.2, 0.8), subdivisions=2)
     u = src.vertices[:, 0]
     res = us.map_signal_result(src, u, tgt)
@@ -182,10 +175,8 @@ def test_mapped_signal_and_deprecated_return_map():
     assert res.matrix.shape == (tgt.n_vertices, src.n_vertices)
     np.testing.assert_allclose(res.values, res.matrix @ u)
     np.testing.assert_array_equal(res.values, us.map_signal(src, u, tgt))
-    with pytest.warns(DeprecationWarning, match="map_signal_result"):
-        values, mat = us.map_signal(src, u, tgt, return_map=True)
-    np.testing.assert_array_equal(values, res.values)
-    assert (mat != res.matrix).nnz == 0
+    with pytest.raises(TypeError, match="return_map"):
+        us.map_signal(src, u, tgt, return_map=True)
 
 
 def test_typed_keyword_lists_match_the_functions():

@@ -11,6 +11,7 @@ import pytest
 
 import napari_usignal3d as us
 from napari_usignal3d.cli import main
+from napari_usignal3d.stats.tables import read_results
 from napari_usignal3d.workflows.batches import (
     MARKER,
     SPECTRA_COLUMNS,
@@ -18,7 +19,6 @@ from napari_usignal3d.workflows.batches import (
     BatchParams,
     collect_inputs,
     plan_tasks,
-    read_results,
 )
 
 L = 6
@@ -281,7 +281,8 @@ def test_params_validation():
     assert BatchParams(max_level=5).key() != BatchParams(max_level=6).key()
 
 
-def test_serial_path_needs_no_dask(dataset, tmp_path, monkeypatch):
+def test_local_runs_need_no_dask(dataset, tmp_path, monkeypatch):
+    """Serial and parallel runs on this machine use no Dask; only a scheduler needs it."""
     root, files = dataset
     monkeypatch.setitem(sys.modules, "distributed", None)
     monkeypatch.setitem(sys.modules, "dask", None)
@@ -289,8 +290,13 @@ def test_serial_path_needs_no_dask(dataset, tmp_path, monkeypatch):
         files[:1], {"max_level": 3}, output_dir=tmp_path / "r", workers=1, progress=False
     )
     assert res.n_computed == 1
+    res = us.batch(
+        files[:3], {"max_level": 3}, output_dir=tmp_path / "r2", workers=2, progress=False
+    )
+    assert res.n_computed == 3 and res.n_failed == 0
     with pytest.raises(ImportError, match=r"napari-usignal3d\[batch\]"):
-        us.batch(files[:1], {"max_level": 3}, output_dir=tmp_path / "r2", workers=2, progress=False)
+        us.batch(files[:1], {"max_level": 3}, output_dir=tmp_path / "r3",
+                 client="tcp://127.0.0.1:1", progress=False)  # fmt: skip
 
 
 def test_cli_batch_and_plot(dataset, tmp_path, capsys):

@@ -286,7 +286,7 @@ def test_basis_save_load_and_cache(tmp_path, sphere2562):
     calls = []
     b = us.compute_basis(small, 6, cache=tmp_path / "cache", warn_resolution=False)
     c = us.compute_basis(
-        small, 4, cache=tmp_path / "cache", progress=lambda d, t: calls.append((d, t))
+        small, 4, cache=tmp_path / "cache", progress=lambda d, t, stage: calls.append((d, t))
     )
     assert "cached" in c.info and calls[-1] == (5, 5)
     np.testing.assert_array_equal(c.eigenvectors, b.eigenvectors[:, :25])

@@ -223,7 +223,7 @@ def test_the_convention_reaches_analyze_image_batch_and_parameters_json(tmp_path
     old = {k: v for k, v in us.BatchParams().to_dict().items() if k != "intensity_convention"}
     blob = json.dumps(old, sort_keys=True, default=str).encode()
     assert us.BatchParams().key() == hashlib.sha1(blob).hexdigest()[:16]
-    with pytest.raises(ValueError, match="intensity_convention must be"):
+    with pytest.raises(ValueError, match="convention must be"):
         us.BatchParams(intensity_convention="matlab")
     with pytest.raises(ValueError, match="intensity_convention="):
         us.BatchParams(intensity_options={"convention": "u-signal3d"})

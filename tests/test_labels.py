@@ -114,7 +114,6 @@ def test_each_label_equals_the_single_object_path(field, analysed):
 
 def test_parallel_processes_give_the_serial_result(field, analysed):
     image, labels, vox, _ = field
-    pytest.importorskip("distributed")
     done = []
     with pytest.warns(us.BorderContactWarning):
         par = us.analyze_labels(
@@ -124,11 +123,15 @@ def test_parallel_processes_give_the_serial_result(field, analysed):
             max_level=L,
             workers=2,
             mask_sigma_px=1.0,
-            progress=lambda d, n: done.append((d, n)),
+            progress=lambda d, n, stage: done.append((d, n)),
         )
     assert par.info["workers"] == 2
     assert done[-1] == (6, 6) and [d for d, _ in done] == list(range(1, 7))
-    pd.testing.assert_frame_equal(par.table, analysed.table, rtol=1e-12)
+    stages = ["mesh_s", "intensity_s", "basis_s"]  # seconds differ from run to run
+    assert list(par.table.columns[-3:]) == stages and (par.table[stages] > 0).all().all()
+    pd.testing.assert_frame_equal(
+        par.table.drop(columns=stages), analysed.table.drop(columns=stages), rtol=1e-12
+    )
     pd.testing.assert_frame_equal(par.spectra, analysed.spectra, rtol=1e-12)
 
 
@@ -181,7 +184,7 @@ def test_cancel_and_progress(field):
     calls = []
     res = us.analyze_labels(
         image[1], labels, voxel_size_um=vox, max_level=L, workers=1,
-        progress=lambda d, n: calls.append((d, n)), cancel=lambda: len(calls) >= 2,
+        progress=lambda d, n, stage: calls.append((d, n)), cancel=lambda: len(calls) >= 2,
     )  # fmt: skip
     assert calls == [(1, 6), (2, 6)]
     assert res.cancelled and len(res) == 2
@@ -193,7 +196,7 @@ def test_cancel_and_progress(field):
     stop = threading.Event()
     res = us.analyze_labels(
         image[1], labels, voxel_size_um=vox, max_level=L, workers=1,
-        progress=lambda d, n: stop.set(), cancel=stop,
+        progress=lambda d, n, stage: stop.set(), cancel=stop,
     )  # fmt: skip
     assert res.cancelled and len(res) == 1 and len(res.skipped) == 5
 
@@ -201,7 +204,7 @@ def test_cancel_and_progress(field):
     class Cancelled(Exception):
         pass
 
-    def stop_now(done, total):
+    def stop_now(done, total, stage):
         raise Cancelled()
 
     with pytest.raises(Cancelled):
@@ -436,7 +439,7 @@ def test_real_platynereis_nuclei_through_the_cli(platynereis, tmp_path):
     np.testing.assert_array_equal(merged["n_vertices_x"], merged["n_vertices_y"])
 
 
-def test_without_dask_the_default_runs_serially(field, monkeypatch):
+def test_parallel_objects_need_no_dask(field, monkeypatch):
     import sys
 
     image, labels, vox, truth = field
@@ -445,11 +448,10 @@ def test_without_dask_the_default_runs_serially(field, monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed fails
     monkeypatch.setattr("os.getloadavg", lambda: (0.0, 0.0, 0.0))  # idle cores to use
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1})
-    with pytest.warns(us.MissingDependencyWarning, match="one after another"):
-        res = us.analyze_labels(image, two, voxel_size_um=vox, max_level=L)
-    assert res.info["workers"] == 1 and res.labels == sorted(inner.tolist())
-    with pytest.raises(ImportError, match="need Dask"):
-        us.analyze_labels(image, two, voxel_size_um=vox, max_level=L, workers=2)
+    res = us.analyze_labels(image, two, voxel_size_um=vox, max_level=L)
+    assert res.info["workers"] == 2 and res.labels == sorted(inner.tolist())
+    with pytest.raises(ImportError, match="needs Dask"):
+        us.analyze_labels(image, two, voxel_size_um=vox, max_level=L, client="tcp://127.0.0.1:1")
 
 
 def test_intensity_convention_is_passed_through(field):
@@ -462,7 +464,7 @@ def test_intensity_convention_is_passed_through(field):
     info = res[k].info["intensity"]["c1"]
     assert info["convention"] == "u-signal3d" and info["background_mode"] == "median_outside"
     assert info["positive_only"] and res.parameters["intensity_convention"] == "u-signal3d"
-    with pytest.raises(ValueError, match="intensity_convention must be one of"):
+    with pytest.raises(ValueError, match="convention must be one of"):
         us.analyze_labels(image, one, voxel_size_um=vox, intensity_convention="matlab")
 
 
@@ -478,7 +480,7 @@ def test_cancel_stops_a_parallel_run(field):
     ) as cluster, distributed.Client(cluster) as client:  # fmt: skip
         res = us.analyze_labels(
             image[1], labels, voxel_size_um=vox, max_level=L, client=client,
-            progress=lambda d, n: stop.set(), cancel=stop,
+            progress=lambda d, n, stage: stop.set(), cancel=stop,
         )  # fmt: skip
     assert res.cancelled and 1 <= len(res) < 6
     assert sorted(res.labels + list(res.skipped["label"])) == list(range(1, 7))
@@ -488,7 +490,7 @@ def test_cancel_stops_a_parallel_run(field):
 def test_default_workers_follow_the_idle_cores(monkeypatch):
     import os
 
-    from napari_usignal3d.workflows import label_analysis as la
+    from napari_usignal3d import processes as la
 
     cores = len(os.sched_getaffinity(0))
     monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))

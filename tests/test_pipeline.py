@@ -176,10 +176,11 @@ def test_analyze_image_input_errors(blebby):
         us.analyze_image(image, (0.2, -0.1, 0.1))
 
 
-def test_batch_image_signals_for_the_batch_runner(tmp_path):
+def test_an_image_cell_of_the_batch_runner(tmp_path):
     import tifffile
 
-    from napari_usignal3d.workflows.image_analysis import batch_image_signals
+    from napari_usignal3d.workflows.batch_cells import run_cell
+    from napari_usignal3d.workflows.batch_tasks import plan_tasks
 
     image, vox = us.data.blebby_cell(shape=(30, 64, 64), voxel_size_um=(0.25, 0.15, 0.15))
     p = tmp_path / "cell.ome.tif"
@@ -194,16 +195,21 @@ def test_batch_image_signals_for_the_batch_runner(tmp_path):
             "PhysicalSizeX": 0.15,
         },
     )
-    mesh, signals, info = batch_image_signals(
-        p,
-        channels=[0, 1],
-        surface_channel=0,
-        sampling_radius_um=0.5,
-        surface_options={"target_vertices": 800},
-    )
-    assert set(signals) == {0, 1} and mesh.report.ok
-    assert info["voxel_size_source"] == "ome"
-    json.dumps(info)  # serialisable
+    params = {
+        "max_level": 3,
+        "channel": [0, 1],
+        "surface_channel": 0,
+        "sampling_radius_um": 0.5,
+        "surface_options": {"target_vertices": 800},
+    }
+    task = plan_tasks([p])[0]
+    rec = run_cell(task, params, tmp_path / "out")
+    assert rec["status"] == "ok", rec
+    folder = task.folder(tmp_path / "out")
+    info = json.loads((folder / "params.json").read_text())["pipeline"]
+    assert set(info["n_unreached"]) == {"0", "1"} and info["voxel_size_source"] == "ome"
+    mesh = us.load_mesh(folder / "mesh.ply")
+    assert mesh.report.ok and set(mesh.values) == {"c0", "c1"}
 
 
 def test_refine_for_max_level_satisfies_the_resolution_guard():

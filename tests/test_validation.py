@@ -63,7 +63,7 @@ def _tiny(tmp_path):
 def test_run_validation_tiny(tmp_path):
     cfg = _tiny(tmp_path)
     lines = []
-    res = val.run_validation(tmp_path / "rep", config=cfg, progress=lines.append)
+    res = val.run_validation(tmp_path / "rep", config=cfg, log=lines.append)
     names = {p.name for p in res.files}
     for n in val._OUTPUTS:
         assert n in names and (tmp_path / "rep" / n).exists()

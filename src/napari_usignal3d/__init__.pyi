@@ -6,7 +6,7 @@ from . import stats as analysis
 from ._version import __version__
 from .atomic_files import OutputExistsError
 from .harmonics.basis import Basis, compute_basis, default_cache_dir, level_of_index, n_pairs
-from .harmonics.laplacian import cotan_stiffness, laplacian_matrices, lumped_mass, robust_matrices
+from .harmonics.laplacian import laplacian_matrices, lumped_mass, robust_matrices
 from .harmonics.resolution import ResolutionReport, estimate_resolution
 from .harmonics.spectra import (
     Spectrum,
@@ -33,12 +33,14 @@ from .mapping.orbifold import (
     signal_map,
 )
 from .mesh.container import Mesh, MeshError, as_mesh
+from .mesh.geometry import cotan_stiffness
 from .mesh.io import MeshReadError, load_mesh, save_mesh
 from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
 from .stats import plots as plots
+from .stats.tables import read_results
 from .synthetic import cell_shapes as cell_shapes
 from .synthetic import patterns as patterns
 from .synthetic import sample_data as data
@@ -61,9 +63,10 @@ from .warning_types import (
     USignal3DWarning,
     VertexCountWarning,
 )
-from .workflows.batches import BatchParams, BatchResult, batch, read_results
-from .workflows.image_analysis import ImageAnalysis, analyze_image
-from .workflows.label_analysis import LabelResult, LabelsAnalysis, analyze_labels
+from .workflows.batches import BatchParams, BatchResult, batch
+from .workflows.image_analysis import analyze_image
+from .workflows.label_analysis import LabelsAnalysis, analyze_labels
+from .workflows.pipeline import ImageAnalysis, LabelResult
 
 __all__ = [
     "__version__",

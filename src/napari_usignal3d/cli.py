@@ -38,7 +38,7 @@ def _basis_with_progress(mesh, max_level: int, laplacian: str, *, cache=None, wo
 
     bar = _progress_bar("cellular harmonics", max_level + 1)
 
-    def cb(done: int, total: int) -> None:
+    def cb(done: int, total: int, stage: str) -> None:
         bar.n = done
         bar.refresh()
 
@@ -544,7 +544,7 @@ def _cmd_validate(args) -> int:
         args.output,
         quick=args.quick,
         overwrite=args.overwrite,
-        progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+        log=lambda msg: print(msg, file=sys.stderr, flush=True),
     )
     print(result.summary_table())
     n_pass = sum(c.passed for c in result.checks)

@@ -47,6 +47,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
 from threadpoolctl import threadpool_limits
 
 from napari_usignal3d import settings
@@ -58,6 +59,7 @@ __all__ = [
     "START_METHODS",
     "usable_cores",
     "idle_cores",
+    "check_workers",
     "default_start_method",
     "resolve_start_method",
     "start_without_main",
@@ -101,6 +103,27 @@ def idle_cores() -> int:
     except (AttributeError, OSError):  # pragma: no cover - Windows
         return cores
     return max(1, min(cores, int(round(cores - load))))
+
+
+def check_workers(workers) -> int | None:
+    """A number of worker processes as given by a user: an int >= 1, or None for the
+    default (also for 0, "one per core").
+
+    Raises
+    ------
+    ValueError
+        For anything else (a negative number would never finish).
+    """
+    if workers is None:
+        return None
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)):
+        raise ValueError(f"workers must be a whole number >= 1 (0: one per core), got {workers!r}")
+    if workers < 0:
+        raise ValueError(
+            f"workers must be >= 1 (0: one per core), got {workers}: no worker would ever"
+            " finish the work"
+        )
+    return int(workers) or None
 
 
 # -- start methods --------------------------------------------------------------------------

@@ -160,7 +160,7 @@ def start_all_labels(
             lab,
             voxel_size_um=voxel,
             channel_names=[channel],
-            progress=lambda k, total: report(k, total, f"labels ({total} to analyse)"),
+            progress=lambda k, total, stage: report(k, total, f"labels ({total} to analyse)"),
             **report.core_options(analyze_labels),
             **options,
         )

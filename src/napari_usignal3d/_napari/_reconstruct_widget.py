@@ -110,7 +110,7 @@ class ReconstructWidget(PluginWidget):
                     lap,
                     cache=True,
                     warn_resolution=False,
-                    progress=lambda d, t: report(d, t + 1, "basis"),
+                    progress=lambda d, t, stage: report(d, t + 1, stage),
                     **report.core_options(compute_basis),
                 )
             levels = _filter_levels(kind, lo, hi, b.max_level)

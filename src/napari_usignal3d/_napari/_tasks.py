@@ -18,9 +18,10 @@ that raises it inside a solve also ends every worker of that solve.
 Some core steps hold Python's global interpreter lock for a long time (mesh decimation: 0.25 s
 on the sample cell, more on a loaded machine), which would freeze the GUI thread however the
 work is scheduled.  Such tasks run in a forked child process instead (``start(...,
-process=True)``, Linux): the child inherits the task's inputs, sends progress, warnings and
-the pickled result back through a pipe, and Cancel kills its whole process group at once
-(the eigensolver's worker processes included).
+process=True)``, Linux; :class:`napari_usignal3d.child_process.ChildProcess`, the runner the
+batch's time-limited cells use too): the child inherits the task's inputs, sends progress,
+warnings and the pickled result back through a pipe, and Cancel kills its whole process
+group at once (the eigensolver's worker processes included).
 
 Warnings the core issues in the task thread are collected (not printed to the terminal) and
 shown as napari notifications in the GUI thread (:class:`WarningCollector`).
@@ -29,11 +30,7 @@ shown as napari notifications in the GUI thread (:class:`WarningCollector`).
 from __future__ import annotations
 
 import inspect
-import os
-import pickle
 import queue
-import signal
-import sys
 import threading
 import time
 import warnings
@@ -44,6 +41,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from napari.utils.notifications import Notification, show_error, show_info, show_warning
 
+from napari_usignal3d.child_process import CAN_FORK, ChildCancelled, ChildDied, ChildProcess
 from napari_usignal3d.harmonics.eigen.errors import SolveCancelled
 
 if TYPE_CHECKING:
@@ -224,8 +222,8 @@ class Reporter:
         ``n * total``; pass ``offset=j`` and ``scale_total=n``.
         """
 
-        def progress(done: int, total: int) -> None:
-            self(offset * total + done, scale_total * total, text)
+        def progress(done: int, total: int, stage: str | None = None) -> None:
+            self(offset * total + done, scale_total * total, text or stage)
 
         return progress
 
@@ -432,51 +430,19 @@ class TaskRunner:
         show_error(f"{self.title}: {msg}")
 
 
-CAN_FORK = hasattr(os, "fork") and sys.platform.startswith("linux")
+class _SendSink:
+    """The queue interface :class:`Reporter` uses, on a child process's message channel."""
+
+    def __init__(self, send: Callable[..., None]) -> None:
+        self._send = send
+
+    def put(self, item) -> None:
+        self._send(*item)
 
 
-def _picklable(exc: BaseException) -> BaseException:
-    """``exc`` if it survives pickling, else a RuntimeError with its text."""
-    try:
-        pickle.loads(pickle.dumps(exc))
-        return exc
-    except Exception:
-        return RuntimeError(f"{type(exc).__name__}: {exc}")
-
-
-def _child_main(fn: Callable[[Reporter], Any], wfd: int) -> None:
-    """Body of a forked task process: run ``fn``, send everything back, exit without cleanup."""
-    code = 0
-    try:
-        os.setpgid(0, 0)  # its own process group: Cancel kills the solver's workers with it
-        out = os.fdopen(wfd, "wb")
-
-        def send(*msg) -> None:
-            pickle.dump(msg, out, protocol=pickle.HIGHEST_PROTOCOL)
-            out.flush()
-
-        class _Pipe:  # the queue interface Reporter uses
-            def put(self, item) -> None:
-                send(*item)
-
-        report = Reporter(_Pipe(), threading.Event())  # a cancel kills this process
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", UserWarning)
-            try:
-                msg: tuple = ("result", fn(report))
-            except BaseException as exc:
-                msg = ("error", _picklable(exc))
-        for w in caught:
-            if issubclass(w.category, UserWarning):
-                send("warning", w.category, str(w.message))
-        try:
-            send(*msg)
-        except Exception as exc:  # an unpicklable result
-            send("error", RuntimeError(f"the result could not be sent back: {exc}"))
-    except BaseException:
-        code = 1
-    finally:
-        os._exit(code)  # no atexit handlers, no Qt destructors in the child
+def _task_in_child(send: Callable[..., None], fn: Callable[[Reporter], Any]) -> Any:
+    """Body of a task's child process: ``fn`` with a reporter that sends its progress up."""
+    return fn(Reporter(_SendSink(send), threading.Event()))  # a cancel kills this process
 
 
 class _Job:
@@ -493,7 +459,7 @@ class _Job:
         self.timer: QTimer | None = None
         self.shown_at = 0.0
         self.process = process
-        self.pid: int | None = None
+        self.child: ChildProcess | None = None
         self.report = Reporter(self.q, self.cancel)
         self.thread = threading.Thread(target=self._target, args=(fn,), daemon=True)
         self.thread.name = "usignal3d-task"
@@ -516,57 +482,35 @@ class _Job:
             self.q.put(("done",))
 
     def _forked(self, fn, caught: list[CaughtWarning]):
-        r, w = os.pipe()
-        pid = os.fork()
-        if pid == 0:  # pragma: no cover - the child (coverage does not follow it)
-            os.close(r)
-            _child_main(fn, w)
-        os.close(w)
-        self.pid = pid
-        try:
-            os.setpgid(pid, pid)  # also here: a Cancel right after the fork finds the group
-        except OSError:
-            pass
+        child = ChildProcess(_task_in_child, (fn,), method="fork")
+        self.child = child
         if self.cancel.is_set():
-            self.kill()
+            child.kill()
+
+        def on_message(kind: str, *payload) -> None:
+            if kind == "progress":
+                self.report(*payload)  # raises Cancelled after a Cancel: the child is killed
+            elif kind == "warning":
+                caught.append(CaughtWarning(*payload))
+
         try:
-            with os.fdopen(r, "rb") as fh:
-                while True:
-                    try:
-                        kind, *rest = pickle.load(fh)
-                    except (EOFError, pickle.UnpicklingError, OSError):
-                        if self.cancel.is_set():
-                            raise Cancelled() from None
-                        raise RuntimeError(
-                            "the computation's process ended without a result (out of"
-                            " memory?); try again with a smaller image or mesh"
-                        ) from None
-                    if kind == "progress":
-                        try:
-                            self.report(*rest)
-                        except Cancelled:
-                            self.kill()
-                            raise
-                    elif kind == "warning":
-                        caught.append(CaughtWarning(rest[0], rest[1]))
-                    elif kind == "error":
-                        raise rest[0]
-                    else:
-                        return rest[0]
-        finally:
-            try:
-                os.waitpid(pid, 0)
-            except ChildProcessError:
-                pass
+            return child.start().wait(on_message)
+        except ChildCancelled:
+            raise Cancelled() from None
+        except ChildDied:
+            if self.cancel.is_set():
+                raise Cancelled() from None
+            raise RuntimeError(
+                "the computation's process ended without a result (out of memory?); try"
+                " again with a smaller image or mesh"
+            ) from None
+
+    @property
+    def pid(self) -> int | None:
+        """The child process's id (None for a thread task, or before it started)."""
+        return None if self.child is None else self.child.pid
 
     def kill(self) -> None:
         """Kill the child process and everything it started (no-op for a thread task)."""
-        pid = self.pid
-        if pid is None:
-            return
-        for send in (os.killpg, os.kill):
-            try:
-                send(pid, signal.SIGKILL)
-                return
-            except (ProcessLookupError, PermissionError):
-                continue
+        if self.child is not None:
+            self.child.kill()

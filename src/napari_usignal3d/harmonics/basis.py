@@ -45,6 +45,7 @@ __all__ = [
     "level_of_index",
     "default_cache_dir",
     "LAPLACIANS",
+    "check_max_level",
 ]
 
 LAPLACIANS = ("cotan", "robust", "auto")
@@ -384,7 +385,7 @@ def compute_basis(
     tol: float = 1e-10,
     dtype=np.float64,
     cache: bool | str | os.PathLike | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
     resolution_tolerance: float = DEFAULT_TOLERANCE,
     warn_resolution: bool = True,
     workers: int | None = None,
@@ -424,7 +425,7 @@ def compute_basis(
         levels is loaded instead of recomputed, once its checksum is verified; a damaged,
         unreadable or unverifiable entry is recomputed and replaced, with a
         :class:`~napari_usignal3d.warning_types.CacheWarning`.
-    progress : callable(levels_done, levels_total), optional
+    progress : callable(levels_done, levels_total, "basis"), optional
     resolution_tolerance : float
         Relative eigenvalue error up to which a level counts as resolved (default 5 %).
     warn_resolution : bool
@@ -487,7 +488,7 @@ def compute_basis(
         b = _cached_basis(_cache_file(cache_dir, h, laplacian, dtype), h, max_level)
         if b is not None:
             if progress:
-                progress(max_level + 1, max_level + 1)
+                progress(max_level + 1, max_level + 1, "basis")
             b.resolution = resolution
             return b
 
@@ -497,7 +498,7 @@ def compute_basis(
 
     def _progress(done: int, total: int) -> None:
         if progress:
-            progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1)
+            progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1, "basis")
 
     solver_info: dict = {}
     vals, vecs = solve_eigenpairs(
@@ -565,14 +566,7 @@ def _checked_arguments(laplacian: str, max_level, dtype) -> tuple[int, np.dtype]
     """``max_level`` and ``dtype`` of :func:`compute_basis`, or a ValueError saying why not."""
     if laplacian not in LAPLACIANS:
         raise ValueError(f"laplacian must be one of {LAPLACIANS}, got {laplacian!r}")
-    try:
-        whole = not isinstance(max_level, (bool, np.bool_)) and float(max_level).is_integer()
-    except (TypeError, ValueError):
-        whole = False
-    if not whole:
-        raise ValueError(f"max_level must be a whole number >= 0, got {max_level!r}")
-    if int(max_level) < 0:
-        raise ValueError(f"max_level must be >= 0, got {int(max_level)}")
+    max_level = check_max_level(max_level)
     try:
         dt = np.dtype(dtype)
     except TypeError as exc:
@@ -581,7 +575,20 @@ def _checked_arguments(laplacian: str, max_level, dtype) -> tuple[int, np.dtype]
         raise ValueError(
             f"dtype must be np.float64 or np.float32 (the eigenvectors are real), got {dt}"
         )
-    return int(max_level), dt
+    return max_level, dt
+
+
+def check_max_level(max_level, minimum: int = 0) -> int:
+    """``max_level`` as an int, or a ValueError saying why it is not a level >= ``minimum``."""
+    try:
+        whole = not isinstance(max_level, (bool, np.bool_)) and float(max_level).is_integer()
+    except (TypeError, ValueError):
+        whole = False
+    if not whole:
+        raise ValueError(f"max_level must be a whole number >= {minimum}, got {max_level!r}")
+    if int(max_level) < minimum:
+        raise ValueError(f"max_level must be >= {minimum}, got {int(max_level)}")
+    return int(max_level)
 
 
 def _check_for_basis(mesh: Mesh, laplacian: str) -> str:

@@ -1,5 +1,7 @@
 """Discrete Laplace-Beltrami operators: cotangent stiffness, lumped mass, robust (tufted) variant.
 
+The cotangent stiffness itself lives with the mesh geometry
+(:func:`napari_usignal3d.mesh.geometry.cotan_stiffness`: mesh smoothing uses it too).
 Conventions: the stiffness ``W`` is positive semi-definite, ``W_ij = -1/2 (cot a_ij + cot b_ij)``
 for an edge ij (``a_ij``, ``b_ij`` the angles opposite the edge) and ``W_ii = -sum_j W_ij``, with
 no clamping of obtuse angles; the mass ``A`` is the lumped barycentric mass normalised to trace 1,
@@ -14,53 +16,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from napari_usignal3d.mesh.geometry import face_areas, vertex_areas
+from napari_usignal3d.mesh.geometry import cotan_stiffness, vertex_areas
 
 __all__ = ["cotan_stiffness", "lumped_mass", "robust_matrices", "laplacian_matrices"]
-
-
-def cotan_stiffness(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
-    """Cotangent stiffness matrix ``W`` (N x N, symmetric positive semi-definite).
-
-    The cotangent formula of Pinkall & Polthier [1]_ (see also Meyer et al. [2]_).
-
-    Parameters
-    ----------
-    vertices : (N, 3) float array, micrometres
-    faces : (F, 3) int array
-
-    Returns
-    -------
-    scipy.sparse.csr_matrix
-        Dimensionless (cotangents are scale free).
-
-    References
-    ----------
-    .. [1] U. Pinkall and K. Polthier, "Computing discrete minimal surfaces and their
-       conjugates", Experimental Mathematics 2(1) (1993), 15-36.
-       doi:10.1080/10586458.1993.10504266
-    .. [2] M. Meyer, M. Desbrun, P. Schroeder and A. H. Barr, "Discrete differential-geometry
-       operators for triangulated 2-manifolds", in Visualization and Mathematics III,
-       Springer (2003), 35-57. doi:10.1007/978-3-662-05105-4_2
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    n = len(v)
-    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    # Corner i is opposite the edge (i+1, i+2); cot = (u . w) / |u x w| at that corner.
-    double_area = 2.0 * face_areas(v, f)
-    cots = []
-    for a, b, c in ((p0, p1, p2), (p1, p2, p0), (p2, p0, p1)):
-        u, w = b - a, c - a
-        cots.append(np.einsum("ij,ij->i", u, w) / double_area)
-    cot = np.stack(cots, axis=1)  # (F, 3)
-    i = f[:, [1, 2, 0]].ravel()
-    j = f[:, [2, 0, 1]].ravel()
-    w = -0.5 * cot.ravel()
-    off = sp.coo_matrix((w, (i, j)), shape=(n, n))
-    off = (off + off.T).tocsr()
-    diag = -np.asarray(off.sum(axis=1)).ravel()
-    return (off + sp.diags(diag)).tocsr()
 
 
 def lumped_mass(

@@ -27,8 +27,8 @@ References
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +44,8 @@ __all__ = [
     "IntensityResult",
     "measure_intensity",
     "measure_intensity_result",
+    "measure_channels",
+    "IntensityOptions",
     "INTENSITY_CONVENTIONS",
     "BACKGROUND_MODES",
     "POSITIVE_ONLY_HELP",
@@ -201,46 +203,20 @@ class IntensityResult:
     info: IntensityInfo
 
 
-@overload
 def measure_intensity(
     image: npt.ArrayLike,
     mesh: MeshLike,
-    mask: npt.ArrayLike | None = ...,
+    mask: npt.ArrayLike | None = None,
     *,
-    sampling_radius_um: float = ...,
-    voxel_size_um: npt.ArrayLike | None = ...,
-    background: str | float | None = ...,
-    normalize: str | None = ...,
-    convention: str = ...,
-    positive_only: bool | None = ...,
-    return_info: Literal[False] = ...,
-    chunk_vertices: int = ...,
-    workers: int = ...,
-) -> np.ndarray: ...
-# return_info=True is deprecated: its overloads declare only what it returns
-@overload
-def measure_intensity(
-    *args: Any, return_info: Literal[True], **kwargs: Any
-) -> tuple[np.ndarray, IntensityInfo]: ...
-@overload
-def measure_intensity(
-    *args: Any, return_info: bool, **kwargs: Any
-) -> np.ndarray | tuple[np.ndarray, IntensityInfo]: ...
-def measure_intensity(  # the types are those of the overloads above
-    image,
-    mesh,
-    mask=None,
-    *,
-    sampling_radius_um=1.0,
-    voxel_size_um=None,
-    background="auto",
-    normalize="mean",
-    convention="paper",
-    positive_only=None,
-    return_info=False,
-    chunk_vertices=4096,
-    workers=1,
-):
+    sampling_radius_um: float = 1.0,
+    voxel_size_um: npt.ArrayLike | None = None,
+    background: str | float | None = "auto",
+    normalize: str | None = "mean",
+    convention: str = "paper",
+    positive_only: bool | None = None,
+    chunk_vertices: int = 4096,
+    workers: int = 1,
+) -> np.ndarray:
     """Mean intensity of the cell's voxels within ``sampling_radius_um`` of every vertex.
 
     The values alone; :func:`measure_intensity_result` also returns how they were obtained.
@@ -282,8 +258,6 @@ def measure_intensity(  # the types are those of the overloads above
         Average only the voxels above 0 after background removal (default: the convention's,
         True for ``"u-signal3d"``).  A vertex whose cell voxels in reach are all at or below
         the background then gets 0.
-    return_info : bool
-        Deprecated: use :func:`measure_intensity_result`.  Returns ``(values, info)``.
     chunk_vertices : int
         Vertices per KD-tree batch (bounds the memory of the neighbour lists).
     workers : int
@@ -316,18 +290,7 @@ def measure_intensity(  # the types are those of the overloads above
     .. [1] Mohammadi, H. et al. Cellular harmonics for the morphology-invariant analysis of
        molecular organization at the cell surface.
     """
-    options = dict(locals())  # exactly the arguments above
-    del options["return_info"]
-    res = _measure(**options)
-    if return_info:
-        warnings.warn(
-            "measure_intensity(..., return_info=True) is deprecated; use result ="
-            " measure_intensity_result(...) and result.values, result.info",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return res.values, res.info
-    return res.values
+    return _one_channel(locals(), stacklevel=4).values
 
 
 def measure_intensity_result(
@@ -358,66 +321,180 @@ def measure_intensity_result(
     IntensityResult
         ``.values`` (N,) float64 and ``.info`` (:class:`IntensityInfo`).
     """
-    return _measure(**locals())
+    return _one_channel(locals(), stacklevel=4)
 
 
-def _measure(
-    image,
-    mesh,
-    mask,
-    *,
-    sampling_radius_um,
-    voxel_size_um,
-    background,
-    normalize,
-    convention,
-    positive_only,
-    chunk_vertices,
-    workers,
-    stacklevel: int = 3,  # warnings point at the caller of the public function
-) -> IntensityResult:
-    if convention not in INTENSITY_CONVENTIONS:
-        raise ValueError(
-            f"convention must be one of {list(INTENSITY_CONVENTIONS)}, got {convention!r}"
-        )
-    bg_mode = _background_mode(background, convention)
-    if positive_only is None:
-        positive_only = convention == "u-signal3d"
-    elif not isinstance(positive_only, (bool, np.bool_)):
-        raise ValueError(f"positive_only must be True, False or None, got {positive_only!r}")
-    img, msk, verts, vox, r = _checked(
-        image, mesh, mask, voxel_size_um, sampling_radius_um, normalize
+def _one_channel(args: dict, stacklevel: int) -> IntensityResult:
+    """The public functions' arguments through :func:`measure_channels`."""
+    options = IntensityOptions(
+        args["sampling_radius_um"],
+        args["background"],
+        args["normalize"],
+        args["convention"],
+        args["positive_only"],
     )
+    return measure_channels(
+        [args["image"]],
+        args["mesh"],
+        args["mask"],
+        voxel_size_um=args["voxel_size_um"],
+        options=options,
+        chunk_vertices=args["chunk_vertices"],
+        workers=args["workers"],
+        stacklevel=stacklevel,
+    )[0]
+
+
+@dataclass(frozen=True)
+class IntensityOptions:
+    """How intensities are measured (see :func:`measure_intensity`), checked once.
+
+    Raises
+    ------
+    ValueError
+        For an unknown convention, background or normalisation, a ``positive_only`` that is
+        not a bool (or None), or a radius that is not a positive length.
+    """
+
+    sampling_radius_um: float = 1.0
+    background: str | float | None = "auto"
+    normalize: str | None = "mean"
+    convention: str = "paper"
+    positive_only: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.convention not in INTENSITY_CONVENTIONS:
+            raise ValueError(
+                f"convention must be one of {list(INTENSITY_CONVENTIONS)}, got"
+                f" {self.convention!r} (intensity_convention= of the workflows)"
+            )
+        _background_mode(self.background, self.convention)
+        if self.positive_only is not None and not isinstance(self.positive_only, (bool, np.bool_)):
+            raise ValueError(
+                f"positive_only must be True, False or None, got {self.positive_only!r}"
+            )
+        try:
+            r = float(self.sampling_radius_um)
+        except (TypeError, ValueError):
+            r = float("nan")
+        if not (np.isfinite(r) and r > 0):
+            raise ValueError(
+                f"sampling_radius_um must be a positive length in um, got {self.sampling_radius_um}"
+            )
+        object.__setattr__(self, "sampling_radius_um", r)
+        if self.normalize not in ("mean", "none", None):
+            raise ValueError(f"normalize must be 'mean' or 'none', got {self.normalize!r}")
+
+    @property
+    def background_mode(self) -> str:
+        """``"median_inside"``, ``"median_outside"``, ``"none"`` or ``"value"``."""
+        return _background_mode(self.background, self.convention)
+
+    @property
+    def averages_positive_only(self) -> bool:
+        """``positive_only`` with None resolved by the convention."""
+        if self.positive_only is None:
+            return self.convention == "u-signal3d"
+        return bool(self.positive_only)
+
+    def record(self) -> dict:
+        """The options as applied (``"auto"`` and None resolved), under the names of
+        :func:`napari_usignal3d.analyze_image`."""
+        mode = self.background_mode
+        return {
+            "sampling_radius_um": self.sampling_radius_um,
+            "intensity_convention": self.convention,
+            "background": self.background if mode == "value" else mode,
+            "positive_only": self.averages_positive_only,
+            "normalize": self.normalize,
+        }
+
+
+def measure_channels(
+    images: Sequence[npt.ArrayLike] | np.ndarray,
+    mesh: MeshLike,
+    mask: npt.ArrayLike | None = None,
+    *,
+    voxel_size_um: npt.ArrayLike | None = None,
+    options: IntensityOptions | None = None,
+    chunk_vertices: int = 4096,
+    workers: int = 1,
+    stacklevel: int = 2,
+) -> list[IntensityResult]:
+    """:func:`measure_intensity_result` of several channels of one grid on one mesh.
+
+    The voxels in reach of each vertex are found once for all channels (the KD-tree and its
+    neighbour lists, most of the cost), so each channel after the first costs a few
+    ``bincount`` passes.  Every channel's numbers are exactly those of
+    :func:`measure_intensity_result` on it alone.
+
+    Parameters
+    ----------
+    images : sequence of (Z, Y, X) arrays, or a (C, Z, Y, X) array
+        The channels, on the grid of ``mask``.
+    mesh, mask, voxel_size_um, chunk_vertices, workers
+        As :func:`measure_intensity`.
+    options : IntensityOptions, optional
+        Radius, background, normalisation, convention (default ``IntensityOptions()``).
+
+    Returns
+    -------
+    list of IntensityResult
+        One per channel, in order.
+    """
+    opts = options if options is not None else IntensityOptions()
+    imgs = [_checked_image(im) for im in images]
+    msk, verts, vox = _checked_geometry(imgs[0].shape, mesh, mask, voxel_size_um, opts)
+    for im in imgs[1:]:
+        if im.shape != imgs[0].shape:
+            raise ValueError(f"the channels have different shapes: {imgs[0].shape}, {im.shape}")
+    r = opts.sampling_radius_um
     r_px = None
     reach = r  # radius in the units of the measured grid
-    if convention == "u-signal3d":
-        img, msk, verts, vox, r_px = _u_signal3d_grid(img, msk, verts, vox, r)
+    if opts.convention == "u-signal3d":
+        grid = _u_signal3d_grid(msk.shape, vox, r)
+        imgs = [grid.image(im) for im in imgs]
+        msk, verts, vox, r_px = grid.mask(msk), grid.vertices(verts, vox), np.ones(3), grid.r_px
         reach = float(r_px)
-    bg = _background(img, msk, bg_mode, background)
+    mode = opts.background_mode
+    bgs = [_background(im, msk, mode, opts.background) for im in imgs]
+    positive_only = opts.averages_positive_only
     sums, counts, n_in_reach = _ball_sums(
-        img, msk, verts, vox, reach, bg, int(chunk_vertices), bool(positive_only)
+        imgs, msk, verts, vox, reach, bgs, int(chunk_vertices), positive_only
     )
     reached = n_in_reach > 0
-    n = len(verts)
-    n_unreached = int(n - reached.sum())
     if not reached.any():
         raise ValueError(
             f"no mask voxel lies within {r} um of any vertex: the mesh and the mask/image do not"
             " overlap; check voxel_size_um or raise sampling_radius_um"
         )
-    out = np.zeros(n)
-    used = counts > 0  # positive_only: the reached vertices without a voxel above 0 get 0
-    out[used] = sums[used] / counts[used]
-    if n_unreached:
+    near = None
+    if not reached.all():
         near = cKDTree(verts[reached]).query(verts[~reached], workers=workers)[1]
-        out[~reached] = out[reached][near]
+    out = []
+    for bg, s, c in zip(bgs, sums, counts):
+        values, info = _finished(s, c, reached, near, bg, opts, r_px, stacklevel + 1)
+        out.append(IntensityResult(values, info))
+    return out
+
+
+def _finished(sums, counts, reached, near, bg: float, opts: IntensityOptions, r_px, stacklevel):
+    """One channel's values (unreached vertices filled, normalised) and its info."""
+    n = len(sums)
+    n_unreached = int(n - reached.sum())
+    values = np.zeros(n)
+    used = counts > 0  # positive_only: the reached vertices without a voxel above 0 get 0
+    values[used] = sums[used] / counts[used]
+    r = opts.sampling_radius_um
+    if near is not None:
+        values[~reached] = values[reached][near]
         warnings.warn(
             f"{n_unreached} of {n} vertices had no cell voxel within {r} um; they took the value"
             " of the nearest measured vertex (raise sampling_radius_um if this is many)",
             UnreachedVerticesWarning,
             stacklevel=stacklevel,
         )
-    out, scale = _normalized(out, normalize)
+    values, scale = _normalized(values, opts.normalize)
     info = IntensityInfo(
         n_unreached=n_unreached,
         background=bg,
@@ -425,16 +502,17 @@ def _measure(
         mean_voxels_per_vertex=float(counts[used].mean()) if used.any() else 0.0,
         sampling_radius_um=r,
         n_vertices=n,
-        convention=convention,
-        background_mode=bg_mode,
-        positive_only=bool(positive_only),
+        convention=opts.convention,
+        background_mode=opts.background_mode,
+        positive_only=opts.averages_positive_only,
         sampling_radius_px=r_px,
         n_zero=int((reached & ~used).sum()),
     )
-    return IntensityResult(out, info)
+    return values, info
 
 
-def _u_signal3d_grid(img, msk, verts, vox, r: float):
+@dataclass(frozen=True)
+class _USignal3DGrid:
     """The original's measurement grid: isotropic, a 1-voxel black border, pixel units.
 
     As u-shape3D's ``make3DImageVoxelsSymmetric`` and ``addBlackBorder`` (Driscoll et al.
@@ -443,14 +521,32 @@ def _u_signal3d_grid(img, msk, verts, vox, r: float):
     and last plane (the original resamples z only, as it assumes dy == dx); the mask is
     resampled the same way and kept where it is >= 0.5.  Vertices go to the index units of
     the padded grid, where the radius is ``round(1000 r / pixel_nm)`` whole pixels.
-
-    Returns the image (float64), the mask, the vertices, unit voxels and the radius (px).
     """
-    from napari_usignal3d.imaging.preprocess import _sample_separable
 
+    coords: list
+    steps: np.ndarray
+    r_px: int
+
+    def image(self, img: np.ndarray) -> np.ndarray:
+        from napari_usignal3d.imaging.preprocess import sample_separable
+
+        iso = sample_separable(np.asarray(img, dtype=np.float64), self.coords, order=1)
+        return np.pad(iso, 1, constant_values=0.0)
+
+    def mask(self, msk: np.ndarray) -> np.ndarray:
+        from napari_usignal3d.imaging.preprocess import sample_separable
+
+        iso = sample_separable(msk.astype(np.float64), self.coords, order=1) >= 0.5
+        return np.pad(iso, 1, constant_values=False)
+
+    def vertices(self, verts: np.ndarray, vox: np.ndarray) -> np.ndarray:
+        return verts / vox / self.steps + 1.0
+
+
+def _u_signal3d_grid(shape, vox, r: float) -> _USignal3DGrid:
     d = float(vox[2])
     coords, steps = [], []
-    for n, v in zip(img.shape, vox):
+    for n, v in zip(shape, vox):
         m = n if v == d else int(np.floor(n * (float(v) / d)))
         if m < 2:
             raise ValueError(
@@ -459,10 +555,6 @@ def _u_signal3d_grid(img, msk, verts, vox, r: float):
             )
         coords.append(np.linspace(0.0, n - 1.0, m))
         steps.append((n - 1.0) / (m - 1.0) if n > 1 else 1.0)
-    iso = _sample_separable(np.asarray(img, dtype=np.float64), coords, order=1)
-    iso_mask = _sample_separable(msk.astype(np.float64), coords, order=1) >= 0.5
-    iso = np.pad(iso, 1, constant_values=0.0)
-    iso_mask = np.pad(iso_mask, 1, constant_values=False)
     # MATLAB's round (half away from zero) of the radius in nm over the pixel size in nm
     r_px = int(np.floor(1000.0 * r / (1000.0 * d) + 0.5))
     if r_px < 1:
@@ -470,12 +562,10 @@ def _u_signal3d_grid(img, msk, verts, vox, r: float):
             f"convention='u-signal3d' rounds the sampling radius to whole pixels: {r} um on"
             f" {d} um pixels is {r_px} px; raise sampling_radius_um to at least {d / 2:.3g} um"
         )
-    verts_px = verts / vox / np.asarray(steps) + 1.0
-    return iso, iso_mask, verts_px, np.ones(3), r_px
+    return _USignal3DGrid(coords, np.asarray(steps), r_px)
 
 
-def _checked(image, mesh, mask, voxel_size_um, sampling_radius_um, normalize):
-    """Validated inputs: image, bool mask, vertices, voxel size and radius (um)."""
+def _checked_image(image) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim != 3:
         raise ValueError(f"image must be a 3D (Z, Y, X) stack, got shape {img.shape}")
@@ -488,26 +578,27 @@ def _checked(image, mesh, mask, voxel_size_um, sampling_radius_um, normalize):
                 f"the image holds {n_bad} NaN or infinite voxels; replace them first (e.g."
                 " np.nan_to_num(image, nan=0.0), or the background value)"
             )
+    return img
+
+
+def _checked_geometry(shape, mesh, mask, voxel_size_um, opts: IntensityOptions):
+    """The bool mask, the vertices and the voxel size (array), checked against the grid."""
     vox = np.asarray(check_voxel_size(voxel_size_um))
-    r = float(sampling_radius_um)
-    if not (np.isfinite(r) and r > 0):
-        raise ValueError(
-            f"sampling_radius_um must be a positive length in um, got {sampling_radius_um}"
-        )
+    r = opts.sampling_radius_um
     verts = as_mesh(mesh, validate="none").vertices
     if mask is None:
-        msk = np.ones(img.shape, dtype=bool)
+        msk = np.ones(shape, dtype=bool)
     else:
         msk = np.asarray(mask)
-        if msk.shape != img.shape:
+        if msk.shape != shape:
             raise ValueError(
-                f"mask has shape {msk.shape} but the image has shape {img.shape}; measure on the"
+                f"mask has shape {msk.shape} but the image has shape {shape}; measure on the"
                 " grid the mask was made on"
             )
         msk = msk.astype(bool, copy=False)
         if not msk.any():
             raise ValueError("the mask is empty: no voxel inside the cell to measure")
-    extent = (np.asarray(img.shape) - 1) * vox
+    extent = (np.asarray(shape) - 1) * vox
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     if np.any(hi < -r) or np.any(lo > extent + r):
         raise ValueError(
@@ -515,30 +606,31 @@ def _checked(image, mesh, mask, voxel_size_um, sampling_radius_um, normalize):
             f" image (0..{extent.round(2).tolist()} um); check voxel_size_um and that the mesh"
             " belongs to this image"
         )
-    if normalize not in ("mean", "none", None):
-        raise ValueError(f"normalize must be 'mean' or 'none', got {normalize!r}")
-    return img, msk, verts, vox, r
+    return msk, verts, vox
 
 
-def _ball_sums(img, msk, verts, vox, r: float, bg: float, chunk: int, positive_only: bool = False):
-    """Per vertex: sum and count of the background-corrected mask voxels within ``r``.
+def _ball_sums(imgs, msk, verts, vox, r: float, bgs, chunk: int, positive_only: bool = False):
+    """Per channel and vertex: sum and count of the background-corrected mask voxels within
+    ``r``.
 
-    Returns ``sums``, ``counts`` (of the voxels averaged: with ``positive_only`` only those
-    above 0) and ``n_in_reach`` (every mask voxel within ``r``).
+    Returns ``sums`` and ``counts`` (lists, one (N,) array per channel; counts of the voxels
+    averaged: with ``positive_only`` only those above 0) and ``n_in_reach`` (every mask voxel
+    within ``r``).  The neighbour lists are computed once per chunk of vertices for every
+    channel.
     """
     # Only mask voxels inside the padded bounding box of the mesh can be in reach.
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     pad = np.ceil(r / vox).astype(int) + 1
     i0 = np.maximum(np.floor(lo / vox).astype(int) - pad, 0)
-    i1 = np.minimum(np.ceil(hi / vox).astype(int) + pad + 1, img.shape)
+    i1 = np.minimum(np.ceil(hi / vox).astype(int) + pad + 1, msk.shape)
     box = tuple(slice(a, b) for a, b in zip(i0, i1))
     idx = np.nonzero(msk[box] & _near_surface(verts, r, vox, i0, i1))
-    vals = np.clip(img[box][idx].astype(np.float64) - bg, 0, None)
-    weight = (vals > 0).astype(np.float64) if positive_only else np.ones(len(vals))
+    vals = [np.clip(img[box][idx].astype(np.float64) - bg, 0, None) for img, bg in zip(imgs, bgs)]
+    weights = [(v > 0).astype(np.float64) if positive_only else np.ones(len(v)) for v in vals]
     pts = (np.stack(idx, axis=1) + i0) * vox
     n = len(verts)
-    sums = np.zeros(n)
-    counts = np.zeros(n, dtype=np.int64)
+    sums = [np.zeros(n) for _ in imgs]
+    counts = [np.zeros(n, dtype=np.int64) for _ in imgs]
     n_in_reach = np.zeros(n, dtype=np.int64)
     if not len(pts):
         return sums, counts, n_in_reach
@@ -546,15 +638,17 @@ def _ball_sums(img, msk, verts, vox, r: float, bg: float, chunk: int, positive_o
     for s in range(0, n, chunk):
         block = verts[s : s + chunk]
         pairs = cKDTree(block).sparse_distance_matrix(tree, r, output_type="ndarray")
-        if len(pairs):
-            ii = pairs["i"].astype(np.int64)
-            jj = pairs["j"]
-            m = len(block)
-            sums[s : s + m] += np.bincount(ii, weights=vals[jj], minlength=m)
-            counts[s : s + m] += np.rint(np.bincount(ii, weights=weight[jj], minlength=m)).astype(
-                np.int64
-            )
-            n_in_reach[s : s + m] += np.bincount(ii, minlength=m)
+        if not len(pairs):
+            continue
+        ii = pairs["i"].astype(np.int64)
+        jj = pairs["j"]
+        m = len(block)
+        for c in range(len(imgs)):
+            sums[c][s : s + m] += np.bincount(ii, weights=vals[c][jj], minlength=m)
+            counts[c][s : s + m] += np.rint(
+                np.bincount(ii, weights=weights[c][jj], minlength=m)
+            ).astype(np.int64)
+        n_in_reach[s : s + m] += np.bincount(ii, minlength=m)
     return sums, counts, n_in_reach
 
 

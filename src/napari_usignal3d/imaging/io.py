@@ -17,9 +17,20 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from napari_usignal3d.mesh.arrays import VoxelSize, check_voxel_size
 from napari_usignal3d.warning_types import CalibrationWarning
 
-__all__ = ["ImageData", "read_image", "check_voxel_size", "as_stack", "CANONICAL_AXES"]
+__all__ = [
+    "ImageData",
+    "read_image",
+    "check_voxel_size",
+    "VoxelSize",
+    "as_stack",
+    "ChannelStack",
+    "channel_stack",
+    "image_layout",
+    "CANONICAL_AXES",
+]
 
 CANONICAL_AXES = "TCZYX"
 
@@ -44,49 +55,6 @@ _UNITS = {
     "å": 1e-4,
     "a": 1e-4,
 }
-
-
-def check_voxel_size(
-    voxel_size_um: npt.ArrayLike | None, *, what: str = "voxel_size_um"
-) -> tuple[float, float, float]:
-    """Validate a voxel size ``(dz, dy, dx)`` in micrometres and return it as floats.
-
-    A single number means isotropic voxels.
-
-    Raises
-    ------
-    ValueError
-        If the value is missing, has the wrong length, or holds non-finite, zero or negative
-        numbers.
-    """
-    if voxel_size_um is None:
-        raise ValueError(
-            f"{what} is required: pass the physical voxel size (dz, dy, dx) in micrometres,"
-            " e.g. voxel_size_um=(0.2, 0.1, 0.1); the file holds no voxel size"
-        )
-    try:
-        v = np.asarray(voxel_size_um, dtype=float).ravel()
-    except (TypeError, ValueError) as exc:
-        raise ValueError(
-            f"{what} must be numbers (dz, dy, dx) in um, got {voxel_size_um!r}"
-        ) from exc
-    if v.size == 1:
-        v = np.repeat(v, 3)
-    if v.size != 3:
-        raise ValueError(
-            f"{what} must have 3 entries (dz, dy, dx) in um, got {v.size}: {voxel_size_um!r}"
-        )
-    if not np.all(np.isfinite(v)) or np.any(v <= 0):
-        raise ValueError(f"{what} must be positive finite lengths in um, got {tuple(v.tolist())}")
-    ratio = v.max() / v.min()
-    if ratio > 50:
-        warnings.warn(
-            f"{what}={tuple(v.tolist())} is very anisotropic (ratio {ratio:.0f}); check the"
-            " order (dz, dy, dx) and the unit (micrometres)",
-            CalibrationWarning,
-            stacklevel=3,
-        )
-    return float(v[0]), float(v[1]), float(v[2])
 
 
 @dataclass
@@ -342,3 +310,117 @@ def read_image(
             dz = file_vox[0] if file_vox[0] is not None else dx
             vox = check_voxel_size((dz, dy, dx))
     return ImageData(data, vox, axes_out, source, path, names or None)
+
+
+def image_layout(path: str | os.PathLike) -> dict[str, int]:
+    """The axis lengths of a TIFF's image, ``{"T": 5, "C": 2, "Z": 60, ...}``, from its
+    metadata only (nothing but the header is read).
+
+    The axes are those :func:`read_image` gives the data: its axis mapping runs on a tiny
+    stand-in array whose axis lengths identify the file's axes (``2 + i`` for axis ``i``, 1
+    where the file's axis is 1).
+
+    Raises
+    ------
+    ValueError
+        If the file is not a readable TIFF or its axes cannot be mapped.
+    """
+    import tifffile
+
+    from napari_usignal3d.imaging.tiff_checks import capture_tifffile_warnings
+
+    try:
+        # tifffile logs broken page chains; reading the file reports them as errors
+        with capture_tifffile_warnings(), tifffile.TiffFile(path) as tf:
+            s = tf.series[0]
+            axes, shape = s.axes, tuple(s.shape)
+    except (tifffile.TiffFileError, OSError, ValueError, EOFError, IndexError) as exc:
+        raise ValueError(f"{path}: not a readable TIFF file ({exc})") from exc
+    dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
+    out, out_axes = _canonical_axes(dummy, axes)
+    return {a: (1 if n == 1 else int(shape[n - 2])) for a, n in zip(out_axes, out.shape)}
+
+
+@dataclass(frozen=True)
+class ChannelStack:
+    """The channels of one time point of an image, with its voxel size.
+
+    Attributes
+    ----------
+    data : (C, Z, Y, X) array
+    voxel_size_um : VoxelSize
+    channel_names : list of str or None
+        The file's names, when it has them.
+    source : ImageData or None
+        What was read, for a file or an :class:`ImageData`.
+    """
+
+    data: np.ndarray
+    voxel_size_um: VoxelSize
+    channel_names: list[str] | None = None
+    source: ImageData | None = None
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.data.shape[0])
+
+
+def channel_stack(
+    image, voxel_size_um: npt.ArrayLike | None = None, *, time_point: int | None = None
+) -> ChannelStack:
+    """The ``(C, Z, Y, X)`` channels of one time point of an array, an :class:`ImageData` or a
+    TIFF path, and its checked voxel size.
+
+    Parameters
+    ----------
+    image : (Z, Y, X) or (C, Z, Y, X) array, ImageData or path
+        A 4D array is (C, Z, Y, X), or (T, Z, Y, X) when ``time_point`` is given.
+    voxel_size_um : (dz, dy, dx) or float, optional
+        Micrometres; required for arrays, optional for files that carry a calibration.
+    time_point : int, optional
+        For time-lapse inputs: which time point (default the first).
+
+    Raises
+    ------
+    ValueError
+        For a missing or bad voxel size, an image without a Z axis (2D), or an array of
+        another dimension.
+    """
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image, voxel_size_um=voxel_size_um)
+    if isinstance(image, ImageData):
+        where = image.path or "the image"
+        vox = voxel_size_um if voxel_size_um is not None else image.voxel_size_um
+        if vox is None:
+            raise ValueError(
+                f"{where} holds no voxel size: pass voxel_size_um=(dz, dy, dx) in micrometres"
+            )
+        if "Z" not in image.axes:
+            raise ValueError(
+                f"{where}: the image has axes {image.axes!r} (no Z): a cell surface needs a 3D"
+                " stack"
+            )
+        a = as_stack(image.data, image.axes, time_point=time_point or 0)
+        if "C" not in image.axes:
+            a = a[None]
+        return ChannelStack(a, check_voxel_size(vox), image.channel_names, image)
+    a = np.asarray(image)
+    vox = check_voxel_size(voxel_size_um)
+    if a.ndim == 2:
+        raise ValueError(
+            f"the image is 2D (shape {a.shape}); a cell surface needs a 3D (Z, Y, X) stack"
+        )
+    if a.ndim == 3:
+        return ChannelStack(a[None], vox)
+    if a.ndim == 4:
+        if time_point is not None:  # (T, Z, Y, X)
+            if not -len(a) <= time_point < len(a):
+                raise ValueError(
+                    f"time_point {time_point} out of range: the image has {len(a)} time points"
+                )
+            return ChannelStack(a[time_point][None], vox)
+        return ChannelStack(a, vox)
+    raise ValueError(
+        f"the image has shape {a.shape}; give one (Z, Y, X) or (C, Z, Y, X) stack (select the"
+        " time point first) or read it with us.read_image"
+    )

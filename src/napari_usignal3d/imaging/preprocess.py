@@ -17,6 +17,7 @@ __all__ = [
     "gaussian_smooth",
     "apply_gamma",
     "preprocess",
+    "sample_separable",
 ]
 
 
@@ -94,12 +95,16 @@ def resample_isotropic(
         float(v * (n - 1) / (m - 1)) if m > 1 else float(v)
         for v, n, m in zip(vox, shape, new_shape)
     )
-    out = _sample_separable(np.asarray(image), coords, order)
+    out = sample_separable(np.asarray(image), coords, order)
     return out, (dz, dy, dx)
 
 
-def _sample_separable(a: np.ndarray, coords: list[np.ndarray], order: int) -> np.ndarray:
-    # Axis by axis: cheaper than one 3D map_coordinates call and exact for order 0/1.
+def sample_separable(a: np.ndarray, coords: list[np.ndarray], order: int) -> np.ndarray:
+    """``a`` sampled at the index coordinates ``coords[axis]`` of each axis (nearest for
+    ``order=0``, linear for 1).
+
+    Axis by axis: cheaper than one 3D ``map_coordinates`` call and exact for order 0/1.
+    """
     out = a
     for axis, c in enumerate(coords):
         if len(c) == out.shape[axis] and np.allclose(c, np.arange(len(c))):

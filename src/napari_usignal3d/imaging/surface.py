@@ -14,12 +14,12 @@ import time
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeAlias, overload
+from typing import Any, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
 
-from napari_usignal3d.imaging.io import ImageData, check_voxel_size, read_image
+from napari_usignal3d.imaging.io import ImageData, channel_stack, check_voxel_size
 from napari_usignal3d.imaging.params import (
     SANITY_LIMITS,
     DeconvolutionParams,
@@ -51,6 +51,7 @@ __all__ = [
     "marching_cubes_mesh",
     "mesh_from_segmentation",
     "surface_from_image",
+    "surface_info",
 ]
 
 
@@ -271,65 +272,62 @@ def _check_foreground(mask: np.ndarray, limits) -> None:
     )
 
 
-def _select(
-    image, voxel_size_um, channel: int | None, time_point: int | None
-) -> tuple[np.ndarray, tuple[float, float, float], ImageData | None]:
-    """A 3D stack and its voxel size from an array, an :class:`ImageData` or a TIFF path."""
-    src = None
-    if isinstance(image, (str, os.PathLike)):
-        image = read_image(image, voxel_size_um=voxel_size_um)
-    if isinstance(image, ImageData):
-        src = image
-        vox = voxel_size_um if voxel_size_um is not None else image.voxel_size_um
-        if vox is None:
+def _one_stack(image, voxel_size_um, channel: int | None, time_point: int | None):
+    """The (Z, Y, X) stack to segment and its checked voxel size (see :func:`channel_stack`)."""
+    is_array = not isinstance(image, (ImageData, str, os.PathLike))
+    # a 4D array with channel= is (C, Z, Y, X), with time_point= alone (T, Z, Y, X)
+    cs = channel_stack(
+        image, voxel_size_um, time_point=None if is_array and channel is not None else time_point
+    )
+    n = cs.n_channels
+    if channel is None:
+        if n > 1 and is_array:
             raise ValueError(
-                f"{image.path or 'the image'} holds no voxel size: pass voxel_size_um=(dz, dy, dx)"
-                " in micrometres"
+                f"the image is 4D (shape {np.shape(image)}); pass channel= for a (C, Z, Y, X)"
+                " array or time_point= for (T, Z, Y, X), or give one 3D stack"
             )
-        if "Z" not in image.axes:
-            raise ValueError(
-                f"{image.path or 'the image'}: the image has axes {image.axes!r} (no Z): a cell"
-                " surface needs a 3D stack"
-            )
-        if image.n_channels > 1 and channel is None:
-            raise ValueError(
-                f"the image has {image.n_channels} channels: choose one with channel=<index>"
-            )
-        a = image.stack(time_point=time_point or 0, channel=channel)
-        return a, check_voxel_size(vox), src
-    a = np.asarray(image)
-    vox = check_voxel_size(voxel_size_um)
-    if a.ndim == 2:
-        raise ValueError(
-            f"the image is 2D (shape {a.shape}); a cell surface needs a 3D (Z, Y, X) stack"
-        )
-    if a.ndim == 4:
-        if channel is not None:
-            a = a[channel]
-        elif time_point is not None:
-            a = a[time_point]
-        else:
-            raise ValueError(
-                f"the image is 4D (shape {a.shape}); pass channel= for a (C, Z, Y, X) array or"
-                " time_point= for (T, Z, Y, X), or give one 3D stack"
-            )
-    elif a.ndim != 3:
-        raise ValueError(
-            f"the image has shape {a.shape}; give one 3D (Z, Y, X) stack (select the time point"
-            " and channel first) or read it with us.read_image"
-        )
-    return a, vox, src
+        if n > 1:
+            raise ValueError(f"the image has {n} channels: choose one with channel=<index>")
+        channel = 0
+    elif n == 1 and channel not in (0, -1):
+        raise ValueError(f"channel {channel} requested but the image has a single channel")
+    elif not -n <= channel < n:
+        raise ValueError(f"channel {channel} out of range: the image has {n} channels")
+    return cs.data[channel], cs.voxel_size_um
+
+
+def surface_info(seg: Segmentation, mesh: Mesh, mesh_info: dict, **extra: Any) -> dict:
+    """The diagnostics of a surface made from a segmentation (``SurfaceResult.info``).
+
+    ``threshold``, ``level``, ``touches_border``, ``n_mask_components``, ``segmentation``
+    (the segmentation's own info), ``mesh`` (:func:`mesh_from_segmentation`'s info),
+    ``genus``, ``n_vertices``, ``area_um2``, ``volume_um3``; ``extra`` adds or replaces
+    entries.
+    """
+    return {
+        "threshold": seg.threshold,
+        "level": seg.level,
+        "touches_border": seg.touches_border,
+        "n_mask_components": seg.n_components,
+        "segmentation": seg.info,
+        "mesh": mesh_info,
+        "genus": mesh.genus,
+        "n_vertices": mesh.n_vertices,
+        "area_um2": mesh.area,
+        "volume_um3": mesh.volume,
+        **extra,
+    }
 
 
 def _back_to_grid(mask: np.ndarray, shape, vox_from, vox_to) -> np.ndarray:
     """Nearest-neighbour resampling of a mask from the working grid to the input grid."""
-    from napari_usignal3d.imaging.preprocess import _sample_separable
+    from napari_usignal3d.imaging.preprocess import sample_separable
 
     coords = [
         np.clip(np.arange(n) * vt / vf, 0, m - 1)
         for n, vt, vf, m in zip(shape, vox_to, vox_from, mask.shape)
     ]
-    return _sample_separable(mask, coords, order=0).astype(bool)
+    return sample_separable(mask, coords, order=0).astype(bool)
 
 
 @dataclass(eq=False)
@@ -368,32 +366,6 @@ class SurfaceResult:
 ImageInput: TypeAlias = npt.ArrayLike | ImageData | str | os.PathLike
 
 
-@overload
-def surface_from_image(
-    image: ImageInput,
-    *,
-    voxel_size_um: npt.ArrayLike | None = ...,
-    channel: int | None = ...,
-    time_point: int | None = ...,
-    mask: npt.ArrayLike | None = ...,
-    deconvolution: DeconvolutionParams | str | None = ...,
-    segmentation: SegmentationParams | None = ...,
-    meshing: MeshingParams | None = ...,
-    foreground_fraction: tuple[float, float] | None = ...,
-    max_genus: int | None = ...,
-    max_area_ratio: float | None = ...,
-    return_info: Literal[False] = ...,
-    **options: Any,
-) -> SurfaceResult: ...
-# return_info=True is deprecated: its overloads declare only what it returns
-@overload
-def surface_from_image(
-    image: ImageInput, *, return_info: Literal[True], **options: Any
-) -> tuple[Mesh, np.ndarray, dict]: ...
-@overload
-def surface_from_image(
-    image: ImageInput, *, return_info: bool, **options: Any
-) -> SurfaceResult | tuple[Mesh, np.ndarray, dict]: ...
 def surface_from_image(
     image: ImageInput,
     *,
@@ -407,9 +379,8 @@ def surface_from_image(
     foreground_fraction: tuple[float, float] | None = SANITY_LIMITS["foreground_fraction"],
     max_genus: int | None = SANITY_LIMITS["max_genus"],
     max_area_ratio: float | None = SANITY_LIMITS["max_area_ratio"],
-    return_info: bool = False,
     **options: Any,
-) -> SurfaceResult | tuple[Mesh, np.ndarray, dict]:
+) -> SurfaceResult:
     """Closed cell surface (in micrometres) and cell mask of a 3D image.
 
     Chain: [deconvolve] -> [isotropic resampling] -> Gaussian smoothing -> gamma ->
@@ -446,8 +417,6 @@ def surface_from_image(
         Sanity limit, checked with ``max_genus``: the surface area over the area of a sphere
         of the cell's volume (1 for a sphere, ~1-4 for cells, ~20 for noise; default 10).
         None: no limit.
-    return_info : bool
-        Deprecated: use ``surface_from_image(...).info``.  Returns ``(mesh, mask, info)``.
 
     Other Parameters
     ----------------
@@ -491,16 +460,9 @@ def surface_from_image(
     """
     dec, seg_p, mesh_p = surface_parameters(deconvolution, segmentation, meshing, **options)
     limits = check_sanity_limits(foreground_fraction, max_genus, max_area_ratio)
-    if return_info:
-        warnings.warn(
-            "surface_from_image(..., return_info=True) is deprecated; use result ="
-            " surface_from_image(...) and result.mesh, result.mask, result.info",
-            DeprecationWarning,
-            stacklevel=2,
-        )
     times: dict[str, float] = {}
     t0 = time.perf_counter()
-    raw, vox, _ = _select(image, voxel_size_um, channel, time_point)
+    raw, vox = _one_stack(image, voxel_size_um, channel, time_point)
     if seg_p.mode == "mask" and mask is None:
         mask = np.asarray(raw)  # the image itself is the label / binary image
     raw = check_stack(raw)
@@ -527,23 +489,9 @@ def surface_from_image(
     cell = seg.mask
     if cell.shape != shape0:
         cell = _back_to_grid(cell, shape0, work_vox, vox)
-    info.update(
-        threshold=seg.threshold,
-        level=seg.level,
-        touches_border=seg.touches_border,
-        n_mask_components=seg.n_components,
-        segmentation=seg.info,
-        mesh=minfo,
-        genus=mesh.genus,
-        n_vertices=mesh.n_vertices,
-        area_um2=mesh.area,
-        volume_um3=mesh.volume,
-        working_voxel_size_um=work_vox,
-    )
+    info.update(surface_info(seg, mesh, minfo, working_voxel_size_um=work_vox))
     times["total"] = time.perf_counter() - t0
     info["seconds"] = times
-    if return_info:
-        return mesh, cell, info
     return SurfaceResult(mesh, cell, info)
 
 

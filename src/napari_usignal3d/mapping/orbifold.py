@@ -37,7 +37,6 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -841,28 +840,14 @@ class MappedSignal:
     matrix: sp.csr_matrix
 
 
-@overload
 def map_signal(
     source_mesh: MeshLike,
     source_values: npt.ArrayLike | str,
     target_mesh: MeshLike,
-    cones: Sequence[npt.ArrayLike] | None = ...,
+    cones: Sequence[npt.ArrayLike] | None = None,
     *,
-    weights: str = ...,
-    return_map: Literal[False] = ...,
-) -> np.ndarray: ...
-# return_map=True is deprecated: its overloads declare only what it returns
-@overload
-def map_signal(
-    *args: Any, return_map: Literal[True], **kwargs: Any
-) -> tuple[np.ndarray, sp.csr_matrix]: ...
-@overload
-def map_signal(
-    *args: Any, return_map: bool, **kwargs: Any
-) -> np.ndarray | tuple[np.ndarray, sp.csr_matrix]: ...
-def map_signal(  # the types are those of the overloads above
-    source_mesh, source_values, target_mesh, cones=None, *, weights="mean_value", return_map=False
-):
+    weights: str = "mean_value",
+) -> np.ndarray:
     """Transfer a per-vertex signal from one cell surface onto another.
 
     Parameters
@@ -876,24 +861,13 @@ def map_signal(  # the types are those of the overloads above
         Four corresponding cone vertex indices per mesh; default :func:`default_cones`.
     weights : {"mean_value", "cotan", "uniform"}
         Tutte weights, see :func:`orbifold_tutte_embedding`.
-    return_map : bool
-        Deprecated: use :func:`map_signal_result`.  Returns ``(values, matrix)``.
 
     Returns
     -------
     values : (N_target,) or (N_target, K) array
         The signal on the target vertices (barycentric interpolation of the source).
     """
-    res = map_signal_result(source_mesh, source_values, target_mesh, cones, weights=weights)
-    if return_map:
-        warnings.warn(
-            "map_signal(..., return_map=True) is deprecated; use result = map_signal_result(...)"
-            " and result.values, result.matrix",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return res.values, res.matrix
-    return res.values
+    return map_signal_result(source_mesh, source_values, target_mesh, cones, weights=weights).values
 
 
 def map_signal_result(

@@ -12,15 +12,20 @@ or joining problems shows the same words as always.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Protocol, TypeAlias, cast
+from typing import Any, NamedTuple, Protocol, TypeAlias, cast
 
 import numpy as np
 import numpy.typing as npt
 
+from napari_usignal3d.warning_types import CalibrationWarning
+
 __all__ = [
+    "VoxelSize",
+    "check_voxel_size",
     "MeshLike",
     "SurfaceLike",
     "MeshError",
@@ -30,6 +35,70 @@ __all__ = [
     "mesh_parts",
     "validate_mesh_arrays",
 ]
+
+
+class VoxelSize(NamedTuple):
+    """A voxel size ``(dz, dy, dx)`` in micrometres that :func:`check_voxel_size` accepted.
+
+    A plain tuple of three floats; the type says it was checked, so passing it on costs no
+    second check (nor a second warning).
+    """
+
+    dz: float
+    dy: float
+    dx: float
+
+
+def check_voxel_size(
+    voxel_size_um: npt.ArrayLike | None, *, what: str = "voxel_size_um"
+) -> VoxelSize:
+    """Validate a voxel size ``(dz, dy, dx)`` in micrometres and return it as floats.
+
+    A single number means isotropic voxels.  A :class:`VoxelSize` (what this function
+    returns) is returned as it is: a value is checked once, where it enters.
+
+    Raises
+    ------
+    ValueError
+        If the value is missing, has the wrong length, or holds non-finite, zero or negative
+        numbers.
+
+    Warns
+    -----
+    CalibrationWarning
+        For voxels more than 50 times longer along one axis than another (a unit or an axis
+        order mixed up).
+    """
+    if isinstance(voxel_size_um, VoxelSize):
+        return voxel_size_um
+    if voxel_size_um is None:
+        raise ValueError(
+            f"{what} is required: pass the physical voxel size (dz, dy, dx) in micrometres,"
+            " e.g. voxel_size_um=(0.2, 0.1, 0.1); the file holds no voxel size"
+        )
+    try:
+        v = np.asarray(voxel_size_um, dtype=float).ravel()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"{what} must be numbers (dz, dy, dx) in um, got {voxel_size_um!r}"
+        ) from exc
+    if v.size == 1:
+        v = np.repeat(v, 3)
+    if v.size != 3:
+        raise ValueError(
+            f"{what} must have 3 entries (dz, dy, dx) in um, got {v.size}: {voxel_size_um!r}"
+        )
+    if not np.all(np.isfinite(v)) or np.any(v <= 0):
+        raise ValueError(f"{what} must be positive finite lengths in um, got {tuple(v.tolist())}")
+    ratio = v.max() / v.min()
+    if ratio > 50:
+        warnings.warn(
+            f"{what}={tuple(v.tolist())} is very anisotropic (ratio {ratio:.0f}); check the"
+            " order (dz, dy, dx) and the unit (micrometres)",
+            CalibrationWarning,
+            stacklevel=3,
+        )
+    return VoxelSize(float(v[0]), float(v[1]), float(v[2]))
 
 
 class SurfaceLike(Protocol):

@@ -1,4 +1,5 @@
-"""Metric quantities of triangle meshes: face and vertex areas, normals, enclosed volume.
+"""Metric quantities of triangle meshes: face and vertex areas, normals, enclosed volume, the
+cotangent stiffness (the Laplace-Beltrami operator's, used by the basis and the smoothing).
 
 Plain functions on ``(vertices, faces)`` arrays (vertices in micrometres, (z, y, x)); they do
 not validate their input (see :func:`~napari_usignal3d.mesh.arrays.validate_mesh_arrays`).
@@ -9,10 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+import scipy.sparse as sp
 
 from napari_usignal3d.mesh.arrays import MeshLike, mesh_parts, validate_mesh_arrays
 
-__all__ = ["face_areas", "vertex_areas", "vertex_normals", "signed_volume"]
+__all__ = ["face_areas", "vertex_areas", "vertex_normals", "signed_volume", "cotan_stiffness"]
 
 
 def _arrays(
@@ -116,3 +118,47 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     # Centre first: the sum of tetrahedra is translation invariant but loses digits far away.
     o = v.mean(axis=0) if len(v) else np.zeros(3)
     return float(np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)).sum() / 6.0)
+
+
+def cotan_stiffness(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """Cotangent stiffness matrix ``W`` (N x N, symmetric positive semi-definite).
+
+    The cotangent formula of Pinkall & Polthier [1]_ (see also Meyer et al. [2]_).
+
+    Parameters
+    ----------
+    vertices : (N, 3) float array, micrometres
+    faces : (F, 3) int array
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        Dimensionless (cotangents are scale free).
+
+    References
+    ----------
+    .. [1] U. Pinkall and K. Polthier, "Computing discrete minimal surfaces and their
+       conjugates", Experimental Mathematics 2(1) (1993), 15-36.
+       doi:10.1080/10586458.1993.10504266
+    .. [2] M. Meyer, M. Desbrun, P. Schroeder and A. H. Barr, "Discrete differential-geometry
+       operators for triangulated 2-manifolds", in Visualization and Mathematics III,
+       Springer (2003), 35-57. doi:10.1007/978-3-662-05105-4_2
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(v)
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    # Corner i is opposite the edge (i+1, i+2); cot = (u . w) / |u x w| at that corner.
+    double_area = 2.0 * face_areas(v, f)
+    cots = []
+    for a, b, c in ((p0, p1, p2), (p1, p2, p0), (p2, p0, p1)):
+        u, w = b - a, c - a
+        cots.append(np.einsum("ij,ij->i", u, w) / double_area)
+    cot = np.stack(cots, axis=1)  # (F, 3)
+    i = f[:, [1, 2, 0]].ravel()
+    j = f[:, [2, 0, 1]].ravel()
+    w = -0.5 * cot.ravel()
+    off = sp.coo_matrix((w, (i, j)), shape=(n, n))
+    off = (off + off.T).tocsr()
+    diag = -np.asarray(off.sum(axis=1)).ravel()
+    return (off + sp.diags(diag)).tocsr()

@@ -15,11 +15,14 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from napari_usignal3d.harmonics.laplacian import cotan_stiffness
-from napari_usignal3d.imaging.io import check_voxel_size
-from napari_usignal3d.mesh.arrays import MeshLike
+from napari_usignal3d.mesh.arrays import MeshLike, check_voxel_size
 from napari_usignal3d.mesh.container import Mesh, MeshError, as_mesh
-from napari_usignal3d.mesh.geometry import signed_volume, vertex_areas, vertex_normals
+from napari_usignal3d.mesh.geometry import (
+    cotan_stiffness,
+    signed_volume,
+    vertex_areas,
+    vertex_normals,
+)
 from napari_usignal3d.mesh.topology import adjacency, orient_outward
 
 __all__ = [

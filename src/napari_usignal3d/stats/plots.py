@@ -965,7 +965,7 @@ def plot_results(results: str | os.PathLike | pd.DataFrame, kind: str, **kwargs)
     """
     import pandas as pd
 
-    from napari_usignal3d.workflows.batches import read_results
+    from napari_usignal3d.stats.tables import read_results
 
     if isinstance(results, pd.DataFrame):
         spectra = results

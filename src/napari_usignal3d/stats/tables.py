@@ -10,7 +10,9 @@ are recomputed from the curves with the definitions of :mod:`napari_usignal3d.ha
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -26,6 +28,8 @@ __all__ = [
     "tidy_table",
     "spectra_matrix",
     "curve_summaries",
+    "read_results",
+    "has_parquet",
 ]
 
 
@@ -198,3 +202,53 @@ def curve_summaries(levels: np.ndarray, energy: np.ndarray) -> dict[str, np.ndar
         "auc": np.trapezoid(e, dx=1.0, axis=1),
         "total_energy": (e * (2 * np.asarray(levels)[None, :] + 1)).sum(axis=1),
     }
+
+
+def has_parquet() -> bool:
+    """Whether pyarrow is installed (Parquet tables can be read and written)."""
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def read_results(path: str | os.PathLike):
+    """``(spectra, summary)`` tables of a results folder (Parquet if present, else CSV).
+
+    Raises
+    ------
+    ValueError
+        If the folder holds no ``spectra`` table.
+    """
+    import pandas as pd
+
+    p = Path(path)
+    if p.is_file():  # a spectra table given directly
+        spectra = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+        return _typed(spectra), None
+    tables = {}
+    for name in ("spectra", "summary"):
+        pq, csv = p / f"{name}.parquet", p / f"{name}.csv"
+        if pq.exists() and has_parquet():
+            tables[name] = _typed(pd.read_parquet(pq))
+        elif csv.exists():
+            tables[name] = _typed(pd.read_csv(csv))
+        else:
+            tables[name] = None
+    if tables["spectra"] is None:
+        raise ValueError(
+            f"{p} holds no spectra table (spectra.parquet or spectra.csv); run"
+            " `usignal3d batch ... -o` into it first"
+        )
+    return tables["spectra"], tables["summary"]
+
+
+def _typed(df):
+    """Identifier columns as strings, ``label`` as nullable integers."""
+    for c in ("cell", "condition", "channel"):
+        if c in df.columns:
+            df[c] = df[c].astype(str)
+    if "label" in df.columns:
+        df["label"] = df["label"].astype("Int64")
+    return df

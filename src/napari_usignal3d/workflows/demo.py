@@ -56,7 +56,7 @@ def run_demo(
     )
     seen: set[str] = set()
 
-    def stage(name: str, frac: float) -> None:
+    def stage(done: int, total: int, name: str) -> None:
         if name not in seen:
             seen.add(name)
             say(f"  {name} ...")

@@ -1,167 +1,30 @@
 """One call for the whole chain: 3D image -> cell surface -> intensities -> basis -> spectrum.
 
-:func:`surface_from_image` runs deconvolution (optional), pre-processing, segmentation and
-meshing; :func:`analyze_image` adds the intensity measurement, the Laplace-Beltrami basis and
-the spectra, and returns an :class:`ImageAnalysis` that saves itself as files.
-:func:`batch_image_signals` runs the surface and intensity steps on one image file of a batch.
+:func:`analyze_image` runs the steps of :mod:`.pipeline` on the cell of one image
+(deconvolution, pre-processing, segmentation and meshing by
+:func:`~napari_usignal3d.surface_from_image`, then the intensities, the Laplace-Beltrami basis
+and the spectra) and returns an :class:`~.pipeline.ImageAnalysis` that saves itself as files.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
 
-import numpy as np
-
-from napari_usignal3d._version import __version__
-from napari_usignal3d.atomic_files import atomic_path, json_default, write_json
-from napari_usignal3d.imaging.io import ImageData, as_stack, check_voxel_size, read_image
+from napari_usignal3d.imaging.intensity import IntensityOptions
+from napari_usignal3d.imaging.io import channel_stack
 from napari_usignal3d.imaging.surface import surface_from_image
 from napari_usignal3d.mesh.container import Mesh
+from napari_usignal3d.workflows.pipeline import (
+    ImageAnalysis,
+    Progress,
+    basis_and_spectra,
+    measure_on_surface,
+    measured_channel_names,
+    selected_channels,
+)
 
-if TYPE_CHECKING:  # the basis module is imported when a basis is computed
-    from napari_usignal3d.harmonics.basis import Basis
-
-__all__ = ["analyze_image", "ImageAnalysis", "batch_image_signals"]
-
-
-@dataclass
-class ImageAnalysis:
-    """Everything :func:`analyze_image` computed for one cell.
-
-    Attributes
-    ----------
-    mesh : Mesh
-        With one per-vertex field per measured channel (``mesh.values``).
-    mask : (Z, Y, X) bool
-    intensities : dict of str to (N,) arrays
-        Normalised per-vertex intensities (mean 1), keyed by channel name.
-    basis : Basis
-    spectra : dict of str to Spectrum
-    parameters : dict
-        Every parameter of the run (JSON-serialisable).
-    info : dict
-        Surface and intensity diagnostics and per-stage seconds.
-    """
-
-    mesh: Mesh
-    mask: np.ndarray
-    intensities: dict[str, np.ndarray]
-    basis: Basis
-    spectra: dict
-    parameters: dict
-    info: dict = field(default_factory=dict)
-
-    @property
-    def spectrum(self):
-        """The spectrum of the first measured channel."""
-        return next(iter(self.spectra.values()))
-
-    def summary(self) -> dict:
-        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh."""
-        out = {name: s.summary() for name, s in self.spectra.items()}
-        out["mesh"] = {
-            "n_vertices": self.mesh.n_vertices,
-            "area_um2": self.mesh.area,
-            "volume_um3": self.mesh.volume,
-            "genus": self.mesh.genus,
-        }
-        return out
-
-    def spectra_frame(self):
-        """One tidy table (pandas) of every channel's spectrum (column ``channel``)."""
-        import pandas as pd
-
-        frames = []
-        for name, s in self.spectra.items():
-            df = s.to_frame().drop(columns=["signal"], errors="ignore")
-            df.insert(0, "channel", name)
-            frames.append(df)
-        return pd.concat(frames, ignore_index=True)
-
-    def save(self, folder: str | os.PathLike, *, overwrite: bool = False) -> dict[str, Path]:
-        """Write ``mesh.ply`` (with values), ``spectrum.csv`` and ``parameters.json``.
-
-        Every file is written atomically; existing files are refused unless ``overwrite``.
-        Returns the paths by kind.
-        """
-        from napari_usignal3d.mesh.io import save_mesh
-
-        folder = Path(folder)
-        paths = {
-            "mesh": folder / "mesh.ply",
-            "spectrum": folder / "spectrum.csv",
-            "parameters": folder / "parameters.json",
-        }
-        if not overwrite:
-            from napari_usignal3d.atomic_files import OutputExistsError
-
-            existing = [str(p) for p in paths.values() if p.exists()]
-            if existing:
-                raise OutputExistsError(
-                    f"{', '.join(existing)} already exist; pass overwrite=True to replace them"
-                )
-        folder.mkdir(parents=True, exist_ok=True)
-        save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
-        with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
-            self.spectra_frame().to_csv(tmp, index=False)
-        record = {
-            "package": "napari-usignal3d",
-            "version": __version__,
-            "parameters": self.parameters,
-            "summary": self.summary(),
-            "info": self.info,
-        }
-        write_json(paths["parameters"], record, overwrite=overwrite)
-        return paths
-
-
-def _channel_list(n_channels: int, channels) -> list[int]:
-    if channels is None:
-        return list(range(n_channels))
-    chans = [int(channels)] if np.ndim(channels) == 0 else [int(c) for c in channels]
-    for c in chans:
-        if not -n_channels <= c < n_channels:
-            raise ValueError(f"channel {c} out of range: the image has {n_channels} channel(s)")
-    return chans
-
-
-def _as_channels(image, voxel_size_um, time_point) -> tuple[np.ndarray, tuple, list[str] | None]:
-    """(C, Z, Y, X) stack of one time point, voxel size and channel names."""
-    if isinstance(image, (str, os.PathLike)):
-        image = read_image(image, voxel_size_um=voxel_size_um)
-    if isinstance(image, ImageData):
-        vox = voxel_size_um if voxel_size_um is not None else image.voxel_size_um
-        if vox is None:
-            raise ValueError(
-                f"{image.path or 'the image'} holds no voxel size: pass voxel_size_um=(dz, dy, dx)"
-            )
-        if "Z" not in image.axes:
-            raise ValueError(
-                f"{image.path or 'the image'}: the image has axes {image.axes!r} (no Z): it"
-                " needs a 3D stack"
-            )
-        a = as_stack(image.data, image.axes, time_point=time_point or 0)
-        if "C" not in image.axes:
-            a = a[None]
-        return a, check_voxel_size(vox), image.channel_names
-    a = np.asarray(image)
-    vox = check_voxel_size(voxel_size_um)
-    if a.ndim == 2:
-        raise ValueError(f"the image is 2D (shape {a.shape}); it needs a 3D (Z, Y, X) stack")
-    if a.ndim == 3:
-        return a[None], vox, None
-    if a.ndim == 4:
-        return a, vox, None
-    raise ValueError(
-        f"the image has shape {a.shape}; give (Z, Y, X) or (C, Z, Y, X) for one time point"
-        " (use time_point= with an ImageData from us.read_image)"
-    )
+__all__ = ["analyze_image", "ImageAnalysis"]
 
 
 def analyze_image(
@@ -182,7 +45,7 @@ def analyze_image(
     positive_only: bool | None = None,
     refine_for_max_level: bool = False,
     cache=None,
-    progress: Callable[[str, float], None] | None = None,
+    progress: Progress | None = None,
     **surface_options,
 ) -> ImageAnalysis:
     """Image -> surface -> per-vertex intensities -> basis -> spectrum, in one call.
@@ -190,6 +53,7 @@ def analyze_image(
     Parameters
     ----------
     image : (Z, Y, X) or (C, Z, Y, X) array, ImageData, or TIFF path
+        With ``time_point``, a 4D array is (T, Z, Y, X).
     voxel_size_um : (dz, dy, dx)
         Micrometres (optional for calibrated files).
     segmentation_channel : int
@@ -199,10 +63,10 @@ def analyze_image(
     channel_names : sequence of str, optional
         Names of the measured channels (default ``"c0"``, ``"c1"``, ... or the file's names).
     time_point : int, optional
-        For time-lapse inputs (ImageData / path): which time point.
+        For time-lapse inputs: which time point.
     max_level : int
         Highest frequency level of the spectrum (default 30).
-    laplacian : {"cotan", "robust"}
+    laplacian : {"cotan", "robust", "auto"}
     eigensolver : str
         ``method`` of :func:`napari_usignal3d.compute_basis`.
     sampling_radius_um, background, normalize, positive_only
@@ -217,8 +81,9 @@ def analyze_image(
         vertex count the guard asks for before computing the basis.
     cache : bool or path, optional
         Basis cache (see :func:`napari_usignal3d.compute_basis`).
-    progress : callable(stage, fraction), optional
-        Called with ``"surface"``, ``"intensity"``, ``"basis"``, ``"spectrum"`` and a fraction.
+    progress : callable(done, total, stage), optional
+        Called with the stage (``"surface"``, ``"intensity"``, ``"basis"``, ``"spectrum"``)
+        and how far it is (``done`` of ``total``: channels, levels).
     **surface_options
         Arguments of :func:`surface_from_image`: the parameter objects (``deconvolution=``,
         ``segmentation=``, ``meshing=``), their fields as keywords (``mode``, ``threshold``,
@@ -230,78 +95,66 @@ def analyze_image(
         ``parameters`` records ``surface_options`` in keyword form and every surface
         parameter (defaults included) under ``surface``.
     """
-    from napari_usignal3d.harmonics.basis import compute_basis
-    from napari_usignal3d.harmonics.spectra import spectrum
+    from napari_usignal3d.harmonics.basis import check_max_level
 
-    def report(stage: str, frac: float) -> None:
+    def report(done: int, total: int, stage: str) -> None:
         if progress is not None:
-            progress(stage, frac)
+            progress(done, total, stage)
 
     t0 = time.perf_counter()
-    stack, vox, file_names = _as_channels(image, voxel_size_um, time_point)
-    seg_c = _channel_list(stack.shape[0], segmentation_channel)[0]
-    chans = _channel_list(stack.shape[0], channels)
-    names = _channel_names(chans, channel_names, file_names, stack.shape[0])
-    for bad in ("image", "voxel_size_um", "channel", "time_point", "return_info"):
+    for bad in ("image", "voxel_size_um", "channel", "time_point"):
         if bad in surface_options:
             raise ValueError(f"{bad}= is set by analyze_image itself; do not pass it")
+    max_level = check_max_level(max_level)
+    intensity = IntensityOptions(
+        sampling_radius_um, background, normalize, intensity_convention, positive_only
+    )
+    surface_record = _surface_record(surface_options)
+    stack = channel_stack(image, voxel_size_um, time_point=time_point)
+    vox = stack.voxel_size_um
+    n = stack.n_channels
+    seg_c = selected_channels(n, segmentation_channel)[0]
+    chans = selected_channels(n, channels)
+    names = measured_channel_names(chans, channel_names, stack.channel_names, n)
 
-    report("surface", 0.0)
-    surf = surface_from_image(stack[seg_c], voxel_size_um=vox, **surface_options)
+    report(0, 1, "surface")
+    surf = surface_from_image(stack.data[seg_c], voxel_size_um=vox, **surface_options)
     mesh, sinfo = surf.mesh, surf.info
-    report("surface", 1.0)
+    report(1, 1, "surface")
     if refine_for_max_level:
         mesh = _refined_for(mesh, max_level, sinfo)
     t = time.perf_counter()
-    measured = _measure_channels(
-        stack,
-        dict(zip(names, chans)),
-        mesh,
-        surf.mask,
-        lambda i: report("intensity", (i + 1) / len(chans)),
-        sampling_radius_um=sampling_radius_um,
-        voxel_size_um=vox,
-        background=background,
-        normalize=normalize,
-        convention=intensity_convention,
-        positive_only=positive_only,
+    report(0, len(chans), "intensity")
+    measured = measure_on_surface(
+        stack.data, dict(zip(names, chans)), mesh, surf.mask, vox, intensity
     )
-    intensities = {name: r.values for name, r in measured.items()}
-    t_int = time.perf_counter() - t
-    t = time.perf_counter()
-    basis = compute_basis(
+    report(len(chans), len(chans), "intensity")
+    seconds = dict(sinfo.pop("seconds", {}))
+    seconds["intensity"] = time.perf_counter() - t
+    basis, spectra = basis_and_spectra(
         mesh,
+        {name: r.values for name, r in measured.items()},
         max_level,
         laplacian,
+        seconds,
         method=eigensolver,
         cache=cache,
-        progress=(lambda d, n: report("basis", d / max(n, 1))) if progress else None,
+        progress=report if progress is not None else None,
     )
-    t_basis = time.perf_counter() - t
-    t = time.perf_counter()
-    spectra = {name: spectrum(basis, vals, name=name) for name, vals in intensities.items()}
-    report("spectrum", 1.0)
-    seconds = dict(sinfo.pop("seconds", {}))
-    seconds.update(
-        intensity=t_int,
-        basis=t_basis,
-        spectrum=time.perf_counter() - t,
-        all=time.perf_counter() - t0,
-    )
+    report(1, 1, "spectrum")
+    seconds["all"] = time.perf_counter() - t0
     params = {
         "voxel_size_um": list(vox),
         "segmentation_channel": seg_c,
         "channels": chans,
         "channel_names": names,
         "time_point": time_point,
-        "max_level": int(max_level),
+        "max_level": max_level,
         "laplacian": laplacian,
         "eigensolver": eigensolver,
-        "sampling_radius_um": float(sampling_radius_um),
-        **_intensity_record(next(iter(measured.values())).info, background),
-        "normalize": normalize,
+        **intensity.record(),
         "refine_for_max_level": bool(refine_for_max_level),
-        **_surface_record(surface_options),
+        **surface_record,
     }
     info = {
         "surface": sinfo,
@@ -309,27 +162,8 @@ def analyze_image(
         "seconds": seconds,
         "resolved_level": basis.resolution.resolved_level,
     }
+    intensities = {name: r.values for name, r in measured.items()}
     return ImageAnalysis(mesh, surf.mask, intensities, basis, spectra, params, info)
-
-
-def _intensity_record(info, background) -> dict:
-    """The intensity settings as applied ("auto" and None resolved by the convention)."""
-    return {
-        "intensity_convention": info.convention,
-        "background": background if info.background_mode == "value" else info.background_mode,
-        "positive_only": info.positive_only,
-    }
-
-
-def _channel_names(chans: list[int], channel_names, file_names, n_channels: int) -> list[str]:
-    if channel_names is not None:
-        names = [str(n) for n in channel_names]
-        if len(names) != len(chans):
-            raise ValueError(f"{len(names)} channel_names for {len(chans)} measured channels")
-        return names
-    if file_names and len(file_names) == n_channels:
-        return [file_names[c] for c in chans]
-    return [f"c{c}" for c in chans]
 
 
 def _refined_for(mesh: Mesh, max_level: int, sinfo: dict) -> Mesh:
@@ -346,30 +180,9 @@ def _refined_for(mesh: Mesh, max_level: int, sinfo: dict) -> Mesh:
     return mesh
 
 
-def _measure_channels(
-    stack: np.ndarray,
-    channels: dict,
-    mesh: Mesh,
-    mask: np.ndarray,
-    done: Callable[[int], None] | None = None,
-    measure: Callable | None = None,
-    **options,
-) -> dict:
-    """``{name: IntensityResult}`` of each channel (``{name: index}``), stored on the mesh."""
-    from napari_usignal3d.imaging.intensity import measure_intensity_result
-
-    measure = measure or measure_intensity_result
-    out = {}
-    for i, (name, c) in enumerate(channels.items()):
-        out[name] = measure(stack[c], mesh, mask, **options)
-        mesh.set_values(name, out[name].values)
-        if done is not None:
-            done(i)
-    return out
-
-
 def _surface_record(surface_options: dict) -> dict:
-    """How ``parameters.json`` records the surface: keywords as given, and every parameter."""
+    """How ``parameters.json`` records the surface: keywords as given, and every parameter
+    (the options are checked here, before any work)."""
     from napari_usignal3d.imaging.params import (
         SANITY_LIMITS,
         SURFACE_PARAMS,
@@ -391,53 +204,3 @@ def _surface_record(surface_options: dict) -> dict:
         "surface": {stage: p.to_dict() for stage, p in zip(SURFACE_PARAMS, resolved)},
         "sanity_limits": {k: recorded_value(v) for k, v in limits.items()},
     }
-
-
-def batch_image_signals(
-    path,
-    *,
-    frame: int | None = None,
-    channels: Sequence[int] | None = None,
-    surface_channel: int | None = None,
-    voxel_size_um: Sequence[float] | None = None,
-    sampling_radius_um: float = 1.0,
-    surface_options: dict | None = None,
-    measure: Callable | None = None,
-) -> tuple[Mesh, dict[int, np.ndarray], dict]:
-    """Surface and per-channel intensities of one image file (used by the batch runner).
-
-    ``measure`` replaces :func:`~napari_usignal3d.imaging.intensity.measure_intensity_result`
-    (same arguments, returns an ``IntensityResult``).
-
-    Returns
-    -------
-    mesh : Mesh
-    signals : dict of channel index to normalised per-vertex intensities
-    info : dict (JSON-serialisable): surface diagnostics, voxel size, unreached counts
-    """
-    img = read_image(path, voxel_size_um=voxel_size_um)
-    stack, vox, _ = _as_channels(img, voxel_size_um, frame)
-    chans = _channel_list(stack.shape[0], channels)
-    if surface_channel is None:
-        seg_c = chans[0]
-    else:
-        seg_c = _channel_list(stack.shape[0], surface_channel)[0]
-    surf = surface_from_image(stack[seg_c], voxel_size_um=vox, **dict(surface_options or {}))
-    measured = _measure_channels(
-        stack,
-        {f"c{c}": c for c in chans},
-        surf.mesh,
-        surf.mask,
-        measure=measure,
-        sampling_radius_um=sampling_radius_um,
-        voxel_size_um=vox,
-    )
-    info = {
-        "voxel_size_um": list(vox),
-        "voxel_size_source": img.voxel_size_source,
-        "surface_channel": int(seg_c),
-        "n_unreached": {int(c): measured[f"c{c}"].info.n_unreached for c in chans},
-        "surface": json.loads(json.dumps(surf.info, default=json_default)),
-    }
-    signals = {int(c): measured[f"c{c}"].values for c in chans}
-    return surf.mesh, signals, info

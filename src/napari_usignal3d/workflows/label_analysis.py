@@ -1,13 +1,13 @@
 """Many cells in one image: every object of a label image analysed on its own.
 
 A label image (cellpose, StarDist, napari Labels) names many cells or nuclei at once.
-:func:`analyze_labels` cuts each label out of the image with a margin, meshes that label
-alone (``mode="mask"``: a label touching another stays itself), measures the channels on it,
-computes its Laplace-Beltrami basis and its spectra, with the objects spread over worker
-processes by the batch machinery (:func:`napari_usignal3d.workflows.batches.run_tasks`).
-The result, :class:`LabelsAnalysis`, holds one :class:`LabelResult` per analysed label, a
-table with one row per label, the tidy spectra and the labels that were left out, each with
-its reason.
+:func:`analyze_labels` cuts each label out of the image with a margin and runs it through the
+single-object pipeline (:mod:`.pipeline`): the label alone is meshed (``mode="mask"``: a label
+touching another stays itself), the channels are measured on it, its Laplace-Beltrami basis
+and its spectra are computed.  The objects run in parallel worker processes
+(:mod:`napari_usignal3d.processes`), or on a Dask client.  The result, :class:`LabelsAnalysis`,
+holds one :class:`~.pipeline.LabelResult` per analysed label, a table with one row per label,
+the tidy spectra and the labels that were left out, each with its reason.
 
 The cut-out is exact: a label's mesh is the one
 ``surface_from_image(image, mode="mask", mask=labels, label=k)`` gives on the whole image
@@ -16,26 +16,47 @@ The cut-out is exact: a label's mesh is the one
 while the cost follows the object's size, not the field's.
 
 For :func:`napari_usignal3d.batch` (``usignal3d batch --labels``) see
-:mod:`napari_usignal3d.workflows.label_batches`, which uses the same cut-out.
+:mod:`napari_usignal3d.workflows.label_batches`, which uses the same pipeline.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import sys
 import time
-import traceback
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
-from napari_usignal3d.workflows.image_analysis import ImageAnalysis
+from napari_usignal3d.imaging.intensity import IntensityOptions
+from napari_usignal3d.imaging.io import channel_stack
+from napari_usignal3d.imaging.labels import (
+    LabelObject,
+    check_labels,
+    label_objects,
+    read_labels,
+)
+from napari_usignal3d.processes import check_workers, idle_cores, resolve_start_method, run_tasks
+from napari_usignal3d.workflows.pipeline import (
+    STAGE_COLUMNS,
+    TABLE_COLUMNS,
+    LabelResult,
+    ObjectFailure,
+    ObjectJob,
+    ObjectSettings,
+    Progress,
+    analyze_object,
+    cut_margin,
+    cut_out,
+    label_layer_name,
+    label_surface_options,
+    measured_channel_names,
+    selected_channels,
+    surface_row,
+)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -48,8 +69,10 @@ __all__ = [
     "label_objects",
     "check_labels",
     "read_labels",
+    "plan_objects",
     "SKIP_REASONS",
-    "idle_cores",
+    "TABLE_COLUMNS",
+    "SKIPPED_COLUMNS",
     "surface_row",
     "label_layer_name",
 ]
@@ -58,271 +81,15 @@ __all__ = [
 #: ``max_level``), on the image border with ``exclude_border``, an error, or a cancelled run.
 SKIP_REASONS = ("too_small", "border", "failed", "cancelled")
 
-#: Per-channel columns of :attr:`LabelsAnalysis.table` (prefixed by the channel name).
-CHANNEL_STATS = ("peak_level", "median_level", "fwhm", "auc", "total_energy")
-
-TABLE_COLUMNS = [
-    "label",
-    "n_voxels",
-    "n_pieces",
-    "n_vertices",
-    "area_um2",
-    "volume_um3",
-    "touches_border",
-    "resolved_level",
-    "centroid_z_um",
-    "centroid_y_um",
-    "centroid_x_um",
-]
 SKIPPED_COLUMNS = ["label", "n_voxels", "touches_border", "reason", "message"]
 _SPECTRA_START = ["label", "channel", "level", "energy", "density"]
 
-# Surface options that a label image makes meaningless: the objects come from the labels
-# (no threshold, no image smoothing) and are meshed on the image grid.
-_NOT_FOR_LABELS = {
-    "threshold": "the objects come from the label image, not from a threshold",
-    "threshold_scale": "the objects come from the label image, not from a threshold",
-    "smoothing_sigma_px": "the label image is not smoothed as an image; use mask_sigma_px",
-    "gamma": "the objects come from the label image, not from intensities",
-    "isotropic": "labels are meshed on their own grid in micrometres (anisotropy honoured)",
-    "label": "analyze_labels analyses every label; use surface_from_image(label=k) for one",
-    "method": "deconvolution changes no object of a label image",
-}
-
-
-# -- the label image ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LabelObject:
-    """One object of a label image.
-
-    Attributes
-    ----------
-    label : int
-    n_voxels : int
-    bbox : tuple of 3 slices
-        Its bounding box in the image (z, y, x).
-    touches_border : tuple of str
-        Image faces it touches (``"z=0"``, ``"y=255"``, ...); empty when inside.
-    """
-
-    label: int
-    n_voxels: int
-    bbox: tuple[slice, slice, slice]
-    touches_border: tuple[str, ...] = ()
-
-
-def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
-    """A label image as an integer (Z, Y, X) array, or a one-line ValueError saying what is wrong.
-
-    Parameters
-    ----------
-    labels : (Z, Y, X) integer or bool array
-        0 is background; a bool array is one object, label 1.
-    shape : (Z, Y, X), optional
-        The grid of the image the labels belong to.
-
-    Raises
-    ------
-    ValueError
-        For a float or non-numeric array, negative labels, a shape other than ``shape``, or a
-        label image without any object.
-    """
-    a = np.asarray(labels)
-    if a.dtype == bool:
-        a = a.astype(np.uint8)
-    if not np.issubdtype(a.dtype, np.integer):
-        hint = (
-            "; its values are whole numbers: pass labels.astype(int)"
-            if np.issubdtype(a.dtype, np.floating) and a.size and np.all(np.mod(a, 1) == 0)
-            else ""
-        )
-        raise ValueError(
-            f"the label image has dtype {a.dtype}: labels must be integers (0 = background,"
-            f" one value per object), e.g. cellpose masks or a napari Labels layer{hint}"
-        )
-    if a.ndim != 3:
-        raise ValueError(
-            f"the label image has shape {a.shape}; it must be one 3D (Z, Y, X) stack on the"
-            " image's grid"
-        )
-    if shape is not None and tuple(a.shape) != tuple(int(n) for n in shape):
-        raise ValueError(
-            f"the label image has shape {a.shape} but the image grid is {tuple(shape)}"
-            " (Z, Y, X): labels must be on the image's own grid (same size, not resampled)"
-        )
-    if a.size == 0 or not a.any():
-        raise ValueError("the label image holds no object: every voxel is 0 (background)")
-    if np.issubdtype(a.dtype, np.signedinteger) and a.min() < 0:
-        raise ValueError(
-            f"the label image holds negative values (down to {int(a.min())}); labels must be"
-            " >= 0 (0 = background)"
-        )
-    return a
-
-
-def label_objects(labels) -> list[LabelObject]:
-    """Every object of a label image: its label, voxel count, bounding box and border contact.
-
-    Cost is one pass over the image (``ndimage.find_objects`` and a bincount); label values
-    far above the number of objects are compacted first.
-    """
-    from scipy import ndimage as ndi
-
-    a = check_labels(labels)
-    top = int(a.max())
-    if top > 4 * a.size or top > 2**26:  # sparse huge ids: compact them
-        ids, inv = np.unique(a, return_inverse=True)
-        compact = inv.reshape(a.shape)
-        if ids[0] != 0:
-            ids, compact = np.concatenate([[0], ids]), compact + 1
-    else:
-        ids, compact = None, a
-    counts = np.bincount(compact.ravel())
-    out = []
-    for i, box in enumerate(ndi.find_objects(compact), start=1):
-        if box is None:
-            continue
-        faces = []
-        for axis, (s, n) in enumerate(zip(box, a.shape)):
-            if s.start == 0:
-                faces.append(f"{'zyx'[axis]}=0")
-            if s.stop == n:
-                faces.append(f"{'zyx'[axis]}={n - 1}")
-        label = int(ids[i]) if ids is not None else i
-        out.append(LabelObject(label, int(counts[i]), tuple(box), tuple(faces)))
-    return out
-
-
-def read_labels(path: str | os.PathLike, *, time_point: int = 0) -> np.ndarray:
-    """A label image from a TIFF: the (Z, Y, X) integer array (of ``time_point`` if it has T).
-
-    Raises
-    ------
-    ValueError
-        For an unreadable file, or one that is not a 3D integer label image.
-    """
-    return _labels_of(_read_quietly(path), time_point, path)
-
-
-def _read_quietly(path):
-    """:func:`read_image` without calibration warnings: a label image's voxel size is the
-    image's business."""
-    from napari_usignal3d.imaging.io import read_image
-    from napari_usignal3d.warning_types import CalibrationWarning
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", CalibrationWarning)
-        return read_image(path)
-
-
-def _labels_of(img, frame: int, path) -> np.ndarray:
-    """The checked (Z, Y, X) labels of one time point of an :class:`ImageData`."""
-    from napari_usignal3d.imaging.io import as_stack
-
-    if img.n_channels > 1:
-        raise ValueError(
-            f"{path}: the label image has {img.n_channels} channels; it must be one (Z, Y, X)"
-            " integer image (or use the labels channel of the image itself)"
-        )
-    frame = frame if "T" in img.axes else 0  # a 3D label image serves every time point
-    try:
-        return check_labels(as_stack(img.data, img.axes, time_point=frame))
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+#: below this many estimated seconds of work per process to start, spawned processes
+#: (~0.5-2 s of CPU each to start) do not pay: the objects run in this process
+_SPAWN_WORTH_S = 2.0
 
 
 # -- results -----------------------------------------------------------------------------------
-@dataclass
-class LabelResult(ImageAnalysis):
-    """Everything analysed for one label: an :class:`ImageAnalysis` cut out of the image.
-
-    ``mesh`` (vertices in the whole image's micrometres, one per-vertex field per measured
-    channel), ``basis``, ``spectra``, ``intensities``, ``parameters`` and ``info`` are those
-    of :class:`ImageAnalysis`; ``mask`` is the label's cell mask on the cut-out only, whose
-    first voxel sits at ``offset`` in the image (:meth:`full_mask` places it in the image).
-
-    To show it in napari, a Surface layer is ``(mesh.vertices, mesh.faces,
-    mesh.values[channel])`` named :meth:`layer_name`; every layer it makes sits in the
-    image's own coordinates (no translate needed).
-
-    Attributes
-    ----------
-    label : int
-    offset : (3,) int
-        Index in the image of ``mask[0, 0, 0]``.
-    n_voxels : int
-        Voxels of the label in the label image.
-    touches_border : tuple of str
-        Image faces the label touches.
-    """
-
-    label: int = 0
-    offset: tuple[int, int, int] = (0, 0, 0)
-    n_voxels: int = 0
-    touches_border: tuple[str, ...] = ()
-
-    def full_mask(self, shape: Sequence[int]) -> np.ndarray:
-        """The label's cell mask on the whole image grid ``shape``."""
-        out = np.zeros(tuple(shape), dtype=bool)
-        box = tuple(slice(o, o + n) for o, n in zip(self.offset, self.mask.shape))
-        out[box] = self.mask
-        return out
-
-    def layer_name(self, prefix: str = "labels") -> str:
-        """Name of its napari layer, e.g. ``"nuclei label 7"``."""
-        return label_layer_name(prefix, self.label)
-
-    def row(self) -> dict:
-        """Its row of :attr:`LabelsAnalysis.table`."""
-        row = {
-            "label": self.label,
-            "n_voxels": self.n_voxels,
-            "n_pieces": int(self.info["surface"].get("n_mask_components", 1)),
-            "touches_border": bool(self.touches_border),
-            **surface_row(self.mesh, self.spectra, self.info["resolved_level"]),
-        }
-        first = {k: row.pop(k) for k in TABLE_COLUMNS}
-        return {**first, **row}
-
-
-def label_layer_name(prefix: str, label: int) -> str:
-    """The name of a label's napari layer: ``"<prefix> label <label>"`` (``nuclei label 7``)."""
-    return f"{prefix} label {int(label)}"
-
-
-def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
-    """The geometry and spectrum columns of one analysed surface.
-
-    The columns of :attr:`LabelsAnalysis.table` that any surface has (not the label's own):
-    ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``,
-    ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex, micrometres) and per spectrum
-    ``<name>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``.
-
-    Parameters
-    ----------
-    mesh : Mesh
-    spectra : dict of str to Spectrum
-        By signal (channel) name.
-    resolved_level : int or None
-        The highest level the mesh resolves (``basis.resolution.resolved_level``).
-    """
-    centre = np.asarray(mesh.vertices, float).mean(axis=0)
-    row = {
-        "n_vertices": int(mesh.n_vertices),
-        "area_um2": float(mesh.area),
-        "volume_um3": float(mesh.volume),
-        "resolved_level": None if resolved_level is None else int(resolved_level),
-        "centroid_z_um": float(centre[0]),
-        "centroid_y_um": float(centre[1]),
-        "centroid_x_um": float(centre[2]),
-    }
-    for name, s in spectra.items():
-        summ = s.summary()
-        for stat in CHANNEL_STATS:
-            row[f"{name}_{stat}"] = summ[stat]
-    return row
-
-
 @dataclass
 class LabelsAnalysis:
     """What :func:`analyze_labels` computed: one :class:`LabelResult` per analysed label.
@@ -338,8 +105,9 @@ class LabelsAnalysis:
         One row per analysed label: ``label``, ``n_voxels``, ``n_pieces`` (connected pieces of
         the label; the largest is meshed), ``n_vertices``, ``area_um2``, ``volume_um3``,
         ``touches_border``, ``resolved_level``, ``centroid_z_um``/``_y_um``/``_x_um`` (mean
-        vertex) and per measured channel ``<channel>_peak_level``, ``_median_level``,
-        ``_fwhm``, ``_auc``, ``_total_energy``.
+        vertex), per measured channel ``<channel>_peak_level``, ``_median_level``,
+        ``_fwhm``, ``_auc``, ``_total_energy``, and the seconds of its stages ``mesh_s``,
+        ``intensity_s``, ``basis_s``.
     spectra : pandas.DataFrame
         Tidy per-level table of every analysed label and channel (columns ``label``,
         ``channel``, ``level``, ``energy``, ``density``, ...).
@@ -458,275 +226,9 @@ def _remove_stale_label_folders(folder: Path, keep: set, names: Sequence[str]) -
             d.rmdir()  # only when nothing else is left in it
 
 
-# -- one object (runs in a worker process) -----------------------------------------------------
-@dataclass
-class _ObjectJob:
-    """Everything one worker needs for one label: the cut-outs and the parameters."""
-
-    label: int
-    offset: tuple[int, int, int]
-    labels: np.ndarray  # the cut-out of the label image
-    channels: np.ndarray  # (C, z, y, x) cut-out of the measured channels
-    names: list[str]
-    voxel_size_um: tuple[float, float, float]
-    n_voxels: int
-    touches_border: tuple[str, ...]
-    mask_sigma_px: float
-    mesh_options: dict
-    intensity_options: dict
-    max_level: int
-    laplacian: str
-    eigensolver: str
-    cache: bool | str | os.PathLike | None
-    parameters: dict
-
-
-@dataclass
-class _Failure:
-    """A label that could not be analysed (picklable, returned instead of raised)."""
-
-    label: int
-    reason: str
-    message: str
-    traceback: str = ""
-    warnings: list = field(default_factory=list)
-
-
-def _cut_margin(mask_sigma_px: float, vox: np.ndarray) -> np.ndarray:
-    """Voxels around a label's box that make the cut-out exact.
-
-    ``segment`` keeps ``2 + int(3 sigma)`` voxels around the object, and the mask's Gaussian
-    (scipy truncates at 4 sigma) reads ``int(4 s + 0.5)`` voxels further per axis.
-    """
-    s = float(mask_sigma_px)
-    box = 2 + int(3 * s)
-    per_axis = s * vox.min() / vox
-    return box + np.array([int(4.0 * a + 0.5) for a in per_axis]) + 1
-
-
-def _analyze_object(job: _ObjectJob, solver_workers: int | None = 1):
-    """Surface, intensities, basis and spectra of one label; a :class:`_Failure` on error."""
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(1), warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            res = _object_analysis(job, solver_workers)
-        except ObjectTooSmallError as exc:
-            return _Failure(job.label, "too_small", str(exc), "", _warning_records(caught))
-        except Exception as exc:
-            return _Failure(
-                job.label,
-                "failed",
-                f"{type(exc).__name__}: {exc}",
-                traceback.format_exc(limit=8),
-                _warning_records(caught),
-            )
-    res.info["warnings"] = _warning_records(caught)
-    return res
-
-
-class ObjectTooSmallError(ValueError):
-    """A label whose surface is too coarse for the requested ``max_level``."""
-
-
-def _warning_records(caught) -> list[tuple[type, str]]:
-    from napari_usignal3d.warning_types import BorderContactWarning
-
-    # border contact is known from the label image itself (and the cut-out's message would
-    # name the cut-out's faces); it is reported once per run by analyze_labels
-    return [
-        (w.category, str(w.message))
-        for w in caught
-        if not issubclass(w.category, BorderContactWarning)
-    ]
-
-
-def _object_surface(job: _ObjectJob) -> tuple:
-    """The label's mesh (whole-image um) with one field per channel, its mask and info."""
-    from napari_usignal3d.harmonics.basis import n_pairs
-    from napari_usignal3d.imaging.intensity import measure_intensity_result
-    from napari_usignal3d.imaging.segmentation import segment
-    from napari_usignal3d.imaging.surface import mesh_from_segmentation
-    from napari_usignal3d.workflows.image_analysis import _measure_channels
-
-    t0 = time.perf_counter()
-    vox = job.voxel_size_um
-    seg = segment(
-        job.labels, vox, mode="mask", mask=job.labels, label=job.label,
-        mask_sigma_px=job.mask_sigma_px,
-    )  # fmt: skip
-    # the same box in the whole image: marching cubes places the vertices exactly as
-    # surface_from_image(label=k) does on the whole image
-    z, y, x = (slice(s.start + o, s.stop + o) for s, o in zip(seg.bbox, job.offset))
-    mesh, minfo = mesh_from_segmentation(
-        dataclasses.replace(seg, bbox=(z, y, x)), vox, **job.mesh_options
-    )
-    t_surface = time.perf_counter() - t0
-    k = n_pairs(job.max_level)
-    if mesh.n_vertices <= k:
-        raise ObjectTooSmallError(
-            f"its surface has {mesh.n_vertices} vertices, too few for the {k} eigenpairs of"
-            f" max_level={job.max_level}; lower max_level or min_voxels"
-        )
-    shift = np.asarray(job.offset) * np.asarray(vox)
-
-    def measure(img, m, mask, **options):
-        # the cut-out's own coordinates: its voxel 0 sits at offset * voxel size
-        return measure_intensity_result(img, (m.vertices - shift, m.faces), mask, **options)
-
-    t = time.perf_counter()
-    measured = _measure_channels(
-        job.channels,
-        dict(zip(job.names, range(len(job.names)))),
-        mesh,
-        seg.mask,
-        measure=measure,
-        voxel_size_um=vox,
-        **job.intensity_options,
-    )
-    info = {
-        "surface": {
-            "threshold": seg.threshold,
-            "level": seg.level,
-            "touches_border": list(job.touches_border),
-            "n_mask_components": seg.n_components,
-            "segmentation": seg.info,
-            "mesh": minfo,
-            "genus": mesh.genus,
-            "n_vertices": mesh.n_vertices,
-            "area_um2": mesh.area,
-            "volume_um3": mesh.volume,
-            "offset": list(job.offset),
-        },
-        "intensity": {n: r.info.to_dict() for n, r in measured.items()},
-        "seconds": {"surface": t_surface, "intensity": time.perf_counter() - t},
-    }
-    return mesh, seg.mask, measured, info
-
-
-def _object_analysis(job: _ObjectJob, solver_workers) -> LabelResult:
-    from napari_usignal3d.harmonics.basis import compute_basis
-    from napari_usignal3d.harmonics.spectra import spectrum
-
-    t0 = time.perf_counter()
-    mesh, mask, measured, info = _object_surface(job)
-    t = time.perf_counter()
-    basis = compute_basis(
-        mesh, job.max_level, job.laplacian, method=job.eigensolver, cache=job.cache,
-        workers=solver_workers,
-    )  # fmt: skip
-    info["seconds"]["basis"] = time.perf_counter() - t
-    spectra = {n: spectrum(basis, r.values, name=n) for n, r in measured.items()}
-    info["seconds"]["all"] = time.perf_counter() - t0
-    info["resolved_level"] = basis.resolution.resolved_level
-    return LabelResult(
-        mesh=mesh,
-        mask=mask,
-        intensities={n: r.values for n, r in measured.items()},
-        basis=basis,
-        spectra=spectra,
-        parameters={**job.parameters, "label": job.label},
-        info=info,
-        label=job.label,
-        offset=job.offset,
-        n_voxels=job.n_voxels,
-        touches_border=job.touches_border,
-    )
-
-
-# -- the driver --------------------------------------------------------------------------------
-def _surface_split(surface_options: dict):
-    """(mask sigma, mesh options, recorded parameters) of the surface options for labels."""
-    from napari_usignal3d.imaging.params import (
-        check_sanity_limits,
-        surface_keywords,
-        surface_parameters,
-    )
-
-    for bad in ("mask", "image", "voxel_size_um", "channel", "time_point", "return_info"):
-        if bad in surface_options:
-            raise ValueError(f"{bad}= is set by analyze_labels itself; do not pass it")
-    if "foreground_fraction" in surface_options:
-        raise ValueError(
-            "foreground_fraction= does not apply to analyze_labels: each label is one object"
-            " of the label image; leave out small ones with min_voxels="
-        )
-    kw = surface_keywords(surface_options)
-    limits = check_sanity_limits(
-        None, **{k: kw.pop(k) for k in ("max_genus", "max_area_ratio") if k in kw}
-    )
-    mode = kw.pop("mode", "mask")
-    if mode != "mask":
-        raise ValueError(
-            f'analyze_labels meshes the label image (mode="mask"); mode={mode!r} does not apply.'
-            " Use analyze_image to segment an image"
-        )
-    dec, seg_p, mesh_p = surface_parameters(**kw)
-    for name, why in _NOT_FOR_LABELS.items():
-        stage = dec if name == "method" else seg_p
-        default = type(stage)()
-        if getattr(stage, name) != getattr(default, name):
-            kw_name = "deconvolution" if name == "method" else name
-            raise ValueError(f"{kw_name}= does not apply to analyze_labels: {why}")
-    record = {
-        "surface_options": {k: _recorded(v) for k, v in kw.items()},
-        "segmentation": {"mode": "mask", "mask_sigma_px": seg_p.mask_sigma_px},
-        "meshing": mesh_p.to_dict(),
-        "max_genus": limits["max_genus"],
-        "max_area_ratio": limits["max_area_ratio"],
-    }
-    options = {
-        **mesh_p.mesh_options(),
-        "max_genus": limits["max_genus"],
-        "max_area_ratio": limits["max_area_ratio"],
-    }
-    return float(seg_p.mask_sigma_px), options, record
-
-
-def _recorded(v):
-    from napari_usignal3d.imaging.params import recorded_value
-
-    return recorded_value(v)
-
-
-def _check_options(max_level, min_voxels, sampling_radius_um, laplacian) -> None:
-    if isinstance(max_level, bool) or int(max_level) != max_level or max_level < 1:
-        raise ValueError(f"max_level must be an integer >= 1, got {max_level!r}")
-    if isinstance(min_voxels, bool) or int(min_voxels) != min_voxels or min_voxels < 1:
-        raise ValueError(f"min_voxels must be an integer >= 1, got {min_voxels!r}")
-    r = float(sampling_radius_um)
-    if not (np.isfinite(r) and r > 0):
-        raise ValueError(f"sampling_radius_um must be a positive length in um, got {r}")
-    from napari_usignal3d.harmonics.basis import LAPLACIANS
-
-    if laplacian not in LAPLACIANS:
-        raise ValueError(f"laplacian must be one of {list(LAPLACIANS)}, got {laplacian!r}")
-
-
-def _intensity_record(options: dict) -> dict:
-    """How ``parameters`` records the intensity options (the names of analyze_image)."""
-    rec = {("intensity_convention" if k == "convention" else k): v for k, v in options.items()}
-    return rec
-
-
-def _check_intensity(options: dict) -> None:
-    """The intensity options refused now, not once per label (the same checks as
-    :func:`napari_usignal3d.measure_intensity`)."""
-    from napari_usignal3d.imaging.intensity import INTENSITY_CONVENTIONS, _background_mode
-
-    if options["convention"] not in INTENSITY_CONVENTIONS:
-        raise ValueError(
-            f"intensity_convention must be one of {list(INTENSITY_CONVENTIONS)}, got"
-            f" {options['convention']!r}"
-        )
-    _background_mode(options["background"], options["convention"])
-    if options["normalize"] not in ("mean", "none", None):
-        raise ValueError(f"normalize must be 'mean' or 'none', got {options['normalize']!r}")
-
-
-def _plan(objects, min_voxels: int, exclude_border: bool):
-    """(objects to analyse, skipped rows) by size and border contact."""
+def plan_objects(objects, min_voxels: int, exclude_border: bool):
+    """``(objects to analyse, skipped rows)``: the objects left out by size (fewer than
+    ``min_voxels``) or border contact (with ``exclude_border``), each with its reason."""
     todo, skipped = [], []
     for ob in objects:
         if ob.n_voxels < min_voxels:
@@ -756,23 +258,6 @@ def _skip_row(ob: LabelObject, reason: str, message: str) -> dict:
     }
 
 
-def _job(ob: LabelObject, stack, labels, chans, margin, common: dict) -> _ObjectJob:
-    z, y, x = (
-        slice(max(s.start - int(m), 0), min(s.stop + int(m), n))
-        for s, m, n in zip(ob.bbox, margin, labels.shape)
-    )
-    box = (z, y, x)
-    return _ObjectJob(
-        label=ob.label,
-        offset=(int(z.start), int(y.start), int(x.start)),
-        labels=np.ascontiguousarray(labels[box]),
-        channels=np.ascontiguousarray(stack[(chans, *box)]),
-        n_voxels=ob.n_voxels,
-        touches_border=ob.touches_border,
-        **common,
-    )
-
-
 def analyze_labels(
     image,
     labels,
@@ -794,7 +279,7 @@ def analyze_labels(
     cache=None,
     workers: int | None = None,
     client=None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Progress | None = None,
     cancel=None,
     **surface_options,
 ) -> LabelsAnalysis:
@@ -846,13 +331,17 @@ def analyze_labels(
     cache : bool or path, optional
         Basis cache (see :func:`napari_usignal3d.compute_basis`).
     workers : int, optional
-        Worker processes; 1 runs the labels one after another in this process (no Dask
-        needed).  Default: one per idle core (:func:`idle_cores`; 1, i.e. this process, on a
-        machine whose cores are busy).
+        Worker processes (:mod:`napari_usignal3d.processes`: forked on Linux from the main
+        thread, else pooled spawned ones; no ``__main__`` guard needed); 1 runs the labels
+        one after another in this process.  Default: one per idle core
+        (:func:`~napari_usignal3d.processes.idle_cores`; 1, i.e. this process, on a machine
+        whose cores are busy).  A few small objects run in this process whatever the
+        setting when starting processes would cost more than it saves.
     client : dask.distributed.Client or str, optional
-        A running Dask client or scheduler address to run the labels on instead.
-    progress : callable(done, total), optional
-        Called in the calling thread each time a label is finished (or failed).
+        A running Dask client or scheduler address to run the labels on instead (a cluster).
+    progress : callable(done, total, stage), optional
+        Called in the calling thread each time a label is finished (or failed), with stage
+        ``"labels"``.
     cancel : threading.Event or callable() -> bool, optional
         Polled between labels; once it is set (or returns True) the run stops, the pending
         labels are cancelled (worker processes too) and go to ``skipped`` with reason
@@ -891,68 +380,56 @@ def analyze_labels(
     .. [1] Mohammadi, H. et al. Cellular harmonics for the morphology-invariant analysis of
        molecular organization at the cell surface.
     """
-    from napari_usignal3d.workflows.image_analysis import (
-        _as_channels,
-        _channel_list,
-        _channel_names,
-    )
-
     t0 = time.perf_counter()
-    _check_options(max_level, min_voxels, sampling_radius_um, laplacian)
-    mask_sigma, mesh_options, surface_record = _surface_split(surface_options)
-    stack, vox, file_names = _as_channels(image, voxel_size_um, time_point)
-    chans = _channel_list(stack.shape[0], channels)
-    names = _channel_names(chans, channel_names, file_names, stack.shape[0])
+    from napari_usignal3d.harmonics.basis import LAPLACIANS, check_max_level
+
+    max_level = check_max_level(max_level, minimum=1)
+    if isinstance(min_voxels, bool) or int(min_voxels) != min_voxels or min_voxels < 1:
+        raise ValueError(f"min_voxels must be an integer >= 1, got {min_voxels!r}")
+    if laplacian not in LAPLACIANS:
+        raise ValueError(f"laplacian must be one of {list(LAPLACIANS)}, got {laplacian!r}")
+    n_workers = check_workers(workers)
+    surface = label_surface_options(surface_options)
+    intensity = IntensityOptions(
+        sampling_radius_um, background, normalize, intensity_convention, positive_only
+    )
+    stack = channel_stack(image, voxel_size_um, time_point=time_point)
+    vox = stack.voxel_size_um
+    chans = selected_channels(stack.n_channels, channels)
+    names = measured_channel_names(chans, channel_names, stack.channel_names, stack.n_channels)
     if isinstance(labels, (str, os.PathLike)):
         labels = read_labels(labels)
-    labels = check_labels(labels, stack.shape[1:])
+    labels = check_labels(labels, stack.data.shape[1:])
     objects = label_objects(labels)
-    todo, skipped = _plan(objects, int(min_voxels), bool(exclude_border))
-    intensity_options = {
-        "sampling_radius_um": float(sampling_radius_um),
-        "background": background,
-        "normalize": normalize,
-        "convention": intensity_convention,
-        "positive_only": positive_only,
-    }
-    _check_intensity(intensity_options)
+    todo, skipped = plan_objects(objects, int(min_voxels), bool(exclude_border))
     params = {
         "voxel_size_um": list(vox),
         "channels": chans,
         "channel_names": names,
         "time_point": time_point,
-        "max_level": int(max_level),
+        "max_level": max_level,
         "min_voxels": int(min_voxels),
         "exclude_border": bool(exclude_border),
         "laplacian": laplacian,
         "eigensolver": eigensolver,
-        **_intensity_record(intensity_options),
-        **surface_record,
+        **intensity.record(),
+        **surface.record,
     }
-    common = {
-        "names": names,
-        "voxel_size_um": vox,
-        "mask_sigma_px": mask_sigma,
-        "mesh_options": mesh_options,
-        "intensity_options": intensity_options,
-        "max_level": int(max_level),
-        "laplacian": laplacian,
-        "eigensolver": eigensolver,
-        "cache": cache,
-        "parameters": params,
-    }
-    margin = _cut_margin(mask_sigma, np.asarray(vox))
-    jobs = [_job(ob, stack, labels, chans, margin, common) for ob in todo]
+    settings = ObjectSettings(
+        names, vox, surface, intensity, max_level, laplacian, eigensolver, cache, params
+    )
+    margin = cut_margin(surface.mask_sigma_px, vox)
+    jobs = [ObjectJob(cut_out(ob, stack.data, labels, chans, margin), settings) for ob in todo]
     run = _Collector({ob.label: ob for ob in objects}, skipped, len(jobs), progress)
     t = time.perf_counter()
-    left, n_workers = _execute(jobs, run, workers, client, cancel)
+    left, used = _execute(jobs, run, n_workers, client, cancel)
     for job in left:
         run.skip(job.label, "cancelled", "the run was cancelled")
     _warn_grouped(run.caught, [ob for ob in todo if ob.label in run.results])
     info = {
-        "image_shape": list(stack.shape),
+        "image_shape": list(stack.data.shape),
         "n_labels": len(objects),
-        "workers": n_workers,
+        "workers": used,
         "cancelled": bool(left),
         "seconds": {"labels": time.perf_counter() - t, "all": time.perf_counter() - t0},
     }
@@ -960,59 +437,44 @@ def analyze_labels(
 
 
 def _execute(jobs: list, run: _Collector, workers, client, cancel) -> tuple[list, int | str]:
-    """Every job through the batch machinery; (the jobs a cancel left, the workers used)."""
-    from napari_usignal3d.workflows.batches import run_tasks
-
-    n = workers if workers is not None else idle_cores()
-    serial = client is None and (n == 1 or len(jobs) <= 1 or _no_dask(workers))
+    """Every job in this process, on worker processes or on a Dask client; (the jobs a
+    cancel left, the workers used)."""
+    n = min(idle_cores() if workers is None else workers, len(jobs))
+    if client is None and n > 1 and not _worth_processes(jobs, n):
+        n = 1
     left = run_tasks(
-        _analyze_object,
+        analyze_object,
         jobs,
         client=client,
-        workers=1 if serial else min(int(n), len(jobs)),
+        workers=n,
         on_done=run.done,
         key=lambda j: f"label{j.label}",
         cancel=getattr(cancel, "is_set", cancel),  # a threading.Event or a callable
+        # one object at a time: its eigensolver may use every core
         serial_options={"solver_workers": None},
     )
-    return left, 1 if serial else (min(int(n), len(jobs)) if client is None else "client")
+    return left, "client" if client is not None else max(n, 1)
 
 
-def idle_cores() -> int:
-    """Cores not busy with other work: usable cores minus the 1-minute load average, >= 1.
+def _worth_processes(jobs: list, n: int) -> bool:
+    """Whether ``n`` worker processes pay for these objects.
 
-    On a machine whose cores are already saturated, worker processes only contend with that
-    load (measured on a shared 2-core machine at load ~5: 10 nuclei took 30-33 s one after
-    another, 48-54 s in two worker processes), so the default runs them in this process.
+    Forked workers (Linux, main thread) start in milliseconds: always.  Spawned ones cost
+    ~0.5-2 s of CPU each unless the pool holds idle ones: only for enough work, estimated
+    from the objects' sizes (~2 s for a nucleus of 54k voxels at level 15 on one core).
     """
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):  # pragma: no cover - Windows
-        return cores
-    return max(1, min(cores, int(round(cores - load))))
-
-
-def _no_dask(workers) -> bool:
-    """True (with a warning) when the default parallel run has no Dask to run on."""
-    try:
-        import distributed  # noqa: F401
-    except ImportError:
-        if workers is not None:  # asked for explicitly: run_tasks says how to install it
-            return False
-        from napari_usignal3d.warning_types import MissingDependencyWarning
-
-        warnings.warn(
-            "Dask is not installed: analysing the labels one after another (pip install"
-            " 'napari-usignal3d[batch]' for parallel processes, or pass workers=1)",
-            MissingDependencyWarning,
-            stacklevel=3,
-        )
+    method = resolve_start_method(None)
+    if method == "fork":
         return True
-    return False
+    from napari_usignal3d.harmonics.basis import n_pairs
+    from napari_usignal3d.processes import worker_pool
+
+    pool = worker_pool(method)
+    with pool.lock:
+        idle = len(pool.idle)
+    k = n_pairs(jobs[0].settings.max_level)
+    work_s = sum(5e-6 * job.cut.n_voxels ** (2 / 3) * k for job in jobs)
+    return work_s / max(n - idle, 1) > _SPAWN_WORTH_S or idle >= n
 
 
 class _Collector:
@@ -1032,8 +494,8 @@ class _Collector:
 
     def done(self, job, res, err) -> None:
         if err is not None:  # the worker process died
-            res = _Failure(job.label, "failed", f"{type(err).__name__}: {err}")
-        if isinstance(res, _Failure):
+            res = ObjectFailure(job.label, "failed", f"{type(err).__name__}: {err}")
+        if isinstance(res, ObjectFailure):
             self.skip(res.label, res.reason, res.message)
             self.caught.extend((res.label, c, m) for c, m in res.warnings)
         else:
@@ -1041,7 +503,7 @@ class _Collector:
             self.caught.extend((res.label, c, m) for c, m in res.info["warnings"])
         self.n_done += 1
         if self.progress is not None:
-            self.progress(self.n_done, self.n_jobs)
+            self.progress(self.n_done, self.n_jobs, "labels")
 
     def analysis(self, params: dict, info: dict) -> LabelsAnalysis:
         import pandas as pd
@@ -1049,7 +511,7 @@ class _Collector:
         results = dict(sorted(self.results.items()))
         table = pd.DataFrame([r.row() for r in results.values()])
         if table.empty:
-            table = pd.DataFrame(columns=TABLE_COLUMNS)
+            table = pd.DataFrame(columns=[*TABLE_COLUMNS, *STAGE_COLUMNS])
         skipped = pd.DataFrame(self.skipped, columns=SKIPPED_COLUMNS)
         skipped = skipped.sort_values("label", ignore_index=True)
         frames = [_label_spectra(r) for r in results.values()]

@@ -3,9 +3,10 @@
 :func:`label_tasks` expands the image tasks of :func:`napari_usignal3d.batch` into one task
 per (image, time point, label), reading each label image once (a file found by a
 ``{stem}``/``{parent}`` pattern, or a channel of the image); :func:`label_signals` computes
-one such task in a worker: the label is cut out of the image and meshed alone exactly as
-:func:`napari_usignal3d.analyze_labels` does, and the batch runner adds the basis, the spectra
-and the cell folder.  The labels left out are listed with their reason in ``skipped.csv``.
+one such task in a worker: the label is cut out of the image and meshed alone by the
+single-object pipeline (:mod:`.pipeline`), exactly as :func:`napari_usignal3d.analyze_labels`
+does, and the batch runner adds the basis, the spectra and the cell folder.  The labels left
+out are listed with their reason in ``skipped.csv``.
 """
 
 from __future__ import annotations
@@ -17,16 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from napari_usignal3d.workflows.label_analysis import (
-    _cut_margin,
-    _job,
-    _labels_of,
-    _object_surface,
-    _plan,
-    _read_quietly,
-    _surface_split,
-    check_labels,
-    label_objects,
+from napari_usignal3d.imaging.io import image_layout
+from napari_usignal3d.imaging.labels import label_objects, labels_of, read_quietly
+from napari_usignal3d.workflows.batch_tasks import file_stem
+from napari_usignal3d.workflows.label_analysis import plan_objects
+from napari_usignal3d.workflows.pipeline import (
+    cut_margin,
+    cut_out,
+    label_surface_options,
+    measure_on_surface,
+    object_surface,
+    selected_channels,
 )
 
 __all__ = [
@@ -58,28 +60,18 @@ def labels_path(pattern: str | os.PathLike, image: str | os.PathLike) -> Path:
     ``{stem}`` is the image's file name without its extension (``.ome.tif`` counts as one),
     ``{parent}`` its folder; a pattern without placeholders names one file for every image.
     """
-    from napari_usignal3d.workflows.batches import _stem
-
     p = Path(image)
-    return Path(str(pattern).replace("{stem}", _stem(p)).replace("{parent}", str(p.parent)))
+    return Path(str(pattern).replace("{stem}", file_stem(p)).replace("{parent}", str(p.parent)))
 
 
-def _image_grid(path: str) -> tuple[tuple[int, int, int], int | None]:
-    """(Z, Y, X) of an image file and its number of time points, from the metadata only."""
-    import tifffile
-
-    from napari_usignal3d.imaging.io import _canonical_axes
-
-    with tifffile.TiffFile(path) as tf:
-        s = tf.series[0]
-        axes, shape = s.axes, tuple(s.shape)
-    # the axis mapping of read_image, run on a stand-in whose lengths name the file's axes
-    dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
-    out, out_axes = _canonical_axes(dummy, axes)
-    size = {a: (1 if n == 1 else shape[n - 2]) for a, n in zip(out_axes, out.shape)}
+def _image_grid(path: str) -> tuple[int, int, int]:
+    """(Z, Y, X) of an image file, from the metadata only."""
+    size = image_layout(path)
     if "Z" not in size:
-        raise ValueError(f"{path}: the image has axes {out_axes!r} (no Z): it needs a 3D stack")
-    return (size["Z"], size["Y"], size["X"]), size.get("T")
+        raise ValueError(
+            f"{path}: the image has axes {''.join(size)!r} (no Z): it needs a 3D stack"
+        )
+    return size["Z"], size["Y"], size["X"]
 
 
 def _task_labels(task, cache: dict | None = None) -> np.ndarray:
@@ -89,21 +81,10 @@ def _task_labels(task, cache: dict | None = None) -> np.ndarray:
         return cache[key]
     if task.labels is not None:
         # a (T, Z, Y, X) label image follows the image's time points; a 3D one serves them all
-        a = _labels_of(_read_quietly(task.labels), task.frame or 0, task.labels)
+        a = labels_of(read_quietly(task.labels), task.frame or 0, task.labels)
     else:
-        from napari_usignal3d.imaging.io import as_stack
-
-        img = _read_quietly(task.file)
-        if "C" not in img.axes or not -img.n_channels <= task.labels_channel < img.n_channels:
-            raise ValueError(
-                f"{task.file}: no channel {task.labels_channel} to read the labels from (the"
-                f" image has {img.n_channels} channel(s))"
-            )
-        a = as_stack(img.data, img.axes, time_point=task.frame or 0, channel=task.labels_channel)
-        try:
-            a = check_labels(a)
-        except ValueError as exc:
-            raise ValueError(f"{task.file}, channel {task.labels_channel}: {exc}") from None
+        img = read_quietly(task.file)
+        a = labels_of(img, task.frame or 0, task.file, channel=task.labels_channel)
     if cache is not None:
         cache.clear()  # one label image at a time
         cache[key] = a
@@ -151,7 +132,7 @@ def label_tasks(
     """
     if (labels is None) == (labels_channel is None):
         raise ValueError("give the label images (labels=) or the labels channel, not both")
-    _surface_split(params.surface_options)  # refused before any work
+    label_surface_options(params.surface_options, "batch --labels")  # refused before any work
     if params.surface_channel is not None:
         raise ValueError(
             "surface_channel (--surface-channel) does not apply to label images: each label"
@@ -178,7 +159,7 @@ def label_tasks(
     for t in tasks:
         lab = str(labels_path(labels, t.file)) if labels is not None else None
         base = dataclasses.replace(t, labels=lab, labels_channel=labels_channel)
-        grid, _ = _image_grid(t.file)
+        grid = _image_grid(t.file)
         try:
             arr = _task_labels(base, cache)
         except ValueError as exc:
@@ -191,7 +172,7 @@ def label_tasks(
                 f"{lab or t.file}: the label image has shape {arr.shape} but {t.file} has the"
                 f" grid {grid} (Z, Y, X); labels must be on the image's own grid"
             )
-        todo, left = _plan(label_objects(arr), int(min_voxels), bool(exclude_border))
+        todo, left = plan_objects(label_objects(arr), int(min_voxels), bool(exclude_border))
         for row in left:
             skipped.append(_batch_skip(base, row["label"], row["n_voxels"], row["reason"],
                                        row["message"]))  # fmt: skip
@@ -219,51 +200,43 @@ def _batch_skip(task, label, n_voxels, reason: str, message: str) -> dict:
 def label_signals(task, params):
     """Surface and per-channel intensities of one label's cell task (the batch runner's part).
 
-    Returns ``(mesh, {channel index: values}, info)`` like
-    :func:`~napari_usignal3d.workflows.image_analysis.batch_image_signals`.
+    Returns ``(mesh, {channel index: values}, info)`` like the image cells of the batch.
     """
     import json
 
     from napari_usignal3d.atomic_files import json_default
-    from napari_usignal3d.imaging.io import read_image
-    from napari_usignal3d.workflows.image_analysis import _as_channels, _channel_list
+    from napari_usignal3d.imaging.intensity import IntensityOptions
+    from napari_usignal3d.imaging.io import channel_stack, read_image
 
     img = read_image(task.file, voxel_size_um=params.voxel_size_um)
-    stack, vox, _ = _as_channels(img, params.voxel_size_um, task.frame)
+    stack = channel_stack(img, params.voxel_size_um, time_point=task.frame)
+    vox = stack.voxel_size_um
     labels = _task_labels(task)
-    if labels.shape != stack.shape[1:]:
+    if labels.shape != stack.data.shape[1:]:
         raise ValueError(
-            f"the label image has shape {labels.shape} but the image grid is {stack.shape[1:]}"
+            f"the label image has shape {labels.shape} but the image grid is {stack.data.shape[1:]}"
         )
     if params.channel is not None:
-        chans = _channel_list(stack.shape[0], params.channel)
+        chans = selected_channels(stack.n_channels, params.channel)
     else:  # every channel but the one that holds the labels
-        lc = None if task.labels_channel is None else task.labels_channel % stack.shape[0]
-        chans = [c for c in range(stack.shape[0]) if c != lc]
+        lc = None if task.labels_channel is None else task.labels_channel % stack.n_channels
+        chans = [c for c in range(stack.n_channels) if c != lc]
     if not chans:
         raise ValueError(f"{task.file}: no channel left to measure besides the labels channel")
     ob = next((o for o in label_objects(labels) if o.label == task.label), None)
     if ob is None:
         raise ValueError(f"label {task.label} does not occur in the label image")
-    mask_sigma, mesh_options, _ = _surface_split(params.surface_options)
-    common = {
-        "names": [f"c{c}" for c in chans],
-        "voxel_size_um": vox,
-        "mask_sigma_px": mask_sigma,
-        "mesh_options": mesh_options,
-        "intensity_options": {
-            "sampling_radius_um": params.sampling_radius_um,
-            "convention": params.intensity_convention,
-            **params.intensity_options,
-        },
-        "max_level": params.max_level,
-        "laplacian": params.laplacian,
-        "eigensolver": params.method,
-        "cache": None,
-        "parameters": {},
-    }
-    job = _job(ob, stack, labels, chans, _cut_margin(mask_sigma, np.asarray(vox)), common)
-    mesh, _mask, measured, sinfo = _object_surface(job)
+    surface = label_surface_options(params.surface_options, "batch --labels")
+    cut = cut_out(ob, stack.data, labels, chans, cut_margin(surface.mask_sigma_px, vox))
+    mesh, mask, sinfo = object_surface(cut, vox, surface)
+    intensity = IntensityOptions(
+        params.sampling_radius_um, convention=params.intensity_convention,
+        **params.intensity_options,
+    )  # fmt: skip
+    names = {f"c{c}": i for i, c in enumerate(chans)}
+    measured = measure_on_surface(
+        cut.channels, names, mesh, mask, vox, intensity, offset=cut.offset
+    )
     info = {
         "voxel_size_um": list(vox),
         "voxel_size_source": img.voxel_size_source,
@@ -271,7 +244,7 @@ def label_signals(task, params):
         "n_voxels": ob.n_voxels,
         "channels": chans,
         "n_unreached": {c: measured[f"c{c}"].info.n_unreached for c in chans},
-        "surface": json.loads(json.dumps(sinfo["surface"], default=json_default)),
+        "surface": json.loads(json.dumps(sinfo, default=json_default)),
     }
     return mesh, {c: measured[f"c{c}"].values for c in chans}, info
 

@@ -70,8 +70,6 @@ __all__ = [
 
 REPORT_NAME = "report.md"
 
-Progress = Callable[[str], None]
-
 
 # -- configuration --------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -317,12 +315,16 @@ def _corr(x: np.ndarray, y: np.ndarray) -> float:
 # -- runner ---------------------------------------------------------------------------------
 class _Run:
     def __init__(
-        self, output_dir: Path, cfg: ValidationConfig, overwrite: bool, progress: Progress | None
+        self,
+        output_dir: Path,
+        cfg: ValidationConfig,
+        overwrite: bool,
+        log: Callable[[str], None] | None,
     ) -> None:
         self.out = output_dir
         self.cfg = cfg
         self.overwrite = overwrite
-        self.progress = progress
+        self.say = log
         self.t0 = time.perf_counter()
         self.timings: dict[str, float] = {}
         self.files: list[Path] = []
@@ -330,8 +332,8 @@ class _Run:
         self.notes: list[str] = []
 
     def log(self, msg: str) -> None:
-        if self.progress is not None:
-            self.progress(f"[{time.perf_counter() - self.t0:7.1f} s] {msg}")
+        if self.say is not None:
+            self.say(f"[{time.perf_counter() - self.t0:7.1f} s] {msg}")
 
     def timed(self, name: str, t_start: float) -> None:
         self.timings[name] = time.perf_counter() - t_start
@@ -416,7 +418,7 @@ def run_validation(
     *,
     quick: bool = False,
     overwrite: bool = False,
-    progress: Progress | None = None,
+    log: Callable[[str], None] | None = None,
     config: ValidationConfig | None = None,
 ) -> ValidationResult:
     """Run the validation experiments and write figures, tables and ``report.md``.
@@ -430,8 +432,8 @@ def run_validation(
         reproduces the paper's numbers of dots.
     overwrite : bool
         Replace existing report files.
-    progress : callable(str), optional
-        Receives one line per step (e.g. ``print``).
+    log : callable(str), optional
+        Receives one line per step (e.g. ``print``), as ``batch``'s ``log``.
     config : ValidationConfig, optional
         Explicit sizes (overrides ``quick``).
 
@@ -456,7 +458,7 @@ def run_validation(
                 " choose another folder"
             )
     out.mkdir(parents=True, exist_ok=True)
-    run = _Run(out, cfg, overwrite, progress)
+    run = _Run(out, cfg, overwrite, log)
     # One BLAS thread: the products here are small and threads only contend.
     with warnings.catch_warnings(), threadpool_limits(1):
         warnings.simplefilter("ignore", UserWarning)  # resolution notes go into the report
