@@ -10,7 +10,7 @@ ends each case with a summary line: the walls, the idle-machine estimates (``idl
 parent's set-up and checks plus the busiest worker's CPU seconds) and each variant's ratio to
 the first (``x_wall``, ``x_idle_est``; > 1: faster).  A variant is
 ``backend[:wN][:tN][:bN][:winN][:etaN]``: the factorisation backend (``superlu``, ``pardiso``,
-``cholmod``, ``auto``), workers, BLAS threads, Lanczos block size, pairs per window, and the
+``auto``), workers, BLAS threads, Lanczos block size, pairs per window, and the
 partial reorthogonalisation's eta (1e-N; ``eta0``: every older block).
 
 ``python benchmarks/bench_eigensolver.py --start-method spawn [--rounds 2] [cases]`` measures

@@ -4,8 +4,8 @@
 ``cell20k cell100k``): on the stiffness of a blebby cell (20 252 and 100 002 vertices, METIS
 order when pymetis is installed), shifted to the middle of the wanted spectrum (pair 480 of
 961 and 1300 of 2601: the matrix is indefinite, as in every window but the first), every
-installed backend of ``harmonics/eigen/factorisation.py``: the one-off set-up (PARDISO's and
-CHOLMOD's symbolic analysis), the numerical factorisation at a shift, and a solve with 8 and
+installed backend of ``harmonics/eigen/factorisation.py``: the one-off set-up (PARDISO's
+symbolic analysis), the numerical factorisation at a shift, and a solve with 8 and
 with 32 right-hand sides -- with one BLAS/MKL thread, as each worker process runs.  Rounds
 alternate the backends (the machine is shared); every figure is the best of the rounds, with
 the range.  Printed per backend: the seconds, the ratio to SuperLU in the same process

@@ -167,8 +167,9 @@ def test_a_cell_over_the_time_limit_is_stopped_and_the_batch_goes_on(tmp_path):
     assert f"stopped after {limit:g} s" in err["error"]
     assert not (out / "cells" / "in" / "big" / "t0000" / MARKER).exists()
     assert list(res.summary["cell"]) == ["small"]
-    # the stopped cell left no process behind
-    assert not [p for p in _processes() if "napari_usignal3d.workflows.cell_process" in p]
+    # the stopped cell left no process behind (the child's command line names its parent)
+    child = f"napari_usignal3d.child_process {os.getpid()}"
+    assert not [p for p in _processes() if child in p]
     with pytest.raises(ValueError, match="positive number of seconds"):
         _run(small, out, cell_timeout=0)
 

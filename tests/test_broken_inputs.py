@@ -589,7 +589,7 @@ def test_batch_killed_mid_write_resumes_without_trusting_partial_cells(tmp_path)
         f"""
         import contextlib, importlib, os, signal
         import napari_usignal3d as us
-        B = importlib.import_module("napari_usignal3d.workflows.batches")
+        B = importlib.import_module("napari_usignal3d.workflows.batch_cells")
         real = B.atomic_path
         count = []
 

@@ -1,4 +1,4 @@
-"""Factorisation backends of the slicing eigensolver (SuperLU, MKL PARDISO, CHOLMOD) and the
+"""Factorisation backends of the slicing eigensolver (SuperLU, MKL PARDISO) and the
 cheaper partial reorthogonalisation: same inertia, same eigenpairs, whichever runs."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from napari_usignal3d.harmonics.laplacian import cotan_stiffness, lumped_mass
 from napari_usignal3d.synthetic.cell_shapes import bumpy_sphere
 
 BACKENDS = fz.available_backends()
-OPTIONAL = [b for b in ("pardiso", "cholmod") if b in BACKENDS]
+OPTIONAL = [b for b in ("pardiso",) if b in BACKENDS]
 
 
 def _pencil(subdivisions: int):

@@ -11,8 +11,8 @@
                             (METIS when ``pymetis`` is installed, else scipy), ``metis`` or
                             ``scipy``
 ``USIGNAL3D_FACTORISATION`` sparse ``LDL^T`` backend of the eigensolver: ``auto`` (MKL PARDISO
-                            when ``pypardiso`` is installed, else SuperLU), ``pardiso``,
-                            ``superlu`` or ``cholmod`` (``kvxopt``)
+                            when ``pypardiso`` is installed, else SuperLU), ``pardiso`` or
+                            ``superlu``
 ``USIGNAL3D_CACHE``         folder of cached bases (``compute_basis(..., cache=True)``)
 ``XDG_CACHE_HOME``          the user cache folder (``~/.cache``) when ``USIGNAL3D_CACHE`` is unset
 ==========================  ======================================================================

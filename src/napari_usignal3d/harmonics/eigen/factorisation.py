@@ -22,9 +22,6 @@ stiffness already in a fill-reducing order (:mod:`.ordering`):
     ``L D L^T`` with Bunch-Kaufman pivoting inside the supernodes, the inertia in
     ``iparm(22)/(23)``; a factorisation that had to perturb a pivot is not trusted (the shift
     moves instead).  The symbolic analysis is done once per process and reused by every shift.
-``"cholmod"`` (optional: ``pip install kvxopt``)
-    CHOLMOD's simplicial ``L D L^T`` without pivoting (Chen et al. 2008, as shipped in the
-    kvxopt wheels); the inertia from the signs of ``D``.
 
 References
 ----------
@@ -35,9 +32,6 @@ References
 .. [3] O. Schenk and K. Gaertner, "Solving unsymmetric sparse systems of linear equations
    with PARDISO", Future Gener. Comput. Syst. 20(3), 475-487 (2004).
    doi:10.1016/j.future.2003.07.011
-.. [4] Y. Chen, T. A. Davis, W. W. Hager and S. Rajamanickam, "Algorithm 887: CHOLMOD,
-   supernodal sparse Cholesky factorization and update/downdate", ACM Trans. Math. Softw.
-   35(3), 22 (2008). doi:10.1145/1391989.1391995
 """
 
 from __future__ import annotations
@@ -47,7 +41,7 @@ import ctypes.util
 import glob
 import os
 import sys
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -64,8 +58,8 @@ __all__ = [
     "make_backend",
 ]
 
-#: the factorisation backends, fastest first (what ``"auto"`` tries in turn, CHOLMOD excepted)
-BACKENDS = ("pardiso", "superlu", "cholmod")
+#: the factorisation backends, fastest first (what ``"auto"`` tries in turn)
+BACKENDS = ("pardiso", "superlu")
 
 
 class Factorisation(Protocol):
@@ -337,85 +331,6 @@ class PardisoBackend:
                 pass
 
 
-# -- CHOLMOD (kvxopt) -----------------------------------------------------------------------
-
-
-class _CholmodNumeric:
-    def __init__(self, backend: CholmodBackend, F):
-        self.backend, self.F = backend, F
-        d = backend.kv.matrix(1.0, (backend.n, 1))
-        backend.cholmod.solve(F, d, sys=6)  # D x = 1: the signs of D
-        d = np.asarray(d).ravel()
-        self.n_below = int(np.count_nonzero(d < 0))
-        self.n_zero = int(np.count_nonzero(~np.isfinite(d)))
-
-    def solve(self, B: np.ndarray) -> np.ndarray:
-        Bm = self.backend.kv.matrix(np.asfortranarray(B, dtype=np.float64))
-        self.backend.cholmod.solve(self.F, Bm)
-        return np.asfortranarray(np.asarray(Bm))
-
-    def __del__(self):
-        F = getattr(self, "F", None)
-        if F is not None:
-            self.F = None
-            self.backend.idle.append(F)
-
-
-class CholmodBackend:
-    """CHOLMOD's simplicial ``L D L^T`` (no pivoting) from the kvxopt wheels.
-
-    Raises
-    ------
-    ImportError
-        When kvxopt is not installed.
-    """
-
-    name = "cholmod"
-
-    def __init__(self, Wp: sp.csc_matrix, mp: np.ndarray):
-        import kvxopt
-        from kvxopt import cholmod
-
-        # kvxopt's stubs accept no numpy arrays (the extension does, by the buffer protocol)
-        self.kv: Any = kvxopt
-        self.cholmod: Any = cholmod
-        self.n, self.mp = Wp.shape[0], mp
-        L = sp.tril(sp.csc_matrix(Wp), format="coo")
-        self.rows, self.cols = L.row.astype(np.int64), L.col.astype(np.int64)
-        self.wdata = L.data.copy()
-        self.diag = np.flatnonzero(self.rows == self.cols)
-        if len(self.diag) != self.n:
-            raise ValueError("the stiffness has an empty diagonal entry: use 'superlu'")
-        self.idle: list = []
-
-    def _matrix(self, sigma: float):
-        data = self.wdata.copy()
-        data[self.diag] -= sigma * self.mp[self.rows[self.diag]]
-        return self.kv.spmatrix(data, self.rows, self.cols, (self.n, self.n))
-
-    def factor(self, sigma: float) -> _CholmodNumeric | None:
-        """The factorisation at ``sigma``, or None for a zero pivot."""
-        Km = self._matrix(sigma)
-        opts = self.cholmod.options
-        saved = dict(opts)
-        opts.update(supernodal=0, postorder=False)  # simplicial LDL^T, the given order
-        try:
-            if self.idle:
-                F = self.idle.pop()
-            else:
-                F = self.cholmod.symbolic(Km, p=self.kv.matrix(np.arange(self.n)), uplo="L")
-            try:
-                self.cholmod.numeric(Km, F)
-            except ArithmeticError:
-                self.idle.append(F)
-                return None
-        finally:
-            opts.clear()
-            opts.update(saved)
-        num = _CholmodNumeric(self, F)
-        return num if num.n_zero == 0 else None
-
-
 # -- selection and the factorisation itself --------------------------------------------------
 
 
@@ -425,12 +340,6 @@ def available_backends() -> tuple[str, ...]:
     if _mkl() is not None:
         out.append("pardiso")
     out.append("superlu")
-    try:
-        import kvxopt.cholmod  # noqa: F401
-
-        out.append("cholmod")
-    except ImportError:
-        pass
     return tuple(out)
 
 
@@ -451,10 +360,9 @@ def resolve_backend(name: str) -> str:
             f" got {name!r}"
         )
     if name not in available_backends():
-        pkg = {"pardiso": "pypardiso", "cholmod": "kvxopt"}[name]
         raise ValueError(
-            f"the {name!r} factorisation needs the optional package {pkg}"
-            f" (pip install {pkg}); or use 'superlu'"
+            "the 'pardiso' factorisation needs the optional package pypardiso"
+            " (pip install pypardiso); or use 'superlu'"
         )
     return name
 
@@ -464,8 +372,6 @@ def make_backend(name: str, Wp: sp.csc_matrix, mp: np.ndarray, *, ordered: bool 
     good fill-reducing order, which PARDISO then keeps instead of running its own METIS)."""
     if name == "pardiso":
         return PardisoBackend(Wp, mp, user_order=ordered)
-    if name == "cholmod":
-        return CholmodBackend(Wp, mp)
     return SuperLUBackend(Wp, mp)
 
 
@@ -479,7 +385,7 @@ class ShiftFactor:
     mp : (N,) float
         Diagonal of the mass matrix in the same order.
     sigma : float
-        The shift; moved by ~1e-7 relative when an exactly zero (SuperLU, CHOLMOD) or a tiny,
+        The shift; moved by ~1e-7 relative when an exactly zero (SuperLU) or a tiny,
         perturbed (PARDISO) pivot would leave the inertia unproven.
     backend : backend object, optional
         From :func:`make_backend` (it may hold a symbolic analysis shared by every shift);

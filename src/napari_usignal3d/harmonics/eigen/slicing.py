@@ -138,7 +138,7 @@ def slice_spectrum(
     stop : callable() -> bool, optional
         The cancel hook: polled while the workers run; True stops them within ~50 ms and
         raises :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled`.
-    factorisation : {"auto", "pardiso", "superlu", "cholmod"}
+    factorisation : {"auto", "pardiso", "superlu"}
         The sparse ``LDL^T`` backend (:mod:`.factorisation`; ``"auto"``: PARDISO where MKL
         is installed, else SuperLU).
 

@@ -190,7 +190,7 @@ def solve_eigenpairs(
         freed; a solve in this thread stops at its next Lanczos step -- and
         :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled` is raised.  ``"dense"``
         and ``"eigsh"`` check it only before and after their single LAPACK/ARPACK call.
-    factorisation : {"auto", "pardiso", "superlu", "cholmod"}, optional
+    factorisation : {"auto", "pardiso", "superlu"}, optional
         The sparse ``LDL^T`` backend of ``"slicing"``
         (:mod:`~napari_usignal3d.harmonics.eigen.factorisation`).  ``None``:
         ``USIGNAL3D_FACTORISATION``, else ``"auto"``: MKL PARDISO where ``pypardiso`` is
