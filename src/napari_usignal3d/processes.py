@@ -37,7 +37,6 @@ import hashlib
 import multiprocessing
 import multiprocessing.connection
 import os
-import re
 import sys
 import threading
 import time
@@ -706,8 +705,9 @@ def dask_client(client) -> Iterator[Any]:
 
 
 def _task_key(run: str, name: str) -> str:
-    safe = re.sub(r"[^A-Za-z0-9._+-]+", "_", name).strip("._") or "_"
-    return f"usignal3d-{run}-{safe}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+    """A Dask key unique per run (a shared client may still hold old ones) that names the
+    job (``name``: a cell key, ``label7``)."""
+    return f"usignal3d-{run}-{name}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
 
 
 def _run_dask(client, fn, jobs, on_done, key, cancel) -> list:

@@ -140,7 +140,7 @@ class Spectrum:
     @property
     def fwhm(self) -> float:
         """Full width at half maximum of the density around its peak, in levels (interpolated)."""
-        return _fwhm(self.density)
+        return fwhm(self.density)
 
     @property
     def auc(self) -> float:
@@ -201,7 +201,8 @@ def median_level(density: np.ndarray):
     return out if np.ndim(density) > 1 else int(out[0])
 
 
-def _fwhm(d: np.ndarray) -> float:
+def fwhm(d: np.ndarray) -> float:
+    """Full width at half maximum of a density over levels around its peak (interpolated)."""
     if d.max() <= 0:
         return 0.0
     p = int(np.argmax(d))

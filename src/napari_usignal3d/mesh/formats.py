@@ -114,7 +114,7 @@ class _Element:
     properties: list[_Property] = field(default_factory=list)
 
 
-def _ply_header(raw: bytes) -> tuple[str, list[_Element], list[str], int]:
+def ply_header(raw: bytes) -> tuple[str, list[_Element], list[str], int]:
     """Parse the header: (format, elements, comments, offset of the data)."""
     if not raw.startswith(b"ply"):
         raise FormatError("not a PLY file (it does not start with 'ply')")
@@ -320,7 +320,7 @@ def read_ply(path: str | os.PathLike) -> RawMesh:
         For a truncated or malformed file, saying what is wrong.
     """
     raw = Path(path).read_bytes()
-    fmt, elements, comments, start = _ply_header(raw)
+    fmt, elements, comments, start = ply_header(raw)
     order = _FORMATS[fmt]
     body = raw[start:]
     if order is None:

@@ -109,7 +109,7 @@ def file_axis_order(path: str | os.PathLike) -> str | None:
         try:
             with open(path, "rb") as fh:
                 raw = fh.read(formats.MAX_HEADER_BYTES)
-            _, _, comments, _ = formats._ply_header(raw)
+            _, _, comments, _ = formats.ply_header(raw)
         except (OSError, formats.FormatError):
             return None
         return _marker_in(path, ext, comments)

@@ -25,7 +25,7 @@ from napari_usignal3d.mesh.container import Mesh
 from napari_usignal3d.mesh.geometry import face_areas
 from napari_usignal3d.mesh.topology import (
     MeshReport,
-    _nonmanifold_vertices,
+    nonmanifold_vertices,
     check_mesh,
     largest_component_faces,
     orient_consistently,
@@ -395,7 +395,7 @@ def _rejoin_split_vertices(st: _State) -> int:
     if n_groups == len(st.v):
         return 0
     f = group[st.f]
-    bad = set(_nonmanifold_vertices(f, n_groups).tolist())
+    bad = set(nonmanifold_vertices(f, n_groups).tolist())
     keys = _edge_keys(_half_edges(f), n_groups)
     _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
     bad |= set(f.T.ravel()[counts[inv] > 2].tolist()) if len(f) else set()

@@ -441,7 +441,7 @@ class MeshReport:
         return "\n".join(lines)
 
 
-def _nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+def nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """Vertices whose incident faces do not form a single fan (count of fans > 1)."""
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
@@ -630,7 +630,7 @@ def _edge_checks(vf: np.ndarray, good: np.ndarray, problems: _Problems):
         n_nm_edges,
         f"{n_nm_edges} non-manifold edges (shared by more than two faces)",
     )
-    n_nm_vertices = len(_nonmanifold_vertices(good, n)) if len(good) else 0
+    n_nm_vertices = len(nonmanifold_vertices(good, n)) if len(good) else 0
     problems.add(
         ProblemCode.NON_MANIFOLD_VERTICES,
         n_nm_vertices,

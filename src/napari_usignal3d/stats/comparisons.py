@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from napari_usignal3d.stats.tables import SUMMARY_METRICS, _stats, curve_summaries, spectra_matrix
+from napari_usignal3d.stats.tables import SUMMARY_METRICS, scipy_stats, curve_summaries, spectra_matrix
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -101,7 +101,7 @@ def ks_mean_curves(mean_a: npt.ArrayLike, mean_b: npt.ArrayLike) -> Any:
     prefer :func:`permutation_test` on per-cell numbers.  Returns scipy's result
     (``statistic``, ``pvalue``).
     """
-    return _stats().ks_2samp(
+    return scipy_stats().ks_2samp(
         np.asarray(mean_a, float), np.asarray(mean_b, float), alternative="two-sided"
     )
 
@@ -272,7 +272,7 @@ def compare_groups(
     for i, k in enumerate(metrics):
         x, y = per_cell.loc[ma, k].to_numpy(), per_cell.loc[mb, k].to_numpy()
         _, p = permutation_test(x, y, n_permutations=n_permutations, seed=seed + i)
-        mw = _stats().mannwhitneyu(x, y, alternative="two-sided").pvalue
+        mw = scipy_stats().mannwhitneyu(x, y, alternative="two-sided").pvalue
         rows.append(
             {
                 "metric": k,
@@ -455,8 +455,8 @@ def paired_comparison(
     shift = med_a - med_b
     d = shift.astype(float)
     nz = d[d != 0]
-    p_w = float(_stats().wilcoxon(nz).pvalue) if len(nz) > 0 else 1.0
-    p_sign = float(_stats().binomtest(int((nz > 0).sum()), len(nz)).pvalue) if len(nz) else 1.0
+    p_w = float(scipy_stats().wilcoxon(nz).pvalue) if len(nz) > 0 else 1.0
+    p_sign = float(scipy_stats().binomtest(int((nz > 0).sum()), len(nz)).pvalue) if len(nz) else 1.0
     sd = d.std(ddof=1) if len(d) > 1 else 0.0
     if sd > 0:
         dz = float(d.mean() / sd)

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from napari_usignal3d.harmonics.spectra import _fwhm, median_level
+from napari_usignal3d.harmonics.spectra import fwhm, median_level
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -33,8 +33,8 @@ __all__ = [
 ]
 
 
-def _stats():
-    # scipy.stats costs ~1 s to import; only the tests that need it pay
+def scipy_stats():
+    """``scipy.stats``, imported when first needed (~1 s: only the tests that need it pay)."""
     from scipy import stats
 
     return stats
@@ -82,7 +82,8 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def _check_table(spectra, value: str) -> None:
+def check_table(spectra, value: str) -> None:
+    """A ValueError unless ``spectra`` has the :data:`KEY` columns, ``level`` and ``value``."""
     need = set(KEY) | {"level", value}
     missing = sorted(need - set(spectra.columns))
     if missing:
@@ -94,7 +95,8 @@ def _check_table(spectra, value: str) -> None:
         raise ValueError("the spectra table is empty")
 
 
-def _select(spectra, *, channel=None, time=None, conditions=None):
+def select_rows(spectra, *, channel=None, time=None, conditions=None):
+    """The rows of one channel (the only one, if not given), time point and conditions."""
     df = spectra.copy()
     for c in ("cell", "condition", "channel"):
         df[c] = df[c].astype(str)
@@ -151,8 +153,8 @@ def spectra_matrix(
     levels : (L+1,) int array
     X : (n, L+1) float array
     """
-    _check_table(spectra, value)
-    df = _select(spectra, channel=channel, time=time, conditions=conditions)
+    check_table(spectra, value)
+    df = select_rows(spectra, channel=channel, time=time, conditions=conditions)
     if len(df) == 0:
         raise ValueError("no spectra left after selecting channel/time/conditions")
     wide = df.pivot_table(index=KEY, columns="level", values=value, aggfunc="mean")
@@ -176,7 +178,7 @@ def spectra_matrix(
 
 
 def _fwhm_rows(d: np.ndarray) -> np.ndarray:
-    return np.array([_fwhm(r) for r in d])
+    return np.array([fwhm(r) for r in d])
 
 
 def curve_summaries(levels: np.ndarray, energy: np.ndarray) -> dict[str, np.ndarray]:

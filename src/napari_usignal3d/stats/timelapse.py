@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from napari_usignal3d.stats.tables import _check_table, _select, curve_summaries, spectra_matrix
+from napari_usignal3d.stats.tables import check_table, select_rows, curve_summaries, spectra_matrix
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -43,8 +43,8 @@ def spectrogram(
     value: str = "density",
 ) -> Spectrogram:
     """Level x time map of one cell (default: the cell with the most time points)."""
-    _check_table(spectra, value)
-    df = _select(spectra, channel=channel)
+    check_table(spectra, value)
+    df = select_rows(spectra, channel=channel)
     if condition is not None:
         df = df[df["condition"] == str(condition)]
     if cell is None:

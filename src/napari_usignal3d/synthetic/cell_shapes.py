@@ -105,7 +105,7 @@ def _hull_faces(directions: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(f)
 
 
-def _farthest_points(x: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+def farthest_points(x: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     """Indices of ``n`` rows of ``x`` chosen by Euclidean farthest-point sampling."""
     cols = [np.ascontiguousarray(x[:, k]) for k in range(x.shape[1])]
     chosen = np.empty(n, dtype=np.int64)
@@ -264,7 +264,7 @@ def radial_mesh(
     else:
         cand = fibonacci_sphere(int(oversample) * n)
         pts = radii(cand)[:, None] * cand
-        d = cand[_farthest_points(pts, n)]
+        d = cand[farthest_points(pts, n)]
     f = _hull_faces(d)
     for _ in range(int(relax_iterations)):
         x = radii(d)[:, None] * d

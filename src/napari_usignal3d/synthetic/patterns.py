@@ -158,9 +158,9 @@ def farthest_point_seeds(
     rng = np.random.default_rng(seed)
     first = int(rng.choice(m.n_vertices, p=a / a.sum()))
     if distance == "euclidean":
-        from napari_usignal3d.synthetic.cell_shapes import _farthest_points
+        from napari_usignal3d.synthetic.cell_shapes import farthest_points
 
-        return _farthest_points(m.vertices, k, start=first)
+        return farthest_points(m.vertices, k, start=first)
     seeds = np.empty(k, dtype=np.int64)
     seeds[0] = first
     mind = dist.from_vertex(first)
