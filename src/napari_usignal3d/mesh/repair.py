@@ -25,9 +25,9 @@ from napari_usignal3d.mesh.container import Mesh
 from napari_usignal3d.mesh.geometry import face_areas
 from napari_usignal3d.mesh.topology import (
     MeshReport,
-    nonmanifold_vertices,
     check_mesh,
     largest_component_faces,
+    nonmanifold_vertices,
     orient_consistently,
     orient_outward,
     remove_unused_vertices,

@@ -12,7 +12,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from napari_usignal3d.stats.tables import SUMMARY_METRICS, scipy_stats, curve_summaries, spectra_matrix
+from napari_usignal3d.stats.tables import (
+    SUMMARY_METRICS,
+    curve_summaries,
+    scipy_stats,
+    spectra_matrix,
+)
 
 if TYPE_CHECKING:
     import pandas as pd

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from napari_usignal3d.stats.tables import check_table, select_rows, curve_summaries, spectra_matrix
+from napari_usignal3d.stats.tables import check_table, curve_summaries, select_rows, spectra_matrix
 
 if TYPE_CHECKING:
     import pandas as pd
