@@ -1,19 +1,31 @@
-"""Many cells in one image: ``us.analyze_labels`` against a serial loop over one object at a time.
+"""Many cells in one image: ``us.analyze_labels`` against a serial loop, before and after.
 
-Issue 16's target: 20 nuclei of ~9k vertices each at max level 15, in one call, at most 20 s
-wall on the project's 2-core machine, with peak memory at most 2 GB above the image.  The
-field is :func:`napari_usignal3d.synthetic.sample_data.nuclei_field` (20 nuclei, 10 across the
-image border, 4 pressed against each other).  The baseline, run in the same process, is the
-single-object path for every label on the whole image::
+The field is :func:`napari_usignal3d.synthetic.sample_data.nuclei_field` (20 nuclei of ~9k
+vertices, 10 across the image border, 4 pressed against each other), at max level 15.  The
+baseline, run in the same process, is the single-object path for every label on the whole
+image::
 
     surface_from_image(image, mode="mask", mask=labels, label=k) + measure_intensity (both
     channels) + compute_basis + spectrum
 
-Memory is the peak resident set of this process plus its child processes (Dask workers,
-eigensolver workers), sampled every 50 ms, minus what the process held before the run.
+"before" is the code of an earlier commit (default ``39d8fe7``), taken with ``git archive``
+into a temporary folder and run by this same script in a subprocess (the same measurements,
+the same field), right after the runs of this checkout ("after").
 
-    python benchmarks/bench_labels.py                 # the issue's size
-    python benchmarks/bench_labels.py --nuclei 8 --workers 2,1   # smaller, two runs
+Each run records its wall seconds, its CPU seconds (this process and every child process:
+worker processes, Dask nannies and workers) and an idle-machine estimate of its wall time
+(``idle_est_s``: this process's CPU seconds plus the busiest child's), which is what the wall
+time would be on a quiet machine with a core per worker -- the figure to read on a shared,
+loaded machine.  Peak memory is the resident set of the process and its children, sampled
+every 50 ms, above what the process held before the run.
+
+Printed: the figures of every run, and the targets (quiet 2-core machine): 20 nuclei in
+<= 10 s, ``analyze_labels`` / serial loop <= 0.45, ``workers=2`` never slower than one worker
+-- each as wall and as idle estimate, before and after.
+
+    python benchmarks/bench_labels.py                 # the issue's size, before and after
+    python benchmarks/bench_labels.py --nuclei 8      # smaller
+    python benchmarks/bench_labels.py --before none   # this checkout only
     python benchmarks/bench_labels.py --scaling       # two labels in the field and in 4x the field
 """
 
@@ -22,19 +34,26 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
 import napari_usignal3d as us
 from napari_usignal3d.synthetic.sample_data import nuclei_field
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 class PeakRSS:
     """Peak resident memory (bytes) of this process and its children while active, and the
-    CPU seconds they used (children sampled until they end)."""
+    CPU seconds they used (every descendant sampled until it ends; the reaped ones also
+    through ``RUSAGE_CHILDREN``)."""
 
     def __init__(self, every_s: float = 0.05) -> None:
         import psutil
@@ -56,10 +75,25 @@ class PeakRSS:
                 pass
         return total
 
+    @staticmethod
+    def _reaped() -> float:
+        import resource
+
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
     @property
-    def cpu_s(self) -> float:
+    def own_cpu_s(self) -> float:
         t = self.proc.cpu_times()
-        return t.user + t.system - self.cpu0 + sum(self.child_cpu.values())
+        return t.user + t.system - self.cpu0
+
+    @property
+    def children_cpu_s(self) -> float:
+        return max(sum(self.child_cpu.values()), self._reaped() - self.reaped0)
+
+    @property
+    def busiest_child_cpu_s(self) -> float:
+        return max(self.child_cpu.values(), default=0.0)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -69,6 +103,7 @@ class PeakRSS:
     def __enter__(self):
         t = self.proc.cpu_times()
         self.cpu0 = t.user + t.system
+        self.reaped0 = self._reaped()
         self.before = self._total()
         self.child_cpu.clear()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -90,34 +125,131 @@ def serial_loop(image, labels, vox, max_level: int) -> dict:
         out[int(k)] = {
             f"c{c}": us.spectrum(
                 basis, us.measure_intensity(image[c], surf.mesh, surf.mask, voxel_size_um=vox)
-            )
+            ).density
             for c in range(image.shape[0])
         }
-        out[int(k)]["n_vertices"] = surf.mesh.n_vertices
     return out
 
 
-def _measured(figures: dict, name: str, fn):
-    """Run ``fn()``; record its wall and CPU seconds and peak memory under ``name``."""
+def _measured(fn) -> tuple[object, dict]:
+    """Run ``fn()``; its wall and CPU seconds, idle-machine estimate and peak memory."""
     with PeakRSS() as mem:
         t = time.perf_counter()
         out = fn()
         wall = time.perf_counter() - t
-    figures[name] = {
+    return out, {
         "wall_s": round(wall, 2),
-        "cpu_s": round(mem.cpu_s, 1),
+        "cpu_s": round(mem.own_cpu_s + mem.children_cpu_s, 1),
+        "idle_est_s": round(mem.own_cpu_s + mem.busiest_child_cpu_s, 1),
         "peak_above_start_GB": round((mem.peak - mem.before) / 1e9, 3),
         "load_1min_after": round(os.getloadavg()[0], 2),
     }
+
+
+def _field(n: int):
+    return nuclei_field(
+        shape=(60, 290, 290),
+        voxel_size_um=(0.3, 0.18, 0.18),
+        radius_um=(4.4, 5.4),
+        n_nuclei=n,
+        n_border=min(10, n // 2),
+        n_touching=min(4, n - min(10, n // 2)),
+    )
+
+
+def runs(n: int, max_level: int, workers: list[str], baseline: bool) -> dict:
+    """Every run of this checkout (or of the one on ``PYTHONPATH``): figures and densities."""
+    image, labels, vox = _field(n)
+    warnings.simplefilter("ignore", us.USignal3DWarning)
+    out: dict = {"figures": {}, "densities": {}}
+    for w in workers:
+        res, fig = _measured(
+            lambda w=w: us.analyze_labels(
+                image, labels, voxel_size_um=vox, max_level=max_level,
+                workers=None if w == "default" else int(w),
+            )
+        )  # fmt: skip
+        fig["workers_used"] = res.info["workers"]
+        fig["mean_vertices"] = round(float(res.table["n_vertices"].mean()))
+        stages = [c for c in ("mesh_s", "intensity_s", "basis_s") if c in res.table]
+        fig["mean_stage_s"] = {c: round(float(res.table[c].mean()), 3) for c in stages}
+        out["figures"][f"analyze_labels_workers_{w}"] = fig
+        out["densities"][f"workers_{w}"] = {
+            str(k): {c: s.density.tolist() for c, s in r.spectra.items()}
+            for k, r in res.results.items()
+        }
+    if baseline:
+        dens, fig = _measured(lambda: serial_loop(image, labels, vox, max_level))
+        out["figures"]["serial_loop"] = fig
+        out["densities"]["serial_loop"] = {
+            str(k): {c: d.tolist() for c, d in v.items()} for k, v in dens.items()
+        }
     return out
 
 
-def field_scaling(image, labels, vox, max_level: int, keep=(15, 16)) -> dict:
+def _before(commit: str, args) -> dict | None:
+    """The runs of ``commit`` (its ``src`` from ``git archive``) in a subprocess."""
+    if commit == "none":
+        return None
+    with tempfile.TemporaryDirectory(prefix="usignal3d-before-") as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(REPO), "archive", commit, "src"], capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        env = {**os.environ, "PYTHONPATH": str(Path(tmp) / "src")}
+        cmd = [sys.executable, __file__, "--child", "--nuclei", str(args.nuclei)]
+        cmd += ["--max-level", str(args.max_level), "--workers", args.workers]
+        cmd += [] if args.no_baseline else ["--with-baseline"]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, start_new_session=True)
+        try:
+            stdout, _ = proc.communicate(timeout=3600)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, 9)
+                proc.communicate()
+        if proc.returncode != 0:
+            raise RuntimeError(f"the run of {commit} failed ({proc.returncode})")
+        return json.loads(stdout.decode().strip().splitlines()[-1])
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if not a or not b else round(a / b, 2)
+
+
+def targets(fig: dict, workers: list[str]) -> dict:
+    """The three targets of a set of runs, as wall and as idle estimate."""
+    out: dict = {}
+    two = fig.get("analyze_labels_workers_2")
+    one = fig.get("analyze_labels_workers_1")
+    loop = fig.get("serial_loop")
+    for key in ("wall_s", "idle_est_s"):
+        t: dict = {}
+        if two:
+            t["workers_2_s"] = two[key]
+            t["within_10s"] = two[key] <= 10.0
+        if two and loop:
+            t["workers_2_over_serial_loop"] = _ratio(two[key], loop[key])
+            t["within_0.45"] = t["workers_2_over_serial_loop"] <= 0.45
+        if two and one:
+            t["workers_2_over_workers_1"] = _ratio(two[key], one[key])
+            t["workers_2_not_slower"] = two[key] <= one[key]
+        out[key] = t
+    return out
+
+
+def _max_diff(a: dict, b: dict) -> float:
+    return max(
+        float(np.abs(np.asarray(a[k][c]) - np.asarray(b[k][c])).max()) for k in a for c in a[k]
+    )
+
+
+def field_scaling(max_level: int, keep=(15, 16)) -> dict:
     """Seconds for the same labels in the field and in a field padded to 4x its area.
 
     The cut-out keeps the cost of a label independent of the field; the single-object path on
     the whole image grows with it.
     """
+    image, labels, vox = _field(20)
     sub = np.where(np.isin(labels, keep), labels, 0)
     pad = ((0, 0), (0, image.shape[2]), (0, image.shape[3]))
     big_img, big_lab = np.pad(image, ((0, 0), *pad)), np.pad(sub, pad)
@@ -129,12 +261,10 @@ def field_scaling(image, labels, vox, max_level: int, keep=(15, 16)) -> dict:
         t = time.perf_counter()
         serial_loop(img, lab, vox, max_level)
         out[f"serial_loop_{name}_s"] = round(time.perf_counter() - t, 2)
-    out["analyze_labels_x4_ratio"] = round(
-        out["analyze_labels_field_x4_s"] / out["analyze_labels_field_s"], 2
+    out["analyze_labels_x4_ratio"] = _ratio(
+        out["analyze_labels_field_x4_s"], out["analyze_labels_field_s"]
     )
-    out["serial_loop_x4_ratio"] = round(
-        out["serial_loop_field_x4_s"] / out["serial_loop_field_s"], 2
-    )
+    out["serial_loop_x4_ratio"] = _ratio(out["serial_loop_field_x4_s"], out["serial_loop_field_s"])
     return out
 
 
@@ -147,70 +277,55 @@ def main() -> None:
         default="2,1,default",
         help="comma-separated worker counts of analyze_labels runs ('default': workers=None)",
     )
+    ap.add_argument("--before", default="39d8fe7", help="commit of 'before' (none: skip it)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the serial loop")
-    ap.add_argument(
-        "--scaling", action="store_true", help="only the field-size scaling of two labels"
-    )
+    ap.add_argument("--scaling", action="store_true", help="only the field-size scaling")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--with-baseline", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    n_border = min(10, args.nuclei // 2)
-    n_touch = min(4, args.nuclei - n_border)
-    image, labels, vox = nuclei_field(
-        shape=(60, 290, 290),
-        voxel_size_um=(0.3, 0.18, 0.18),
-        radius_um=(4.4, 5.4),
-        n_nuclei=args.nuclei,
-        n_border=n_border,
-        n_touching=n_touch,
-    )
-    warnings.simplefilter("ignore", us.USignal3DWarning)
+    workers = args.workers.split(",")
+    if args.child:  # a run of the 'before' code: one JSON line
+        print(json.dumps(runs(args.nuclei, args.max_level, workers, args.with_baseline)))
+        return
     if args.scaling:
         load = round(os.getloadavg()[0], 2)
-        scaling = field_scaling(image, labels, vox, args.max_level)
+        scaling = field_scaling(args.max_level)
         print(json.dumps({"load_1min_before": load, **scaling}, indent=1))
         return
-    figures: dict = {
+    report: dict = {
         "nuclei": args.nuclei,
         "max_level": args.max_level,
-        "image_shape": list(image.shape),
-        "image_and_labels_GB": round((image.nbytes + labels.nbytes) / 1e9, 3),
         "cores": len(os.sched_getaffinity(0)),
         "load_1min_before": round(os.getloadavg()[0], 2),
     }
-    runs = {}
-    for w in args.workers.split(","):
-        workers = None if w == "default" else int(w)
-        runs[w] = _measured(
-            figures,
-            f"analyze_labels_workers_{w}",
-            lambda workers=workers: us.analyze_labels(
-                image, labels, voxel_size_um=vox, max_level=args.max_level, workers=workers
-            ),
+    after = runs(args.nuclei, args.max_level, workers, not args.no_baseline)
+    before = _before(args.before, args)
+    report["after"] = after["figures"]
+    report["after_targets"] = targets(after["figures"], workers)
+    ref = after["densities"].get("serial_loop")
+    if ref is not None:
+        report["after_max_density_diff_vs_serial_loop"] = max(
+            _max_diff(d, ref) for k, d in after["densities"].items() if k != "serial_loop"
         )
-        figures[f"analyze_labels_workers_{w}"]["workers_used"] = runs[w].info["workers"]
-    res = next(iter(runs.values()))
-    figures["n_analysed"] = len(res)
-    figures["n_skipped"] = len(res.skipped)
-    figures["mean_vertices"] = round(float(res.table["n_vertices"].mean()))
-    if not args.no_baseline:
-        base = _measured(
-            figures, "serial_loop", lambda: serial_loop(image, labels, vox, args.max_level)
+    if before is not None:
+        report["before_commit"] = args.before
+        report["before"] = before["figures"]
+        report["before_targets"] = targets(before["figures"], workers)
+        report["after_over_before"] = {
+            name: {
+                key: _ratio(fig[key], before["figures"][name][key])
+                for key in ("wall_s", "cpu_s", "idle_est_s")
+            }
+            for name, fig in after["figures"].items()
+            if name in before["figures"]
+        }
+        report["max_density_diff_after_vs_before"] = max(
+            _max_diff(after["densities"][k], before["densities"][k])
+            for k in after["densities"]
+            if k in before["densities"]
         )
-        ref = figures["serial_loop"]
-        for w, r in runs.items():
-            fig = figures[f"analyze_labels_workers_{w}"]
-            fig["wall_ratio_to_serial_loop"] = round(fig["wall_s"] / ref["wall_s"], 2)
-            fig["cpu_ratio_to_serial_loop"] = round(fig["cpu_s"] / ref["cpu_s"], 2)
-            fig["max_density_diff_vs_serial_loop"] = max(
-                float(np.abs(s.density - base[k][name].density).max())
-                for k, one in r.results.items()
-                for name, s in one.spectra.items()
-            )
-    figures["within_20s_and_2GB"] = {
-        w: figures[f"analyze_labels_workers_{w}"]["wall_s"] <= 20.0
-        and figures[f"analyze_labels_workers_{w}"]["peak_above_start_GB"] <= 2.0
-        for w in runs
-    }
-    print(json.dumps(figures, indent=1))
+    report["load_1min_after"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(report, indent=1))
 
 
 if __name__ == "__main__":

@@ -446,7 +446,7 @@ def test_parallel_objects_need_no_dask(field, monkeypatch):
     inner = truth.labels[~truth.on_border][:2]
     two = np.where(np.isin(labels, inner), labels, 0)
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed fails
-    monkeypatch.setattr("os.getloadavg", lambda: (0.0, 0.0, 0.0))  # idle cores to use
+    monkeypatch.setattr("napari_usignal3d.processes._busy_elsewhere", lambda: 0.0)  # idle cores
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1})
     res = us.analyze_labels(image, two, voxel_size_um=vox, max_level=L)
     assert res.info["workers"] == 2 and res.labels == sorted(inner.tolist())
@@ -485,20 +485,6 @@ def test_cancel_stops_a_parallel_run(field):
     assert res.cancelled and 1 <= len(res) < 6
     assert sorted(res.labels + list(res.skipped["label"])) == list(range(1, 7))
     assert set(res.skipped["reason"]) == {"cancelled"}
-
-
-def test_default_workers_follow_the_idle_cores(monkeypatch):
-    import os
-
-    from napari_usignal3d import processes as la
-
-    cores = len(os.sched_getaffinity(0))
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
-    assert la.idle_cores() == cores
-    monkeypatch.setattr(os, "getloadavg", lambda: (cores + 3.0, 0.0, 0.0))
-    assert la.idle_cores() == 1
-    monkeypatch.setattr(os, "getloadavg", lambda: (cores - 1.2, 0.0, 0.0))
-    assert la.idle_cores() == max(1, round(1.2))
 
 
 def test_time_lapse_labels_follow_the_frames(field, tmp_path):

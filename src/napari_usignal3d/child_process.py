@@ -142,7 +142,10 @@ def _spawned_main(parent: str) -> int:  # pragma: no cover - runs in the child
     os.dup2(2, 1)
     sys.stdout = sys.stderr
     _end_with_parent(int(parent))
-    target, args = pickle.load(sys.stdin.buffer)  # our own pipe from the parent
+    # our own pipe from the parent: its module search path first (as multiprocessing's spawn
+    # does), so that the target's module imports here as it did there
+    sys.path[:] = pickle.load(sys.stdin.buffer)
+    target, args = pickle.load(sys.stdin.buffer)
     return _body(target, args, out)
 
 
@@ -200,6 +203,7 @@ class ChildProcess:
             stdin = self._proc.stdin
             assert stdin is not None and self._proc.stdout is not None
             try:
+                pickle.dump(list(sys.path), stdin, protocol=pickle.HIGHEST_PROTOCOL)
                 pickle.dump((self.target, self.args), stdin, protocol=pickle.HIGHEST_PROTOCOL)
                 stdin.close()
             except BrokenPipeError:  # it died at once: wait() says how

@@ -91,17 +91,38 @@ def usable_cores() -> int:
 
 
 def idle_cores() -> int:
-    """Cores not busy with other work: :func:`usable_cores` minus the 1-minute load, >= 1.
+    """Cores not busy with other work: :func:`usable_cores` minus the other work, >= 1.
 
-    On a machine whose cores are already saturated, worker processes only contend with that
-    load, so the default parallel runs use what is idle (1: this process).
+    The other work is what runs now besides this thread (Linux: the runnable tasks of
+    ``/proc/loadavg``, the median of a few samples over ~40 ms), else the 1-minute load
+    average (which also counts this process's own recent work).  On a machine whose cores
+    are already saturated, worker processes only contend with that load, so the default
+    parallel runs use what is idle (1: this process).
     """
     cores = usable_cores()
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):  # pragma: no cover - Windows
+    busy = _busy_elsewhere()
+    if busy is None:  # pragma: no cover - Windows
         return cores
-    return max(1, min(cores, int(round(cores - load))))
+    return max(1, min(cores, int(round(cores - busy))))
+
+
+def _busy_elsewhere() -> float | None:
+    """Tasks running or runnable now other than this thread (None: unknown)."""
+    samples = []
+    for i in range(5):
+        try:
+            with open("/proc/loadavg", encoding="ascii") as fh:
+                samples.append(int(fh.read().split()[3].split("/")[0]) - 1)
+        except (OSError, ValueError, IndexError):
+            break
+        if i < 4:
+            time.sleep(0.01)
+    if samples:
+        return float(np.median(samples))
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):  # pragma: no cover - Windows
+        return None
 
 
 def check_workers(workers) -> int | None:
