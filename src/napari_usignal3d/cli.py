@@ -272,7 +272,8 @@ def _add_batch(sub) -> None:
     p.add_argument(
         "--workers",
         type=_cluster_size,
-        help="local worker processes (default or 0: one per core; 1 = serial, no Dask)",
+        help="worker processes on this machine (default or 0: one per core; 1: one cell after"
+        " another in this process); Dask only with --scheduler",
     )
     p.add_argument(
         "--cell-timeout",

@@ -12,11 +12,8 @@ Two conventions (``convention=``):
   outside the cell are set to 0, and every vertex gets the mean of the voxels above 0 within
   ``round(sampling_radius_um / pixel size)`` whole pixels.
 
-Both normalise to a mean of 1 over the vertices.  They agree where the cytosol is dark (the
-synthetic sample cell: per-vertex correlation 1.000, peak and median level 1 under both); where
-it is bright the paper's convention removes it and u-signal3D's keeps it: on the real oil
-droplet of the napari-stress sample data (1.98 um pixels, radius 2 um, 5 time points) the
-correlation was 0.29-0.42 and the median level 5-6 (paper) against 3-5 (u-signal3d).
+Both normalise to a mean of 1 over the vertices.  They agree where the cytosol is dark; where
+it is bright the paper's convention removes it and u-signal3D's keeps it.
 
 References
 ----------
@@ -228,9 +225,8 @@ def measure_intensity(
     (z planes ``floor(nz dz / dx)``, linear), a 1-voxel black border, the median of the voxels
     outside the cell subtracted, and the mean of the cell's voxels above 0 within
     ``round(sampling_radius_um / dx)`` whole pixels (1 um on 0.26 um pixels: 4 px).  Where the
-    cytosol is dark they agree; on the real oil droplet of the napari-stress sample data
-    (bright inside, 1.98 um pixels, radius 2 um) the per-vertex correlation was 0.29-0.42 and
-    the median level 5-6 (paper) against 3-5 (u-signal3d).
+    cytosol is dark they agree; where it is bright, the paper's convention removes it and
+    u-signal3D's keeps it.
 
     Parameters
     ----------
