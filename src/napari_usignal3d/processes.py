@@ -296,7 +296,7 @@ class Worker:
     """
 
     def __init__(self, method: str, name: str, first: tuple | None = None):
-        ctx = multiprocessing.get_context(method)
+        ctx: Any = multiprocessing.get_context(method)
         self.conn, child = ctx.Pipe(duplex=True)
         # the kernel's parent-death signal follows the starting thread: safe for a forked
         # worker (the starting thread waits for it), for a forkserver's child (the server is

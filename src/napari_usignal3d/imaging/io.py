@@ -366,7 +366,7 @@ class ChannelStack:
 
 
 def channel_stack(
-    image, voxel_size_um: npt.ArrayLike | None = None, *, time_point: int | None = None
+    image, voxel_size_um: Sequence[float] | float | None = None, *, time_point: int | None = None
 ) -> ChannelStack:
     """The ``(C, Z, Y, X)`` channels of one time point of an array, an :class:`ImageData` or a
     TIFF path, and its checked voxel size.

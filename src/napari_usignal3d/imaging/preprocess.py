@@ -189,7 +189,7 @@ def preprocess(
         input maps to ``((t - lo) / (hi - lo)) ** gamma``.
     """
     a = check_stack(image)
-    vox = check_voxel_size(voxel_size_um)
+    vox: tuple[float, float, float] = check_voxel_size(voxel_size_um)
     if isotropic:
         a, vox = resample_isotropic(a, vox)
     if sigma_px:
