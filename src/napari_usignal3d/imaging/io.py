@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import numpy.typing as npt
 
 from napari_usignal3d.mesh.arrays import VoxelSize, check_voxel_size
 from napari_usignal3d.warning_types import CalibrationWarning
