@@ -34,20 +34,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
+from _before import run_before
 
 import napari_usignal3d as us
 from napari_usignal3d.synthetic.sample_data import nuclei_field
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 class PeakRSS:
@@ -191,25 +186,9 @@ def _before(commit: str, args) -> dict | None:
     """The runs of ``commit`` (its ``src`` from ``git archive``) in a subprocess."""
     if commit == "none":
         return None
-    with tempfile.TemporaryDirectory(prefix="usignal3d-before-") as tmp:
-        archive = subprocess.run(
-            ["git", "-C", str(REPO), "archive", commit, "src"], capture_output=True, check=True
-        ).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        env = {**os.environ, "PYTHONPATH": str(Path(tmp) / "src")}
-        cmd = [sys.executable, __file__, "--child", "--nuclei", str(args.nuclei)]
-        cmd += ["--max-level", str(args.max_level), "--workers", args.workers]
-        cmd += [] if args.no_baseline else ["--with-baseline"]
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, start_new_session=True)
-        try:
-            stdout, _ = proc.communicate(timeout=3600)
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, 9)
-                proc.communicate()
-        if proc.returncode != 0:
-            raise RuntimeError(f"the run of {commit} failed ({proc.returncode})")
-        return json.loads(stdout.decode().strip().splitlines()[-1])
+    cmd = ["--child", "--nuclei", str(args.nuclei), "--max-level", str(args.max_level)]
+    cmd += ["--workers", args.workers] + ([] if args.no_baseline else ["--with-baseline"])
+    return run_before(commit, __file__, cmd)
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:

@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
+from _before import run_before
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "tests" / "data"
@@ -105,21 +104,6 @@ def results(tmp: Path) -> dict:
     return out
 
 
-def _before(commit: str) -> dict:
-    with tempfile.TemporaryDirectory(prefix="usignal3d-before-") as tmp:
-        archive = subprocess.run(
-            ["git", "-C", str(REPO), "archive", commit, "src"], capture_output=True, check=True
-        ).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        env = {**os.environ, "PYTHONPATH": str(Path(tmp) / "src")}
-        proc = subprocess.run(
-            [sys.executable, __file__, "--child"], env=env, capture_output=True, timeout=3600
-        )
-        if proc.returncode != 0:
-            raise RuntimeError(proc.stderr.decode()[-3000:])
-        return json.loads(proc.stdout.decode().strip().splitlines()[-1])
-
-
 def _diffs(a, b, path="") -> list[tuple[str, float]]:
     """``(where, largest difference)`` of every leaf list; a missing key is infinite."""
     if isinstance(a, dict):
@@ -148,7 +132,7 @@ def main() -> int:
             print(json.dumps(results(Path(tmp))))
             return 0
         after = results(Path(tmp))
-    before = _before(args.before)
+    before = run_before(args.before, __file__, ["--child"])
     diffs = _diffs(after, before)
     by_workflow: dict[str, float] = {}
     for where, d in diffs:
