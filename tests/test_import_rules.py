@@ -27,13 +27,13 @@ LAYERS: dict[str, set[str]] = {
     "imaging": {"mesh"},
     "harmonics": {"mesh"},
     "mapping": {"mesh", "harmonics"},
-    "synthetic": {"mesh", "imaging", "harmonics"},
+    "shape": {"mesh", "harmonics"},
+    "synthetic": {"mesh", "imaging", "harmonics", "shape"},
     "stats": {"mesh", "harmonics"},
-    "workflows": {"mesh", "imaging", "harmonics", "mapping", "synthetic", "stats"},
-    "cli": {"mesh", "imaging", "harmonics", "mapping", "synthetic", "stats", "workflows"},
-    "_napari": {"mesh", "imaging", "harmonics", "mapping", "synthetic", "stats", "workflows"},
-    "__init__": {"mesh", "imaging", "harmonics", "mapping", "synthetic", "stats", "workflows"},
+    "workflows": {"mesh", "imaging", "harmonics", "mapping", "shape", "synthetic", "stats"},
 }
+LAYERS["cli"] = LAYERS["workflows"] | {"workflows"}
+LAYERS["_napari"] = LAYERS["__init__"] = LAYERS["cli"]
 
 
 def _modules():

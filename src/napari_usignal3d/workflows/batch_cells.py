@@ -302,6 +302,7 @@ def _run_cell(
         mesh, signals, info = _mesh_signals(task, params)
     else:
         mesh, signals, info = _image_signals(task, params)
+    shape_files, shape_info = _add_shape_signals(task, params, mesh, signals, folder)
     spectrum_files = _channel_files(task, signals)
     write_json(
         folder / "params.json",
@@ -328,7 +329,7 @@ def _run_cell(
     res_msg = basis.resolution.message(params.max_level)
     cell_codes = {warning_code(w.category) for w in caught} - RUN_CODES
     cell_codes |= {"resolution"} if res_msg else set()
-    files = ["params.json"]
+    files = ["params.json", *shape_files]
     summaries = {}
     for ch, values in signals.items():
         with warnings.catch_warnings(record=True) as own:
@@ -354,6 +355,7 @@ def _run_cell(
         "volume_um3": float(mesh.volume),
         "touches_border": bool(info.get("surface", {}).get("touches_border")),
         "channels": summaries,
+        **shape_info,
         "resolution_warning": res_msg or None,
         "warnings": sorted({str(w.message) for w in caught})[:20],
         "warning_counts": _warning_counts(caught, res_msg),
@@ -364,6 +366,30 @@ def _run_cell(
     # the marker goes last: only a folder with it counts as finished
     write_marker(folder, record)
     return record["warning_counts"]
+
+
+def _add_shape_signals(task: CellTask, params: BatchParams, mesh, signals: dict, folder: Path):
+    """Add the shape signals of ``params`` to ``signals`` and ``mesh.values``; with blebs, write
+    the bleb table.  Returns ``(files written, marker fields)``."""
+    if not params.shape_signals:
+        return [], {}
+    from napari_usignal3d.shape.signals import shape_signals
+
+    extra, blebs = shape_signals(mesh, params.shape_signals)
+    clash = sorted((set(map(str, signals)) | set(mesh.values)) & set(extra))
+    if clash:
+        raise ValueError(
+            f"{task.file}: the cell has signals named {clash} already, like the shape signals;"
+            " rename those fields or leave them out of shape_signals="
+        )
+    for name, values in extra.items():
+        mesh.set_values(name, values)
+        signals[name] = values
+    if blebs is None:
+        return [], {}
+    with atomic_path(folder / "blebs.csv", overwrite=True) as tmp:
+        blebs.table.to_csv(tmp, index=False)
+    return ["blebs.csv"], {"shape": {"n_blebs": blebs.n_blebs, "blebs_file": "blebs.csv"}}
 
 
 # warnings about this run's environment (cache, missing packages), not about a cell's data: not

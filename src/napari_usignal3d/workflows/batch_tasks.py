@@ -91,6 +91,11 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    shape_signals : sequence of str
+        Shape signals (:data:`napari_usignal3d.SHAPE_SIGNALS`: ``"curvature"``, ``"blebs"``,
+        ...) analysed beside the molecular ones, as extra channels of every cell (a
+        comma-separated string is accepted); with a bleb signal each cell folder also gets its
+        bleb table, ``blebs.csv``.
     """
 
     max_level: int = 30
@@ -106,6 +111,7 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    shape_signals: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         from napari_usignal3d.harmonics.basis import check_max_level
@@ -133,6 +139,9 @@ class BatchParams:
         self.surface_options = _surface_options(self.surface_options)
         self.intensity_options = dict(self.intensity_options or {})
         self.intensity()  # checked now rather than in every cell
+        from napari_usignal3d.shape.signals import check_shape_signals
+
+        self.shape_signals = check_shape_signals(self.shape_signals)
         if self.axis_order is not None and self.axis_order not in AXIS_ORDERS:
             raise ValueError(
                 f"axis_order must be one of {AXIS_ORDERS} or None, got {self.axis_order!r}"
@@ -183,6 +192,10 @@ class BatchParams:
                 d[k] = list(d[k])
         if d["axis_order"] is None:  # absent, as in earlier versions' parameter records
             del d["axis_order"]
+        if d["shape_signals"]:
+            d["shape_signals"] = list(d["shape_signals"])
+        else:  # absent without shape signals: earlier versions' keys and records stay
+            del d["shape_signals"]
         return d
 
     def key(self) -> str:
