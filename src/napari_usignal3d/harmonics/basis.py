@@ -31,6 +31,7 @@ from napari_usignal3d.harmonics.resolution import (
 )
 from napari_usignal3d.mesh.arrays import ProblemCode
 from napari_usignal3d.mesh.container import Mesh, MeshError, as_mesh, mesh_hash
+from napari_usignal3d.processes import usable_cores
 from napari_usignal3d.warning_types import (
     CacheWarning,
     MeshDefectWarning,
@@ -286,7 +287,7 @@ def _members_checksum(members: dict, names=None) -> str:
         parts = [b[i : i + step] for i in range(0, b.shape[0], step)] or [b]
         pieces.append((f"{name}|{a.dtype.str}|{a.shape}|".encode(), parts))
     blocks = [p for _, parts in pieces for p in parts]
-    workers = min(4, os.cpu_count() or 1, len(blocks))
+    workers = min(4, usable_cores(), len(blocks))
     if workers > 1 and len(blocks) > 2:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             digests = iter(list(pool.map(_piece_digest, blocks)))
