@@ -419,7 +419,9 @@ def analyze_labels(
         names, vox, surface, intensity, max_level, laplacian, eigensolver, cache, params
     )
     margin = cut_margin(surface.mask_sigma_px, vox)
-    jobs = [ObjectJob(cut_out(ob, stack.data, labels, chans, margin), settings) for ob in todo]
+    # the largest objects first: the workers then finish together (the results are by label)
+    by_size = sorted(todo, key=lambda ob: (-ob.n_voxels, ob.label))
+    jobs = [ObjectJob(cut_out(ob, stack.data, labels, chans, margin), settings) for ob in by_size]
     run = _Collector({ob.label: ob for ob in objects}, skipped, len(jobs), progress)
     t = time.perf_counter()
     left, used = _execute(jobs, run, n_workers, client, cancel)
