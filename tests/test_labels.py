@@ -88,6 +88,8 @@ def test_every_label_once_and_nothing_merged(field, analysed):
         # one object per label: the volume is that label's, not that of a merged pair
         assert row["volume_um3"] == pytest.approx((labels == k).sum() * dv, rel=0.12)
         assert row["n_pieces"] == 1
+        assert row["genus"] == 0 and row["n_components_removed"] == 0
+        assert 0.7 < row["sphericity"] <= 1 and row["volume_change_fraction"] >= 0
     # the touching pair: two surfaces, each of its own size
     a, b = truth.labels[truth.touching]
     va, vb = res[a].mesh.volume, res[b].mesh.volume
@@ -336,13 +338,13 @@ def test_cli_batch_with_a_labels_pattern(field, tmp_path, capsys):
     assert sorted(skipped["label"]) == sorted(truth.labels[truth.on_border].tolist())
     assert set(skipped["reason"]) == {"border"}
     assert set(summary["cell"]) == {f"field1_label{k}" for k in inner}
-    assert list(spectra.columns[:5]) == ["cell", "condition", "time", "label", "channel"]
+    assert list(spectra.columns[:5]) == ["cell", "condition", "time", "label", "signal"]
     assert len(spectra) == len(inner) * 2 * (L + 1)
     # the batch computes what the API computes
     with pytest.warns(us.BorderContactWarning):
         api = us.analyze_labels(image, labels, voxel_size_um=vox, max_level=L, workers=1)
     for row in summary.itertuples():
-        expect = api.table.set_index("label").loc[row.label, f"c{row.channel}_total_energy"]
+        expect = api.table.set_index("label").loc[row.label, f"c{row.signal}_total_energy"]
         assert row.total_energy == pytest.approx(expect, rel=1e-9)
     # resume: nothing recomputed; a changed label image recomputes its labels
     assert _cli(*args) == 0
@@ -369,7 +371,7 @@ def test_labels_channel_conditions_and_dask(field, tmp_path):
     )  # fmt: skip
     assert by_channel.n_computed == 6 and by_channel.labels_skipped.empty
     s1 = by_channel.summary
-    assert set(s1["condition"]) == {"treated"} and set(s1["channel"]) == {"0", "1"}
+    assert set(s1["condition"]) == {"treated"} and set(s1["signal"]) == {"0", "1"}
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
     ) as cluster, distributed.Client(cluster) as client:  # fmt: skip
@@ -391,7 +393,8 @@ def test_labels_channel_conditions_and_dask(field, tmp_path):
 def test_batch_label_errors(field, tmp_path):
     image, labels, vox, _ = field
     img_path, lab_path = _write_field(tmp_path, image, labels)
-    run = lambda **kw: us.batch(img_path, {"max_level": L}, output_dir=tmp_path / "o",  # noqa: E731
+    params = {"max_level": L, "voxel_size_um": vox}
+    run = lambda **kw: us.batch(img_path, params, output_dir=tmp_path / "o",  # noqa: E731
                                 workers=1, progress=False, **kw)  # fmt: skip
     with pytest.raises(ValueError, match="no label image"):
         run(labels=str(tmp_path / "nothere" / "{stem}.tif"))
@@ -402,7 +405,7 @@ def test_batch_label_errors(field, tmp_path):
     with pytest.raises(ValueError, match="labels must be integers"):
         run(labels=tmp_path / "float.tif")
     with pytest.raises(ValueError, match="surface_channel"):
-        us.batch(img_path, {"max_level": L, "surface_channel": 0}, output_dir=tmp_path / "o",
+        us.batch(img_path, {**params, "surface_channel": 0}, output_dir=tmp_path / "o",
                  workers=1, progress=False, labels=lab_path)  # fmt: skip
     # an image whose label image is empty is reported, not an error
     tifffile.imwrite(tmp_path / "empty.tif", np.zeros_like(labels))
@@ -501,7 +504,7 @@ def test_time_lapse_labels_follow_the_frames(field, tmp_path):
                    output_dir=tmp_path / "o", workers=1, progress=False,
                    labels="{parent}/{stem}_labels.tif")  # fmt: skip
     assert (res.n_total, res.n_failed) == (4, 0)
-    s = res.summary.set_index(["label", "channel", "time"])["total_energy"]
+    s = res.summary.set_index(["label", "signal", "time"])["total_energy"]
     for k in inner:  # the same nucleus, moved: the same spectrum
         for ch in ("0", "1"):
             assert s.loc[(k, ch, 1)] == pytest.approx(s.loc[(k, ch, 0)], rel=1e-9)

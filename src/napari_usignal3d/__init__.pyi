@@ -16,13 +16,16 @@ from .harmonics.spectra import (
     spectrum,
     spectrum_from_coefficients,
 )
+from .imaging.bleach import BleachCorrection, bleach_correction
+from .imaging.cell_segmenters import label_cells
 from .imaging.intensity import (
     IntensityInfo,
     IntensityResult,
+    depth_normalize,
     measure_intensity,
     measure_intensity_result,
 )
-from .imaging.io import ImageData, read_image
+from .imaging.io import ImageData, image_layout, read_image
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -63,6 +66,8 @@ from .warning_types import (
     MissingDependencyWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
+    SignalRangeWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
@@ -92,7 +97,12 @@ __all__ = [
     "decimate_mesh",
     "measure_intensity",
     "measure_intensity_result",
+    "depth_normalize",
+    "bleach_correction",
+    "BleachCorrection",
+    "label_cells",
     "read_image",
+    "image_layout",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
@@ -163,6 +173,8 @@ __all__ = [
     "FaceValuesWarning",
     "MissingDependencyWarning",
     "ResolutionWarning",
+    "SignalRangeWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "VertexCountWarning",
 ]

@@ -252,6 +252,30 @@ def _ignore_interrupts() -> None:  # pragma: no cover - runs in a worker process
         pass
 
 
+def _sequential_mkl() -> None:  # pragma: no cover - runs in a worker process
+    """Workers run one thread each: MKL's sequential layer (read when MKL is first called)
+    loads no OpenMP runtime.  Intel's (and LLVM's) registers every process that uses it in
+    ``/dev/shm/__KMP_REGISTERED_LIB_<pid>_<uid>`` and removes the file only at a normal exit,
+    which a worker never makes (``os._exit``; a kill)."""
+    os.environ["MKL_THREADING_LAYER"] = "SEQUENTIAL"
+
+
+def _end_openmp() -> None:  # pragma: no cover - runs in a worker process
+    """Unregister an OpenMP runtime this worker uses, before ``os._exit``: a forked worker
+    inherits its parent's MKL, which may already run on Intel's OpenMP.
+    ``omp_pause_resource_all(omp_pause_hard)`` ends the runtime as a normal exit would."""
+    import ctypes
+
+    for name in ("libiomp5.so", "libomp.so"):
+        try:  # RTLD_NOLOAD: only a library this process has loaded already
+            lib = ctypes.CDLL(name, mode=os.RTLD_NOLOAD)
+            pause = lib.omp_pause_resource_all
+        except (OSError, AttributeError):
+            continue
+        pause.argtypes, pause.restype = [ctypes.c_int], ctypes.c_int
+        pause(2)  # omp_pause_hard
+
+
 #: what a worker runs: ``fn(conn, *args) -> bool`` (True: the worker can serve another call)
 WorkerCall = Callable[..., bool]
 
@@ -263,6 +287,7 @@ def _worker_main(conn: Connection, first: tuple | None, tie: bool) -> None:  # p
     global _IDLE_CPU
     _die_with_parent(tie)
     _ignore_interrupts()
+    _sequential_mkl()
     if first is not None:
         fn, args = first
         with threadpool_limits(1):  # the workers are the parallelism
@@ -280,6 +305,7 @@ def _worker_main(conn: Connection, first: tuple | None, tie: bool) -> None:  # p
                 if not fn(conn, *args):
                     break
             _IDLE_CPU = time.process_time()
+    _end_openmp()
     os._exit(0)  # no interpreter teardown: the parent owns every shared resource
 
 

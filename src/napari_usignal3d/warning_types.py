@@ -17,7 +17,9 @@ __all__ = [
     "USignal3DWarning",
     "ResolutionWarning",
     "ConstantSignalWarning",
+    "SignalRangeWarning",
     "BorderContactWarning",
+    "TopologyWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
     "MeshDefectWarning",
@@ -53,10 +55,23 @@ class ConstantSignalWarning(USignal3DWarning):
     code = "constant_signal"
 
 
+class SignalRangeWarning(USignal3DWarning):
+    """A signal's amplitude is at the edge of float64: its energies read ``inf`` or 0, or its
+    values are subnormal (the densities stay exact)."""
+
+    code = "signal_range"
+
+
 class BorderContactWarning(USignal3DWarning):
     """The segmented cell touches the image border: the surface there is the border's."""
 
     code = "border"
+
+
+class TopologyWarning(USignal3DWarning):
+    """A surface from an image has handles (genus > 0) that were not closed."""
+
+    code = "topology"
 
 
 class UnreachedVerticesWarning(USignal3DWarning):
@@ -72,7 +87,7 @@ class MeshRepairWarning(USignal3DWarning):
 
 
 class MeshDefectWarning(USignal3DWarning):
-    """The robust Laplacian accepted a mesh defect (a small hole, a non-manifold edge, ...)."""
+    """A mesh has a defect (a small hole, a non-manifold edge, ...), read or used as it is."""
 
     code = "mesh_defect"
 
@@ -84,7 +99,7 @@ class RobustLaplacianWarning(USignal3DWarning):
 
 
 class AxisOrderWarning(USignal3DWarning):
-    """A mesh file declares another axis order than the one asked for; its own is used."""
+    """A mesh file declares another axis order than the one asked for (which is used)."""
 
     code = "axis_order"
 
@@ -135,7 +150,9 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     USignal3DWarning,
     ResolutionWarning,
     ConstantSignalWarning,
+    SignalRangeWarning,
     BorderContactWarning,
+    TopologyWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,
     MeshDefectWarning,

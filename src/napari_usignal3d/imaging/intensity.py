@@ -12,8 +12,14 @@ Two conventions (``convention=``):
   outside the cell are set to 0, and every vertex gets the mean of the voxels above 0 within
   ``round(sampling_radius_um / pixel size)`` whole pixels.
 
-Both normalise to a mean of 1 over the vertices.  They agree where the cytosol is dark; where
-it is bright the paper's convention removes it and u-signal3D's keeps it.
+Both normalise to a mean of 1 over the vertices.  The original's other intensity modes are
+options of either convention: ``region="outside"`` or ``"all"`` (intensityOtherOutsideRaw,
+intensityOtherRaw: a second channel measured outside the cell, or everywhere),
+``depth_normalize=True`` (intensityInsideDepthNormal: every voxel divided by the mean of the
+voxels at the same distance from the cell's surface, :func:`depth_normalize`) and
+``normalize="inside_mean"`` (normInsideBackground: divided by the cell's mean instead of the
+mean over the vertices).  The conventions agree where the cytosol is dark; where it is bright
+the paper's convention removes it and u-signal3D's keeps it.
 
 References
 ----------
@@ -41,11 +47,15 @@ __all__ = [
     "IntensityResult",
     "measure_intensity",
     "measure_intensity_result",
-    "measure_channels",
-    "IntensityOptions",
     "INTENSITY_CONVENTIONS",
     "BACKGROUND_MODES",
     "POSITIVE_ONLY_HELP",
+    "REGIONS",
+    "NORMALIZE_MODES",
+    "DEPTH_NORMALIZE_HELP",
+    "depth_normalize",
+    "measure_channels",
+    "IntensityOptions",
 ]
 
 #: ``convention=`` values and one sentence each on what they do (for tooltips and help)
@@ -61,9 +71,40 @@ INTENSITY_CONVENTIONS: dict[str, str] = {
     ),
 }
 
+#: ``region=`` values and one sentence each
+REGIONS: dict[str, str] = {
+    "inside": "Average the voxels inside the cell mask (the cell's own signal; default).",
+    "outside": (
+        "Average the voxels outside the cell mask (e.g. a matrix or a second cell around it;"
+        " u-signal3D's intensityOtherOutsideRaw)."
+    ),
+    "all": "Average every voxel in reach, inside and outside (intensityOtherRaw).",
+}
+
+#: ``normalize=`` values and one sentence each
+NORMALIZE_MODES: dict[str, str] = {
+    "mean": "Divide by the mean over the vertices: the signal has mean 1 (default).",
+    "inside_mean": (
+        "Divide by the cell's mean intensity (background-corrected): 2 means twice as bright as"
+        " the cell on average (u-signal3D's normInsideBackground; not with depth"
+        " normalisation)."
+    ),
+    "none": "Keep the background-corrected intensities (image units).",
+}
+
+#: what ``depth_normalize=`` does, in one sentence
+DEPTH_NORMALIZE_HELP = (
+    "Divide every voxel by the mean of the voxels at the same distance from the cell's surface"
+    " before averaging (u-signal3D's depthNormalize): a signal that only fades with depth"
+    " becomes flat."
+)
+
 #: ``background=`` values and one sentence each (a number is also accepted: it is subtracted)
 BACKGROUND_MODES: dict[str, str] = {
-    "auto": "The convention's choice: median_inside for 'paper', median_outside for 'u-signal3d'.",
+    "auto": (
+        "The convention's choice: median_inside for 'paper' (median_outside when the region"
+        " is 'outside' or 'all'), median_outside for 'u-signal3d'."
+    ),
     "median_inside": "Subtract the median intensity of the voxels inside the cell mask.",
     "median_outside": "Subtract the median intensity of the voxels outside the cell mask.",
     "none": "Subtract nothing.",
@@ -104,6 +145,19 @@ class IntensityInfo:
     n_zero : int
         ``positive_only``: vertices whose cell voxels in reach were all at or below the
         background; they got 0 (the original code gives NaN there).
+    mask_voxels : int or None
+        Voxels of the cell mask the values were sampled in; None when no mask was given
+        (every voxel within the radius counted, inside the cell or not).
+    voxel_size_um : (dz, dy, dx) or None
+        The voxel size the radius was measured with (micrometres).
+    normalize : str or None
+        ``"mean"``, ``"inside_mean"`` or ``"none"`` / None; ``scale`` is its divisor.
+    region : {"inside", "outside", "all"}
+        Which voxels were averaged.
+    depth_normalize : bool
+        Whether the voxels were depth-normalised first.
+    n_dark_shells : int
+        ``depth_normalize``: distance shells whose mean was not above 0 (their voxels got 0).
     """
 
     n_unreached: int
@@ -117,19 +171,45 @@ class IntensityInfo:
     positive_only: bool = False
     sampling_radius_px: int | None = None
     n_zero: int = 0
+    mask_voxels: int | None = None
+    voxel_size_um: tuple[float, float, float] | None = None
+    normalize: str | None = "mean"
+    region: str = "inside"
+    depth_normalize: bool = False
+    n_dark_shells: int = 0
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        d = dict(self.__dict__)
+        if d["voxel_size_um"] is not None:
+            d["voxel_size_um"] = [float(v) for v in d["voxel_size_um"]]
+        return d
+
+    @property
+    def how(self) -> str:
+        """How the values were measured, in one line (for a layer, a table, a log)."""
+        where = (
+            f"in a {self.mask_voxels}-voxel cell mask"
+            if self.mask_voxels is not None
+            else "without a cell mask (every voxel within reach)"
+        )
+        region = "" if self.region == "inside" else f", region {self.region}"
+        depth = ", depth-normalised" if self.depth_normalize else ""
+        return (
+            f"{self.convention} convention, mean of the voxels within {self.sampling_radius_um:g}"
+            f" um {where}{region}{depth}, background {self.background_mode}"
+            f" ({self.background:.4g}), normalized {self.normalize or 'none'}"
+        )
 
 
-def _background_mode(background, convention: str) -> str:
+def _background_mode(background, convention: str, region: str = "inside") -> str:
     """The background rule: a name of :data:`BACKGROUND_MODES` (``"auto"`` resolved) or
     ``"value"`` for a number."""
     if background is None:
         return "none"
     if isinstance(background, str):
         if background == "auto":
-            return "median_outside" if convention == "u-signal3d" else "median_inside"
+            outside = convention == "u-signal3d" or region != "inside"
+            return "median_outside" if outside else "median_inside"
         if background in BACKGROUND_MODES:
             return background
     elif (
@@ -211,6 +291,8 @@ def measure_intensity(
     normalize: str | None = "mean",
     convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
     chunk_vertices: int = 4096,
     workers: int = 1,
 ) -> np.ndarray:
@@ -245,15 +327,25 @@ def measure_intensity(
     background : "auto", "median_inside", "median_outside", "none" or float
         Subtracted before averaging; negative values are clamped to 0.  ``"auto"``: the
         convention's (``"median_inside"`` for ``"paper"``, ``"median_outside"`` for
-        ``"u-signal3d"``).  See :data:`BACKGROUND_MODES`.
-    normalize : "mean" or "none"
-        ``"mean"`` divides by the mean over vertices, so that the result has mean exactly 1.
+        ``"u-signal3d"`` and for ``region="outside"`` or ``"all"``).  See
+        :data:`BACKGROUND_MODES`.
+    normalize : "mean", "inside_mean" or "none"
+        ``"mean"`` divides by the mean over vertices, so that the result has mean exactly 1;
+        ``"inside_mean"`` by the mean of the background-corrected intensity (negatives as 0)
+        over the cell's voxels (u-signal3D's normInsideBackground; not with
+        ``depth_normalize``); see :data:`NORMALIZE_MODES`.
     convention : {"paper", "u-signal3d"}
         See above and :data:`INTENSITY_CONVENTIONS`.
     positive_only : bool, optional
         Average only the voxels above 0 after background removal (default: the convention's,
         True for ``"u-signal3d"``).  A vertex whose cell voxels in reach are all at or below
         the background then gets 0.
+    region : {"inside", "outside", "all"}
+        The voxels averaged: the cell's (default), those outside the mask (a second channel
+        around the cell; needs ``mask``) or all of them; see :data:`REGIONS`.
+    depth_normalize : bool
+        Divide every voxel of the region by the mean of the region's voxels at the same
+        distance from the mask's surface before averaging (:func:`depth_normalize`).
     chunk_vertices : int
         Vertices per KD-tree batch (bounds the memory of the neighbour lists).
     workers : int
@@ -300,6 +392,8 @@ def measure_intensity_result(
     normalize: str | None = "mean",
     convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
     chunk_vertices: int = 4096,
     workers: int = 1,
 ) -> IntensityResult:
@@ -328,6 +422,8 @@ def _one_channel(args: dict, stacklevel: int) -> IntensityResult:
         args["normalize"],
         args["convention"],
         args["positive_only"],
+        args["region"],
+        args["depth_normalize"],
     )
     return measure_channels(
         [args["image"]],
@@ -348,8 +444,8 @@ class IntensityOptions:
     Raises
     ------
     ValueError
-        For an unknown convention, background or normalisation, a ``positive_only`` that is
-        not a bool (or None), or a radius that is not a positive length.
+        For an unknown convention, background, normalisation or region, a ``positive_only``
+        that is not a bool (or None), or a radius that is not a positive length.
     """
 
     sampling_radius_um: float = 1.0
@@ -357,14 +453,12 @@ class IntensityOptions:
     normalize: str | None = "mean"
     convention: str = "paper"
     positive_only: bool | None = None
+    region: str = "inside"
+    depth_normalize: bool = False
 
     def __post_init__(self) -> None:
-        if self.convention not in INTENSITY_CONVENTIONS:
-            raise ValueError(
-                f"convention must be one of {list(INTENSITY_CONVENTIONS)}, got"
-                f" {self.convention!r} (intensity_convention= of the workflows)"
-            )
-        _background_mode(self.background, self.convention)
+        _check_mode(self.convention, self.region, self.depth_normalize, self.normalize)
+        _background_mode(self.background, self.convention, self.region)
         if self.positive_only is not None and not isinstance(self.positive_only, (bool, np.bool_)):
             raise ValueError(
                 f"positive_only must be True, False or None, got {self.positive_only!r}"
@@ -378,13 +472,11 @@ class IntensityOptions:
                 f"sampling_radius_um must be a positive length in um, got {self.sampling_radius_um}"
             )
         object.__setattr__(self, "sampling_radius_um", r)
-        if self.normalize not in ("mean", "none", None):
-            raise ValueError(f"normalize must be 'mean' or 'none', got {self.normalize!r}")
 
     @property
     def background_mode(self) -> str:
         """``"median_inside"``, ``"median_outside"``, ``"none"`` or ``"value"``."""
-        return _background_mode(self.background, self.convention)
+        return _background_mode(self.background, self.convention, self.region)
 
     @property
     def averages_positive_only(self) -> bool:
@@ -403,6 +495,8 @@ class IntensityOptions:
             "background": self.background if mode == "value" else mode,
             "positive_only": self.averages_positive_only,
             "normalize": self.normalize,
+            "region": self.region,
+            "depth_normalize": bool(self.depth_normalize),
         }
 
 
@@ -431,7 +525,8 @@ def measure_channels(
     mesh, mask, voxel_size_um, chunk_vertices, workers
         As :func:`measure_intensity`.
     options : IntensityOptions, optional
-        Radius, background, normalisation, convention (default ``IntensityOptions()``).
+        Radius, background, normalisation, convention, region, depth normalisation
+        (default ``IntensityOptions()``).
 
     Returns
     -------
@@ -439,11 +534,15 @@ def measure_channels(
         One per channel, in order.
     """
     opts = options if options is not None else IntensityOptions()
+    if opts.region == "outside" and mask is None:
+        raise ValueError("region='outside' needs the cell mask (mask=): outside of what?")
     imgs = [_checked_image(im) for im in images]
     msk, verts, vox = _checked_geometry(imgs[0].shape, mesh, mask, voxel_size_um, opts)
     for im in imgs[1:]:
         if im.shape != imgs[0].shape:
             raise ValueError(f"the channels have different shapes: {imgs[0].shape}, {im.shape}")
+    mask_voxels = None if mask is None else int(np.count_nonzero(msk))
+    vox_um = (float(vox[0]), float(vox[1]), float(vox[2]))
     r = opts.sampling_radius_um
     r_px = None
     reach = r  # radius in the units of the measured grid
@@ -454,57 +553,188 @@ def measure_channels(
         reach = float(r_px)
     mode = opts.background_mode
     bgs = [_background(im, msk, mode, opts.background) for im in imgs]
+    sample = _region_mask(msk, opts.region)
+    depth = [
+        _depth_normalized(im - bg, msk, sample, vox) if opts.depth_normalize else (None, 0)
+        for im, bg in zip(imgs, bgs)
+    ]
     positive_only = opts.averages_positive_only
     sums, counts, n_in_reach = _ball_sums(
-        imgs, msk, verts, vox, reach, bgs, int(chunk_vertices), positive_only
-    )
-    reached = n_in_reach > 0
-    if not reached.any():
-        raise ValueError(
-            f"no mask voxel lies within {r} um of any vertex: the mesh and the mask/image do not"
-            " overlap; check voxel_size_um or raise sampling_radius_um"
-        )
-    near = None
-    if not reached.all():
-        near = cKDTree(verts[reached]).query(verts[~reached], workers=workers)[1]
+        imgs, sample, verts, vox, reach, bgs, int(chunk_vertices), positive_only,
+        [d[0] for d in depth],
+    )  # fmt: skip
     out = []
-    for bg, s, c in zip(bgs, sums, counts):
-        values, info = _finished(s, c, reached, near, bg, opts, r_px, stacklevel + 1)
+    for im, bg, s, c, (_, n_dark) in zip(imgs, bgs, sums, counts, depth):
+        values, n_unreached, used = _vertex_means(s, c, n_in_reach, verts, r, workers)
+        if n_unreached:
+            what = {"inside": "cell voxel", "outside": "voxel outside the cell", "all": "voxel"}
+            warnings.warn(
+                f"{n_unreached} of {len(verts)} vertices had no {what[opts.region]} within"
+                f" {r} um; they took the value of the nearest measured vertex (raise"
+                " sampling_radius_um if this is many)",
+                UnreachedVerticesWarning,
+                stacklevel=stacklevel,
+            )
+        if opts.normalize == "inside_mean":
+            scale = _inside_mean(im, msk, bg, positive_only)
+            values = values / scale
+        else:
+            values, scale = _normalized(values, opts.normalize)
+        info = IntensityInfo(
+            n_unreached=n_unreached,
+            background=bg,
+            scale=scale,
+            mean_voxels_per_vertex=float(c[used].mean()) if used.any() else 0.0,
+            sampling_radius_um=r,
+            n_vertices=len(verts),
+            convention=opts.convention,
+            background_mode=mode,
+            positive_only=positive_only,
+            sampling_radius_px=r_px,
+            n_zero=int(((n_in_reach > 0) & ~used).sum()),
+            mask_voxels=mask_voxels,
+            voxel_size_um=vox_um,
+            normalize=opts.normalize,
+            region=opts.region,
+            depth_normalize=bool(opts.depth_normalize),
+            n_dark_shells=n_dark,
+        )
         out.append(IntensityResult(values, info))
     return out
 
 
-def _finished(sums, counts, reached, near, bg: float, opts: IntensityOptions, r_px, stacklevel):
-    """One channel's values (unreached vertices filled, normalised) and its info."""
-    n = len(sums)
-    n_unreached = int(n - reached.sum())
-    values = np.zeros(n)
-    used = counts > 0  # positive_only: the reached vertices without a voxel above 0 get 0
-    values[used] = sums[used] / counts[used]
-    r = opts.sampling_radius_um
-    if near is not None:
-        values[~reached] = values[reached][near]
-        warnings.warn(
-            f"{n_unreached} of {n} vertices had no cell voxel within {r} um; they took the value"
-            " of the nearest measured vertex (raise sampling_radius_um if this is many)",
-            UnreachedVerticesWarning,
-            stacklevel=stacklevel,
+def _check_mode(convention, region, depth_normalize, normalize) -> None:
+    """The convention, region, depth normalisation and normalisation, or a clear error."""
+    if convention not in INTENSITY_CONVENTIONS:
+        raise ValueError(
+            f"convention must be one of {list(INTENSITY_CONVENTIONS)}, got {convention!r}"
         )
-    values, scale = _normalized(values, opts.normalize)
-    info = IntensityInfo(
-        n_unreached=n_unreached,
-        background=bg,
-        scale=scale,
-        mean_voxels_per_vertex=float(counts[used].mean()) if used.any() else 0.0,
-        sampling_radius_um=r,
-        n_vertices=n,
-        convention=opts.convention,
-        background_mode=opts.background_mode,
-        positive_only=opts.averages_positive_only,
-        sampling_radius_px=r_px,
-        n_zero=int((reached & ~used).sum()),
+    if region not in REGIONS:
+        raise ValueError(f"region must be one of {list(REGIONS)}, got {region!r}")
+    if not isinstance(depth_normalize, (bool, np.bool_)):
+        raise ValueError(f"depth_normalize must be True or False, got {depth_normalize!r}")
+    if normalize is not None and normalize not in NORMALIZE_MODES:
+        raise ValueError(f"normalize must be one of {list(NORMALIZE_MODES)}, got {normalize!r}")
+    if normalize == "inside_mean" and depth_normalize:
+        raise ValueError(
+            "normalize='inside_mean' divides by the cell's mean intensity, but after"
+            " depth_normalize every depth has mean 1 already (in u-signal3D too the division"
+            " has no effect then); use normalize='mean' or 'none' with depth_normalize"
+        )
+
+
+def _region_mask(cell: np.ndarray, region: str) -> np.ndarray:
+    if region == "inside":
+        return cell
+    if region == "outside":
+        if cell.all():
+            raise ValueError(
+                "region='outside' needs voxels outside the cell, but the mask covers the whole"
+                " image; pass the cell mask"
+            )
+        return ~cell
+    return np.ones(cell.shape, dtype=bool)
+
+
+def _vertex_means(sums, counts, n_in_reach, verts, r: float, workers: int):
+    """Per-vertex means; unreached vertices take their nearest measured neighbour's value.
+
+    Returns (values, number unreached, which vertices averaged at least one voxel)."""
+    reached = n_in_reach > 0
+    if not reached.any():
+        raise ValueError(
+            f"no voxel of the region lies within {r} um of any vertex: the mesh and the"
+            " mask/image do not overlap; check voxel_size_um or raise sampling_radius_um"
+        )
+    out = np.zeros(len(verts))
+    used = counts > 0  # positive_only: the reached vertices without a voxel above 0 get 0
+    out[used] = sums[used] / counts[used]
+    n_unreached = int(len(verts) - reached.sum())
+    if n_unreached:
+        near = cKDTree(verts[reached]).query(verts[~reached], workers=workers)[1]
+        out[~reached] = out[reached][near]
+    return out, n_unreached, used
+
+
+def _inside_mean(img, cell, bg: float, positive_only: bool) -> float:
+    """``normalize="inside_mean"``: the mean over the cell's voxels of the background-corrected
+    intensity (negatives as 0; with ``positive_only`` of the voxels above 0)."""
+    v = np.clip(np.asarray(img[cell], np.float64) - bg, 0, None)
+    if positive_only:
+        v = v[v > 0]
+    m = float(v.mean()) if v.size else 0.0
+    if not m > 0:
+        raise ValueError(
+            "normalize='inside_mean': the cell's mean intensity is 0 after background removal;"
+            " it cannot be divided by (use another background, or normalize='mean')"
+        )
+    return m
+
+
+def depth_normalize(
+    image: npt.ArrayLike,
+    mask: npt.ArrayLike,
+    *,
+    voxel_size_um: npt.ArrayLike = (1.0, 1.0, 1.0),
+    region: str = "inside",
+) -> np.ndarray:
+    """Every voxel divided by the mean of the voxels at the same distance from the surface.
+
+    The distance of a voxel inside the mask is its Euclidean distance (micrometres) to the
+    nearest voxel outside; of a voxel outside, to the nearest voxel inside.  Voxels of
+    ``region`` at one distance form a shell; each is divided by its shell's mean, so an
+    intensity that only depends on depth (a cytosolic background fading into the cell,
+    uneven penetration) becomes 1 everywhere, and what remains is the variation along the
+    surface, as u-signal3D's depthNormalize (Driscoll et al. 2019,
+    doi:10.1038/s41592-019-0539-z).  A shell whose mean is not above 0 gets 0.
+
+    Parameters
+    ----------
+    image : (Z, Y, X) array
+        Background-corrected intensities.
+    mask : (Z, Y, X) bool
+        The cell.
+    voxel_size_um : (dz, dy, dx)
+        Micrometres (default unit voxels).
+    region : {"inside", "outside", "all"}
+        The voxels normalised; the others are 0.
+
+    Returns
+    -------
+    (Z, Y, X) float64
+    """
+    img = np.asarray(image, dtype=np.float64)
+    cell = np.asarray(mask, dtype=bool)
+    if img.shape != cell.shape or img.ndim != 3:
+        raise ValueError(
+            f"image {img.shape} and mask {cell.shape} must be 3D stacks of the same shape"
+        )
+    if region not in REGIONS:
+        raise ValueError(f"region must be one of {list(REGIONS)}, got {region!r}")
+    vox = np.asarray(check_voxel_size(voxel_size_um))
+    return _depth_normalized(img, cell, _region_mask(cell, region), vox)[0]
+
+
+def _depth_normalized(img: np.ndarray, cell: np.ndarray, sample: np.ndarray, vox: np.ndarray):
+    """(the depth-normalised image, 0 off ``sample``; the number of dark shells)."""
+    from scipy import ndimage as ndi
+
+    dist = np.zeros(img.shape)
+    if cell.any() and not cell.all():
+        dist = ndi.distance_transform_edt(cell, sampling=vox)
+        dist -= ndi.distance_transform_edt(~cell, sampling=vox)  # negative outside
+    # one shell per distance (rounded: equal distances from different offsets may differ
+    # by round-off)
+    keys, shell = np.unique(np.round(dist[sample], 9), return_inverse=True)
+    vals = np.asarray(img[sample], dtype=np.float64)
+    means = np.bincount(shell, weights=vals, minlength=len(keys)) / np.bincount(
+        shell, minlength=len(keys)
     )
-    return values, info
+    ok = means > 0
+    factor = np.where(ok, 1.0 / np.where(ok, means, 1.0), 0.0)
+    out = np.zeros(img.shape)
+    out[sample] = vals * factor[shell]
+    return out, int((~ok).sum())
 
 
 @dataclass(frozen=True)
@@ -605,14 +835,17 @@ def _checked_geometry(shape, mesh, mask, voxel_size_um, opts: IntensityOptions):
     return msk, verts, vox
 
 
-def _ball_sums(imgs, msk, verts, vox, r: float, bgs, chunk: int, positive_only: bool = False):
-    """Per channel and vertex: sum and count of the background-corrected mask voxels within
-    ``r``.
+def _ball_sums(
+    imgs, msk, verts, vox, r: float, bgs, chunk: int, positive_only: bool = False, values=None
+):
+    """Per channel and vertex: sum and count of the background-corrected voxels of ``msk``
+    within ``r``.
 
-    Returns ``sums`` and ``counts`` (lists, one (N,) array per channel; counts of the voxels
-    averaged: with ``positive_only`` only those above 0) and ``n_in_reach`` (every mask voxel
-    within ``r``).  The neighbour lists are computed once per chunk of vertices for every
-    channel.
+    ``values``, when given, has per channel an image that replaces ``img - bg`` (a
+    depth-normalised one) or None.  Returns ``sums`` and ``counts`` (lists, one (N,) array
+    per channel; counts of the voxels averaged: with ``positive_only`` only those above 0)
+    and ``n_in_reach`` (every voxel of ``msk`` within ``r``).  The neighbour lists are
+    computed once per chunk of vertices for every channel.
     """
     # Only mask voxels inside the padded bounding box of the mesh can be in reach.
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -621,7 +854,13 @@ def _ball_sums(imgs, msk, verts, vox, r: float, bgs, chunk: int, positive_only: 
     i1 = np.minimum(np.ceil(hi / vox).astype(int) + pad + 1, msk.shape)
     box = tuple(slice(a, b) for a, b in zip(i0, i1))
     idx = np.nonzero(msk[box] & _near_surface(verts, r, vox, i0, i1))
-    vals = [np.clip(img[box][idx].astype(np.float64) - bg, 0, None) for img, bg in zip(imgs, bgs)]
+    values = values if values is not None else [None] * len(imgs)
+    vals = [
+        np.clip(img[box][idx].astype(np.float64) - bg, 0, None)
+        if v is None
+        else np.clip(v[box][idx], 0, None)
+        for img, bg, v in zip(imgs, bgs, values)
+    ]
     weights = [(v > 0).astype(np.float64) if positive_only else np.ones(len(v)) for v in vals]
     pts = (np.stack(idx, axis=1) + i0) * vox
     n = len(verts)

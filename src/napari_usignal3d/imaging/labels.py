@@ -123,25 +123,31 @@ def label_objects(labels) -> list[LabelObject]:
     return out
 
 
-def read_labels(path: str | os.PathLike, *, time_point: int = 0) -> np.ndarray:
+def read_labels(
+    path: str | os.PathLike, *, time_point: int = 0, axes: str | None = None
+) -> np.ndarray:
     """A label image from a TIFF: the (Z, Y, X) integer array (of ``time_point`` if it has T).
+
+    ``axes`` names the stored axes of a plain array without metadata (``"TZYX"``), as
+    :func:`napari_usignal3d.read_image`; a plain 4D label stack is not guessed.
 
     Raises
     ------
     ValueError
-        For an unreadable file, or one that is not a 3D integer label image.
+        For an unreadable file, one that is not a 3D integer label image, or a plain 4D
+        stack without ``axes``.
     """
-    return labels_of(read_quietly(path), time_point, path)
+    return labels_of(read_quietly(path, axes), time_point, path)
 
 
-def read_quietly(path: str | os.PathLike) -> ImageData:
+def read_quietly(path: str | os.PathLike, axes: str | None = None) -> ImageData:
     """:func:`read_image` without calibration warnings: a label image's voxel size is the
     image's business."""
     from napari_usignal3d.warning_types import CalibrationWarning
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
-        return read_image(path)
+        return read_image(path, axes=axes)
 
 
 def labels_of(img: ImageData, time_point: int, path, channel: int | None = None) -> np.ndarray:

@@ -12,14 +12,22 @@ doi:10.1038/s41592-019-0539-z):
   -1.8 %); dim cell interiors are still inside.
 - ``"threshold"``: like ``"otsu"`` with a user threshold in the units of the input image.
 - ``"mask"``: a user-supplied binary or label image (e.g. a napari Labels layer).
+- ``"three_level"``, ``"surface_filter"``, ``"active_contour"``, ``"otsu_multicell"``: the
+  other segmentations of u-signal3D (:mod:`.cell_segmenters`): bright cortex with a dim
+  interior, the surface-filter response alone, an active contour from the Otsu mask, and one
+  cell of a field of many.
 
-Every mode fills holes and keeps the largest connected component.
+Every mode keeps the largest connected component and fills its enclosed cavities (their
+voxel count is recorded as ``info["cavity_voxels"]``).  A binary mask (``"mask"`` without
+``mask_sigma_px``) keeps its largest 18-connected component, the connectivity its marching-cubes
+surface has (see :mod:`napari_usignal3d.imaging.surface_topology`).
 """
 
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -38,7 +46,18 @@ __all__ = [
     "SEGMENTATION_MODES",
 ]
 
-SEGMENTATION_MODES = ("otsu", "two_level", "threshold", "mask")
+SEGMENTATION_MODES = (
+    "otsu",
+    "two_level",
+    "threshold",
+    "mask",
+    "three_level",
+    "surface_filter",
+    "active_contour",
+    "otsu_multicell",
+)
+#: the modes of :mod:`.cell_segmenters` (their options: ``MODE_DEFAULTS`` there)
+_OTHER_MODES = ("three_level", "surface_filter", "active_contour", "otsu_multicell")
 TWO_LEVEL_SURFACE = 0.999
 
 _FULL = np.ones((3, 3, 3), dtype=bool)
@@ -66,6 +85,9 @@ class Segmentation:
     n_components : int
         Connected components before keeping the largest.
     info : dict
+        ``cavity_voxels`` (filled), ``binary`` (a 0/1 mask drawn as it is), thresholds.
+    cavities : (bbox) bool array, optional
+        The enclosed cavities that were filled, on ``bbox``.
     """
 
     mask: np.ndarray
@@ -77,6 +99,7 @@ class Segmentation:
     touches_border: list[str] = field(default_factory=list)
     n_components: int = 1
     info: dict = field(default_factory=dict)
+    cavities: np.ndarray | None = None
 
     @property
     def offset(self) -> np.ndarray:
@@ -121,12 +144,15 @@ def otsu_threshold(image: np.ndarray, *, nbins: int = 256) -> float:
     return float(centres[first])
 
 
-def largest_mask_component(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """Largest 26-connected component of a binary voxel mask, and the number of components.
+def largest_mask_component(mask: np.ndarray, connectivity: int = 3) -> tuple[np.ndarray, int]:
+    """Largest connected component of a binary voxel mask, and the number of components.
 
+    ``connectivity`` 3: voxels sharing a face, an edge or a corner are connected (26
+    neighbours); 2: a face or an edge (18); 1: a face (6).
     (For the largest connected part of a mesh see :func:`napari_usignal3d.largest_component`.)
     """
-    lab, n = ndi.label(mask, structure=_FULL)
+    structure = ndi.generate_binary_structure(3, int(connectivity))
+    lab, n = ndi.label(mask, structure=structure)
     if n == 0:
         return np.zeros(mask.shape, dtype=bool), 0
     if n == 1:
@@ -174,10 +200,19 @@ def _ball_erode(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarr
 
 
 def _cell_and_surface(
-    binary: np.ndarray, surface: np.ndarray, level: float, margin: int
+    binary: np.ndarray,
+    surface: np.ndarray | None,
+    level: float,
+    margin: int,
+    info: dict,
+    connectivity: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, tuple, int]:
-    """Largest component, holes filled, and the surface image restricted to it (cropped)."""
-    comp, n = largest_mask_component(binary)
+    """Largest component, cavities filled, and the surface image restricted to it (cropped).
+
+    ``surface=None``: the surface image is the filled component itself (0/1).  Records
+    ``cavity_voxels`` in ``info`` and returns the filled cavities under ``info["_cavities"]``.
+    """
+    comp, n = largest_mask_component(binary, connectivity)
     if n == 0:
         raise ValueError(
             "no voxel is inside the cell at this threshold: the segmentation is empty; lower"
@@ -186,16 +221,22 @@ def _cell_and_surface(
     box = _bbox(comp, margin)
     c = comp[box]
     filled = fill_holes(c)
-    s = np.array(surface[box], dtype=np.float32, copy=True)
-    hi = np.float32(max(float(s.max()), level) + 1.0)
-    lo = np.float32(min(float(s.min()), level) - 1.0)
-    # Other objects and cavities must not produce surfaces: below the level away from the
-    # cell (keep a one-voxel ring of true values for sub-voxel accuracy), above it in holes.
-    ring = ndi.binary_dilation(filled, structure=_FULL)
-    s[~ring] = lo
-    s[filled & ~c] = hi
+    cavities = filled & ~c
+    if surface is None:
+        s = filled.astype(np.float32)
+    else:
+        s = np.array(surface[box], dtype=np.float32, copy=True)
+        hi = np.float32(max(float(s.max()), level) + 1.0)
+        lo = np.float32(min(float(s.min()), level) - 1.0)
+        # Other objects and cavities must not produce surfaces: below the level away from the
+        # cell (keep a one-voxel ring of true values for sub-voxel accuracy), above it in holes.
+        ring = ndi.binary_dilation(filled, structure=_FULL)
+        s[~ring] = lo
+        s[cavities] = hi
     mask = np.zeros(binary.shape, dtype=bool)
     mask[box] = filled
+    info["cavity_voxels"] = int(cavities.sum())
+    info["_cavities"] = cavities if info["cavity_voxels"] else None
     return mask, s, box, n
 
 
@@ -211,6 +252,7 @@ def segment(
     mask_sigma_px: float = 0.0,
     intensity_range: tuple[float, float] | None = None,
     gamma: float = 1.0,
+    **mode_options: Any,
 ) -> Segmentation:
     """Segment the cell in a pre-processed 3D stack.
 
@@ -221,12 +263,15 @@ def segment(
         ``mode="mask"`` except for its shape.
     voxel_size_um : (dz, dy, dx)
         Micrometres; structuring elements and Gaussian kernels are round in physical space.
-    mode : {"otsu", "two_level", "threshold", "mask"}
+    mode : {"otsu", "two_level", "threshold", "mask", "three_level", "surface_filter",
+            "active_contour", "otsu_multicell"}
+        See the module notes and :mod:`.cell_segmenters`.
     threshold : float
         ``mode="threshold"``: the intensity threshold in the units of the original image
         (mapped through ``intensity_range`` and ``gamma``, as :func:`preprocess` did).
     threshold_scale : float
-        Factor on the Otsu threshold (``"otsu"``; default 1).
+        Factor on the Otsu threshold (``"otsu"``, ``"active_contour"``'s start and both
+        thresholds of ``"otsu_multicell"``; default 1).
     mask : (Z, Y, X) bool or int array
         ``mode="mask"``: binary mask or label image.
     label : int, optional
@@ -240,6 +285,16 @@ def segment(
         (for ``threshold``); default: ``image``'s own minimum and maximum.
     gamma : float
         Gamma applied in pre-processing (for ``threshold``, used with ``intensity_range``).
+    **mode_options
+        The options of the other modes, with u-signal3D's defaults: ``filter_scales_px``
+        ((1.5, 2, 4)) and ``filter_n_std`` (2) of the surface filter; ``inside_gamma`` (0.6),
+        ``inside_blur_px`` (2), ``inside_dilate_px`` (5) and ``inside_erode_px`` (6.5) of the
+        inside image of ``"two_level"`` and ``"three_level"``; ``contour_method``
+        ("chan_vese" or "geodesic"), ``contour_iterations`` (150), ``contour_smoothing`` (1);
+        ``multicell_sigma_px`` (1), ``multicell_min_volume_um3`` (1000),
+        ``multicell_dilate_px`` (12), ``multicell_index`` (1, the brightest) and
+        ``multicell_exclude_border`` (True).  See
+        :class:`~napari_usignal3d.SegmentationParams`.
 
     Returns
     -------
@@ -252,6 +307,9 @@ def segment(
     """
     if mode not in SEGMENTATION_MODES:
         raise ValueError(f"mode must be one of {SEGMENTATION_MODES}, got {mode!r}")
+    from napari_usignal3d.imaging import cell_segmenters
+
+    options = cell_segmenters.check_mode_options(mode_options)
     vox = np.asarray(check_voxel_size(voxel_size_um))
     a = np.asarray(image)
     if a.ndim != 3:
@@ -267,14 +325,18 @@ def segment(
                 " and the time point"
             )
         if mode == "two_level":
-            cell, s, box, n, thr, level = _two_level(img, vox, info)
+            cell, s, box, n, thr, level = _two_level(img, vox, options, info)
+        elif mode in _OTHER_MODES:
+            cell, s, box, n, thr, level = _other_mode(
+                mode, img, vox, threshold_scale, options, info
+            )
         else:
             if mode == "otsu":
                 thr = _otsu_level(img, threshold_scale, info)
             else:
                 thr = _user_level(a, img, threshold, intensity_range, gamma)
             level = thr  # the surface is the iso-surface at the threshold
-            cell, s, box, n = _cell_and_surface(img > thr, img, level, margin=2)
+            cell, s, box, n = _cell_and_surface(img > thr, img, level, 2, info)
     touches = _border_faces(cell)
     if touches:
         warnings.warn(
@@ -286,7 +348,8 @@ def segment(
         )
     info["cell_voxels"] = int(cell.sum())
     info["cell_volume_um3"] = float(info["cell_voxels"] * np.prod(vox))
-    return Segmentation(cell, s, float(level), box, float(thr), mode, touches, n, info)
+    cavities = info.pop("_cavities", None)
+    return Segmentation(cell, s, float(level), box, float(thr), mode, touches, n, info, cavities)
 
 
 def _from_mask(shape, mask, label, sigma_px: float, vox: np.ndarray, info: dict):
@@ -306,12 +369,14 @@ def _from_mask(shape, mask, label, sigma_px: float, vox: np.ndarray, info: dict)
         binary = m > 0 if m.dtype != bool else m
         if not binary.any():
             raise ValueError("the mask is empty: no voxel is > 0")
-    surf = binary.astype(np.float32)
-    if sigma_px:
-        surf = gaussian_smooth(surf, sigma_px, voxel_size_um=vox)
     info["label"] = label
     level = 0.5
-    cell, s, box, n = _cell_and_surface(binary, surf, level, margin=2 + int(3 * sigma_px))
+    if sigma_px:
+        surf = gaussian_smooth(binary.astype(np.float32), sigma_px, voxel_size_um=vox)
+        cell, s, box, n = _cell_and_surface(binary, surf, level, 2 + int(3 * sigma_px), info)
+    else:  # drawn as it is: 18-connected, as its marching-cubes surface
+        info["binary"] = True
+        cell, s, box, n = _cell_and_surface(binary, None, level, 2, info, connectivity=2)
     return cell, s, box, n, level, level
 
 
@@ -349,32 +414,39 @@ def _user_level(a: np.ndarray, img: np.ndarray, threshold, intensity_range, gamm
     return thr
 
 
-def _two_level(img: np.ndarray, vox: np.ndarray, info: dict):
+def _other_mode(mode: str, img: np.ndarray, vox: np.ndarray, scale: float, options, info):
+    """The modes of :mod:`.cell_segmenters`."""
+    from napari_usignal3d.imaging import cell_segmenters as cs
+
+    if not scale > 0:
+        raise ValueError(f"threshold_scale must be positive, got {scale}")
+    if mode == "three_level":
+        return cs.three_level(img, vox, options, info)
+    if mode == "surface_filter":
+        return cs.surface_filter(img, vox, options, info)
+    if mode == "active_contour":
+        return cs.active_contour(img, vox, options, float(scale), info)
+    return cs.otsu_multicell(img, vox, options, float(scale), info)
+
+
+def _two_level(img: np.ndarray, vox: np.ndarray, options, info: dict):
     """u-shape3D's two-level surface, kernels round in physical space.
 
-    "Inside" image: Gaussian (sigma 2 px) of ``img ** 0.6`` above its Otsu threshold, dilated
-    by a ball of 5 px, holes filled, eroded by 6.5 px, Gaussian (sigma 1 px); "cell" image:
-    ``(img - Otsu(img)) / std(img)``; the surface is the level 0.999 of their maximum.
+    "Inside" image (:func:`.cell_segmenters.inside_image`): Gaussian (``inside_blur_px``, 2)
+    of ``img ** inside_gamma`` (0.6) above its Otsu threshold, dilated by a ball of
+    ``inside_dilate_px`` (5), holes filled, eroded by ``inside_erode_px`` (6.5), Gaussian
+    (sigma 1 px); "cell" image: ``(img - Otsu(img)) / std(img)``; the surface is the level
+    0.999 of their maximum.
     """
-    inside_src = gaussian_smooth(np.power(img, np.float32(0.6)), 2.0, voxel_size_um=vox)
-    t_in = otsu_threshold(inside_src)
-    inside_bin, n_in = largest_mask_component(inside_src > t_in)
-    if n_in == 0:
-        raise ValueError("the two-level segmentation found no cell (empty inside image)")
-    # Work in a box around the inside mask that leaves room for the dilation and the blur.
-    box = _bbox(inside_bin, margin=12)
-    ib = inside_bin[box]
-    ib = _ball_dilate(ib, 5.0, vox)
-    ib = fill_holes(ib)
-    ib = _ball_erode(ib, 6.5, vox)
-    inside = np.zeros(img.shape, dtype=np.float32)
-    inside[box] = gaussian_smooth(ib.astype(np.float32), 1.0, voxel_size_um=vox)
+    from napari_usignal3d.imaging.cell_segmenters import inside_image
+
+    inside = inside_image(img, vox, options, info)
     otsu = otsu_threshold(img)
     std = float(img.std())
     cell = (img - np.float32(otsu)) / np.float32(std)
     combined = np.maximum(inside, cell)
     np.clip(combined, 0, None, out=combined)
     level = TWO_LEVEL_SURFACE
-    info.update(otsu=otsu, inside_threshold=t_in, std=std)
-    mask, s, box2, n = _cell_and_surface(combined > level, combined, level, margin=2)
+    info.update(otsu=otsu, std=std)  # inside_threshold: set by inside_image
+    mask, s, box2, n = _cell_and_surface(combined > level, combined, level, 2, info)
     return mask, s, box2, n, otsu, level

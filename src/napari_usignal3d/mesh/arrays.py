@@ -74,7 +74,8 @@ def check_voxel_size(
     if voxel_size_um is None:
         raise ValueError(
             f"{what} is required: pass the physical voxel size (dz, dy, dx) in micrometres,"
-            " e.g. voxel_size_um=(0.2, 0.1, 0.1); the file holds no voxel size"
+            " e.g. voxel_size_um=(0.2, 0.1, 0.1); an array or an uncalibrated file carries"
+            " none, and nothing is analysed in voxel units"
         )
     try:
         v = np.asarray(voxel_size_um, dtype=float).ravel()

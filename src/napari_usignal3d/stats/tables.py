@@ -2,8 +2,9 @@
 rows, the matrix of curves, and the per-cell summary numbers.
 
 The table is the one :func:`napari_usignal3d.batch` writes (columns ``cell, condition, time,
-channel, level, energy, density``; one row per level); tables from other sources work as long
-as they have those columns.  :data:`KEY` names the columns that identify one spectrum.  The
+signal, level, energy, density``; one row per level; ``signal`` is the channel or per-vertex
+field analysed, ``channel`` in files of earlier versions); tables from other sources work as
+long as they have those columns.  :data:`KEY` names the columns that identify one spectrum.  The
 summary numbers (:data:`SUMMARY_METRICS`: median level, peak level, FWHM, AUC, total energy)
 are recomputed from the curves with the definitions of :mod:`napari_usignal3d.harmonics.spectra`.
 """
@@ -26,6 +27,7 @@ __all__ = [
     "SUMMARY_METRICS",
     "KEY",
     "tidy_table",
+    "with_signal_column",
     "spectra_matrix",
     "curve_summaries",
     "read_results",
@@ -41,7 +43,15 @@ def scipy_stats():
 
 
 SUMMARY_METRICS = ("median_level", "peak_level", "fwhm", "auc", "total_energy")
-KEY = ["condition", "cell", "time", "channel"]
+KEY = ["condition", "cell", "time", "signal"]
+
+
+def with_signal_column(spectra: pd.DataFrame) -> pd.DataFrame:
+    """``spectra`` with the analysed quantity in ``signal`` (tables of earlier versions call
+    it ``channel``)."""
+    if "signal" not in spectra.columns and "channel" in spectra.columns:
+        return spectra.rename(columns={"channel": "signal"})
+    return spectra
 
 
 # -- tables -> matrices ---------------------------------------------------------------------
@@ -52,11 +62,12 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     ----------
     records : iterable of dict
         Each with ``cell``, ``condition``, ``spectrum`` (a :class:`~napari_usignal3d.Spectrum`)
-        and optionally ``time`` (default 0) and ``channel`` (default ``"0"``).
+        and optionally ``time`` (default 0) and ``signal`` (default ``"0"``; ``channel`` is
+        read too).
 
     Returns
     -------
-    DataFrame with the columns of ``spectra.parquet``: cell, condition, time, channel, level,
+    DataFrame with the columns of ``spectra.parquet``: cell, condition, time, signal, level,
     energy, density.
     """
     import pandas as pd
@@ -70,7 +81,7 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
                     "cell": str(r["cell"]),
                     "condition": str(r["condition"]),
                     "time": int(r.get("time", 0)),
-                    "channel": str(r.get("channel", "0")),
+                    "signal": str(r.get("signal", r.get("channel", "0"))),
                     "level": sp.levels,
                     "energy": sp.level_energy,
                     "density": sp.density,
@@ -84,6 +95,7 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
 
 def check_table(spectra, value: str) -> None:
     """A ValueError unless ``spectra`` has the :data:`KEY` columns, ``level`` and ``value``."""
+    spectra = with_signal_column(spectra)
     need = set(KEY) | {"level", value}
     missing = sorted(need - set(spectra.columns))
     if missing:
@@ -96,19 +108,21 @@ def check_table(spectra, value: str) -> None:
 
 
 def select_rows(spectra, *, channel=None, time=None, conditions=None):
-    """The rows of one channel (the only one, if not given), time point and conditions."""
-    df = spectra.copy()
-    for c in ("cell", "condition", "channel"):
+    """Rows of one signal (``channel``: a value of the ``signal`` column), time, conditions."""
+    df = with_signal_column(spectra).copy()
+    for c in ("cell", "condition", "signal"):
         df[c] = df[c].astype(str)
-    chans = sorted(df["channel"].unique())
+    chans = sorted(df["signal"].unique())
     if channel is None:
         if len(chans) > 1:
-            raise ValueError(f"the table holds several channels {chans}; pick one with channel=")
+            raise ValueError(
+                f"the table holds several channels (signals) {chans}; pick one with channel="
+            )
     else:
         channel = str(channel)
         if channel not in chans:
-            raise ValueError(f"no channel {channel!r} in the table; it has {chans}")
-        df = df[df["channel"] == channel]
+            raise ValueError(f"no channel (signal) {channel!r} in the table; it has {chans}")
+        df = df[df["signal"] == channel]
     if time is not None and time != "mean":
         times = sorted(df["time"].unique())
         if int(time) not in times:
@@ -137,11 +151,12 @@ def spectra_matrix(
     Parameters
     ----------
     spectra : pandas.DataFrame
-        Tidy table (``cell, condition, time, channel, level, <value>``).
+        Tidy table (``cell, condition, time, signal, level, <value>``).
     value : str
         Column to use (``"density"`` or ``"energy"``).
     channel, time : optional
-        Keep one channel / one time point.  With several channels ``channel`` is required.
+        Keep one signal (a value of the ``signal`` column: the channel or field analysed) /
+        one time point.  With several signals ``channel`` is required.
     conditions : sequence of str, optional
         Keep these conditions.
     average_time : bool
@@ -149,10 +164,11 @@ def spectra_matrix(
 
     Returns
     -------
-    index : DataFrame with ``condition, cell, time, channel`` (one row per spectrum)
+    index : DataFrame with ``condition, cell, time, signal`` (one row per spectrum)
     levels : (L+1,) int array
     X : (n, L+1) float array
     """
+    spectra = with_signal_column(spectra)
     check_table(spectra, value)
     df = select_rows(spectra, channel=channel, time=time, conditions=conditions)
     if len(df) == 0:
@@ -165,7 +181,7 @@ def spectra_matrix(
             " spectra computed with one max_level"
         )
     if average_time:
-        wide = wide.groupby(level=["condition", "cell", "channel"]).mean()
+        wide = wide.groupby(level=["condition", "cell", "signal"]).mean()
         index = wide.index.to_frame(index=False)
         index.insert(2, "time", -1)
         index = index[KEY]
@@ -248,7 +264,8 @@ def read_results(path: str | os.PathLike):
 
 def _typed(df):
     """Identifier columns as strings, ``label`` as nullable integers."""
-    for c in ("cell", "condition", "channel"):
+    df = with_signal_column(df)  # tables of earlier versions call it "channel"
+    for c in ("cell", "condition", "signal"):
         if c in df.columns:
             df[c] = df[c].astype(str)
     if "label" in df.columns:

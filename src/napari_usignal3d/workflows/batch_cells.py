@@ -130,13 +130,17 @@ def _image_signals(task: CellTask, params: BatchParams):
     from napari_usignal3d.atomic_files import json_default
     from napari_usignal3d.imaging.io import channel_stack, read_image
     from napari_usignal3d.imaging.surface import surface_from_image
-    from napari_usignal3d.workflows.pipeline import measure_on_surface, selected_channels
+    from napari_usignal3d.workflows.pipeline import (
+        bleach_corrected,
+        measure_on_surface,
+        selected_channels,
+    )
 
     if task.label is not None:
         from napari_usignal3d.workflows.label_batches import label_signals
 
         return label_signals(task, params)
-    img = read_image(task.file, voxel_size_um=params.voxel_size_um)
+    img = read_image(task.file, voxel_size_um=params.voxel_size_um, axes=params.axes)
     stack = channel_stack(img, params.voxel_size_um, time_point=task.frame)
     vox = stack.voxel_size_um
     chans = selected_channels(stack.n_channels, params.channel)
@@ -145,16 +149,24 @@ def _image_signals(task: CellTask, params: BatchParams):
     else:
         seg_c = selected_channels(stack.n_channels, params.surface_channel)[0]
     surf = surface_from_image(stack.data[seg_c], voxel_size_um=vox, **params.surface_options)
+    data, bleach = stack.data, {}
+    if params.bleach_correction is not None:
+        data, bleach = bleach_corrected(
+            img, data, chans, task.frame or 0, params.bleach_correction
+        )
     measured = measure_on_surface(
-        stack.data, {f"c{c}": c for c in chans}, surf.mesh, surf.mask, vox, params.intensity()
+        data, {f"c{c}": c for c in chans}, surf.mesh, surf.mask, vox, params.intensity()
     )
     info = {
         "voxel_size_um": list(vox),
         "voxel_size_source": img.voxel_size_source,
         "surface_channel": int(seg_c),
         "n_unreached": {int(c): measured[f"c{c}"].info.n_unreached for c in chans},
+        "intensity": {int(c): measured[f"c{c}"].info.to_dict() for c in chans},
         "surface": json.loads(json.dumps(surf.info, default=json_default)),
     }
+    if params.bleach_correction is not None:
+        info["bleach_correction"] = {int(c): rec for c, rec in bleach.items()}
     return surf.mesh, {int(c): measured[f"c{c}"].values for c in chans}, info
 
 
@@ -290,6 +302,7 @@ def _run_cell(
 ) -> dict[str, int]:
     """The work of :func:`run_cell`; returns the counts of the warnings per code."""
     from napari_usignal3d.harmonics.basis import compute_basis
+    from napari_usignal3d.imaging.surface import surface_quality
     from napari_usignal3d.mesh.io import save_mesh
     from napari_usignal3d.warning_types import warning_code
 
@@ -354,6 +367,7 @@ def _run_cell(
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "touches_border": bool(info.get("surface", {}).get("touches_border")),
+        "quality": surface_quality(mesh, info.get("surface") or {}),
         "channels": summaries,
         **shape_info,
         "resolution_warning": res_msg or None,
@@ -415,7 +429,7 @@ def _write_spectrum(folder: Path, fname: str, task: CellTask, basis, ch, values)
             "condition": task.condition,
             "time": task.time,
             "label": pd.array([task.label] * len(df), dtype="Int64"),
-            "channel": str(ch),
+            "signal": str(ch),
         },
         index=df.index,
     )

@@ -27,15 +27,22 @@ from napari_usignal3d.workflows.cell_folders import (
     read_verified,
 )
 
-__all__ = ["collect_tables", "collect_cells", "write_tables", "SPECTRA_COLUMNS", "SUMMARY_COLUMNS"]
+__all__ = [
+    "collect_tables",
+    "collect_cells",
+    "write_tables",
+    "batch_provenance",
+    "SPECTRA_COLUMNS",
+    "SUMMARY_COLUMNS",
+]
 
-SPECTRA_COLUMNS = ["cell", "condition", "time", "label", "channel", "level", "energy", "density"]
+SPECTRA_COLUMNS = ["cell", "condition", "time", "label", "signal", "level", "energy", "density"]
 SUMMARY_COLUMNS = [
     "cell",
     "condition",
     "time",
     "label",
-    "channel",
+    "signal",
     "peak_level",
     "fwhm",
     "median_level",
@@ -46,6 +53,10 @@ SUMMARY_COLUMNS = [
     "volume_um3",
     "max_level",
     "resolved_level",
+    "genus",
+    "n_components_removed",
+    "sphericity",
+    "volume_change_fraction",
     "touches_border",
     "warnings",
     "file",
@@ -71,6 +82,8 @@ def collect_cells(tasks: Iterable[CellTask], params: BatchParams, output_dir, ve
 
     import pandas as pd
 
+    from napari_usignal3d.stats.tables import with_signal_column
+
     frames, rows, left_out = [], [], []
     for t in tasks:
         state, why = cell_state(
@@ -94,11 +107,11 @@ def collect_cells(tasks: Iterable[CellTask], params: BatchParams, output_dir, ve
             left_out.append((t, str(exc)))
             continue
         for ch, s in rec["channels"].items():
-            frames.append(
-                pd.read_csv(
-                    io.BytesIO(data[ch]), dtype={"channel": str, "cell": str, "condition": str}
-                )
+            frame = pd.read_csv(
+                io.BytesIO(data[ch]),
+                dtype={"signal": str, "channel": str, "cell": str, "condition": str},
             )
+            frames.append(with_signal_column(frame))  # cells of earlier versions: "channel"
             rows.append(_summary_row(t, rec, ch, s))
     if frames:
         spectra = pd.concat(frames, ignore_index=True)
@@ -110,26 +123,32 @@ def collect_cells(tasks: Iterable[CellTask], params: BatchParams, output_dir, ve
         spectra = pd.DataFrame(columns=SPECTRA_COLUMNS)
     summary = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
     spectra = spectra.sort_values(
-        ["condition", "cell", "time", "channel", "level"], ignore_index=True
+        ["condition", "cell", "time", "signal", "level"], ignore_index=True
     )
-    summary = summary.sort_values(["condition", "cell", "time", "channel"], ignore_index=True)
+    summary = summary.sort_values(["condition", "cell", "time", "signal"], ignore_index=True)
     for df in (spectra, summary):
         df["time"] = df["time"].astype(np.int64)
         df["label"] = df["label"].astype("Int64")
-        for c in ("cell", "condition", "channel"):
+        for c in ("cell", "condition", "signal"):
             df[c] = df[c].astype(str)
     summary["touches_border"] = summary["touches_border"].astype(bool)
+    for c in ("genus", "n_components_removed"):  # None for cells of earlier versions
+        summary[c] = pd.array(summary[c].tolist(), dtype="Int64")
+    for c in ("sphericity", "volume_change_fraction"):
+        summary[c] = pd.to_numeric(summary[c], errors="coerce").astype(float)
     summary["warnings"] = summary["warnings"].fillna("").astype(str)
     return spectra, summary, left_out
 
 
 def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
+    from napari_usignal3d.imaging.surface import QUALITY_COLUMNS
+
     return {
         "cell": t.cell,
         "condition": t.condition,
         "time": t.time,
         "label": t.label,
-        "channel": ch,
+        "signal": ch,
         "peak_level": s["peak_level"],
         "fwhm": s["fwhm"],
         "median_level": s["median_level"],
@@ -140,17 +159,37 @@ def _summary_row(t: CellTask, rec: dict, ch: str, s: dict) -> dict:
         "volume_um3": rec["volume_um3"],
         "max_level": s["max_level"],
         "resolved_level": s["resolved_level"],
+        **{k: rec.get("quality", {}).get(k) for k in QUALITY_COLUMNS},  # None: earlier versions
         "touches_border": bool(rec.get("touches_border", False)),
         "warnings": ";".join(s.get("warnings", [])),
         "file": t.file,
     }
 
 
-def write_tables(output_dir, spectra, summary) -> dict:
-    """Write ``spectra``/``summary`` as CSV, and Parquet when pyarrow is installed.
+def batch_provenance(params: BatchParams, labels=None) -> dict:
+    """The provenance sidecar keywords of a batch's tables
+    (:func:`~napari_usignal3d.provenance.write_provenance`)."""
+    return {
+        "mask": "each label" if labels is not None else "segmented cell (images)",
+        "intensity_convention": params.intensity_convention,
+        "sampling_radius_um": params.sampling_radius_um,
+        "max_level": params.max_level,
+        "voxel_size_um": params.voxel_size_um or "from each file",
+        "laplacian": params.laplacian,
+        "params": params.to_dict(),
+        "params_key": params.key(),
+    }
+
+
+def write_tables(output_dir, spectra, summary, provenance: dict | None = None) -> dict:
+    """Write ``spectra``/``summary`` as CSV, and Parquet when pyarrow is installed, each with
+    its provenance sidecar (``spectra.csv.json``, ...) when ``provenance`` is given (the
+    keywords of :func:`~napari_usignal3d.provenance.write_provenance`).
 
     These tables are regenerated from the cell folders on every run, so they are replaced.
     """
+    from napari_usignal3d.provenance import write_provenance
+
     out = Path(output_dir)
     written = {}
     parquet = has_parquet()
@@ -161,11 +200,14 @@ def write_tables(output_dir, spectra, summary) -> dict:
             stacklevel=3,
         )
     for name, df in (("spectra", spectra), ("summary", summary)):
-        with atomic_path(out / f"{name}.csv", overwrite=True) as tmp:
-            df.to_csv(tmp, index=False)
-        written[f"{name}.csv"] = out / f"{name}.csv"
-        if parquet:
-            with atomic_path(out / f"{name}.parquet", overwrite=True) as tmp:
-                df.to_parquet(tmp, index=False)
-            written[f"{name}.parquet"] = out / f"{name}.parquet"
+        paths = [out / f"{name}.csv"] + ([out / f"{name}.parquet"] if parquet else [])
+        for path in paths:
+            with atomic_path(path, overwrite=True) as tmp:
+                if path.suffix == ".csv":
+                    df.to_csv(tmp, index=False)
+                else:
+                    df.to_parquet(tmp, index=False)
+            written[path.name] = path
+            if provenance is not None:
+                write_provenance(path, kind=f"batch {name}", **provenance)
     return written

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d.imaging.intensity import IntensityOptions
+from napari_usignal3d.mesh.collada import COLLADA_EXTENSION
 from napari_usignal3d.mesh.io import AXIS_ORDERS, MESH_EXTENSIONS
 from napari_usignal3d.mesh.ushape3d import is_ushape3d_surface
 from napari_usignal3d.workflows.cell_folders import folder_name, input_fingerprint, same_input
@@ -35,6 +36,7 @@ __all__ = [
     "collect_inputs",
     "plan_tasks",
     "file_stem",
+    "image_n_times",
     "input_fingerprints",
     "task_fingerprint",
     "same_task_input",
@@ -91,6 +93,17 @@ class BatchParams:
         ``"paper"``; ``"u-signal3d"`` measures as the original MATLAB code).
     save_mesh : bool
         Write the surface with its values (``mesh.ply``) in each cell folder.
+    bleach_correction : {None, "ratio", "exponential", "histogram"}
+        Image inputs with a T axis: correct the measured channels for photobleaching before
+        measuring, fitted on every time point of the file
+        (:func:`napari_usignal3d.bleach_correction`); each cell's ``params.json`` records
+        the fit.  An image with one time point is left as it is.
+    axes : str, optional
+        Image inputs: the axis letters of the stored arrays (``"CZYX"``, ``"TZYX"``,
+        ``"TCZYX"``, ``"ZCYX"``, ...), for TIFFs without ImageJ or OME metadata (see
+        :func:`napari_usignal3d.read_image`); a plain 4D or 5D array without it is refused.
+    labels_axes : str, optional
+        The same for the label images of :func:`batch` (``labels=``).
     shape_signals : sequence of str
         Shape signals (:data:`napari_usignal3d.SHAPE_SIGNALS`: ``"curvature"``, ``"blebs"``,
         ...) analysed beside the molecular ones, as extra channels of every cell (a
@@ -111,6 +124,9 @@ class BatchParams:
     save_mesh: bool = True
     intensity_convention: str = "paper"
     axis_order: str | None = None
+    bleach_correction: str | None = None
+    axes: str | None = None
+    labels_axes: str | None = None
     shape_signals: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -139,6 +155,14 @@ class BatchParams:
         self.surface_options = _surface_options(self.surface_options)
         self.intensity_options = dict(self.intensity_options or {})
         self.intensity()  # checked now rather than in every cell
+        if self.bleach_correction is not None:
+            from napari_usignal3d.imaging.bleach import BLEACH_METHODS
+
+            if self.bleach_correction not in BLEACH_METHODS:
+                raise ValueError(
+                    f"bleach_correction must be one of {list(BLEACH_METHODS)} or None, got"
+                    f" {self.bleach_correction!r}"
+                )
         from napari_usignal3d.shape.signals import check_shape_signals
 
         self.shape_signals = check_shape_signals(self.shape_signals)
@@ -146,6 +170,12 @@ class BatchParams:
             raise ValueError(
                 f"axis_order must be one of {AXIS_ORDERS} or None, got {self.axis_order!r}"
             )
+        from napari_usignal3d.imaging.io import check_axes
+
+        if self.axes is not None:
+            self.axes = check_axes(self.axes)
+        if self.labels_axes is not None:
+            self.labels_axes = check_axes(self.labels_axes)
 
     def intensity(self) -> IntensityOptions:
         """The checked intensity options of the image cells."""
@@ -158,11 +188,11 @@ class BatchParams:
             raise ValueError(
                 "give the sampling radius once, as sampling_radius_um=, not in intensity_options"
             )
-        unknown = set(self.intensity_options) - {"background", "normalize", "positive_only"}
+        known = {"background", "normalize", "positive_only", "region", "depth_normalize"}
+        unknown = set(self.intensity_options) - known
         if unknown:
             raise ValueError(
-                f"unknown intensity_options {sorted(unknown)}; known: background, normalize,"
-                " positive_only"
+                f"unknown intensity_options {sorted(unknown)}; known: {', '.join(sorted(known))}"
             )
         return IntensityOptions(
             self.sampling_radius_um,
@@ -190,12 +220,15 @@ class BatchParams:
         for k in ("signal", "channel", "voxel_size_um"):
             if d[k] is not None:
                 d[k] = list(d[k])
-        if d["axis_order"] is None:  # absent, as in earlier versions' parameter records
-            del d["axis_order"]
+        for k in ("axis_order", "axes", "labels_axes"):
+            if d[k] is None:  # absent, as in earlier versions' parameter records
+                del d[k]
         if d["shape_signals"]:
             d["shape_signals"] = list(d["shape_signals"])
         else:  # absent without shape signals: earlier versions' keys and records stay
             del d["shape_signals"]
+        if d["bleach_correction"] is None:  # absent, as in earlier versions' records
+            del d["bleach_correction"]
         return d
 
     def key(self) -> str:
@@ -256,7 +289,7 @@ class CellTask:
 
 def _kind(path: Path) -> str | None:
     ext = path.suffix.lower()
-    if ext in MESH_EXTENSIONS or is_ushape3d_surface(path):
+    if ext in MESH_EXTENSIONS or ext == COLLADA_EXTENSION or is_ushape3d_surface(path):
         return "mesh"
     if ext in IMAGE_EXTENSIONS:
         return "image"
@@ -399,7 +432,7 @@ def plan_tasks(
     ValueError
         For inputs missing from the conditions table or duplicated (condition, cell, time).
     """
-    n_times = n_times or _image_n_times
+    n_times = n_times or image_n_times
     table: dict[str, dict] | None = None
     by_name: dict[str, list] = {}
     if conditions is not None and not (isinstance(conditions, str) and conditions == "folder"):
@@ -489,17 +522,17 @@ def _check_unique(tasks: list[CellTask]) -> None:
         folders[where] = tk
 
 
-def _image_n_times(path: Path) -> int | None:
-    """Length of the T axis of a TIFF (None without one), from its metadata only
-    (:func:`~napari_usignal3d.imaging.io.image_layout`)."""
+def image_n_times(path: Path, axes: str | None = None) -> int | None:
+    """Length of the T axis of a TIFF (None without one), from its metadata only, with the
+    axes :func:`napari_usignal3d.imaging.io.read_image` reads it with."""
     from napari_usignal3d.imaging.io import image_layout
 
     try:
-        size = image_layout(path)
+        layout = image_layout(path, axes=axes)
     except Exception:
         # unreadable files become failing tasks (recorded with their error), not a failed plan
         return None
-    return size.get("T")
+    return layout.n_timepoints if "T" in layout.axes else None
 
 
 # -- input fingerprints -----------------------------------------------------------------

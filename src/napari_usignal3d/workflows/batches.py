@@ -56,6 +56,7 @@ from napari_usignal3d.workflows.batch_cells import (
 from napari_usignal3d.workflows.batch_tables import (
     SPECTRA_COLUMNS,
     SUMMARY_COLUMNS,
+    batch_provenance,
     collect_cells,
     collect_tables,
     write_tables,
@@ -65,6 +66,7 @@ from napari_usignal3d.workflows.batch_tasks import (
     BatchParams,
     CellTask,
     collect_inputs,
+    image_n_times,
     input_fingerprints,
     plan_tasks,
     task_fingerprint,
@@ -251,7 +253,8 @@ def batch(
     out = Path(output_dir)
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
-    tasks = _planned_tasks(inputs, conditions, out)
+    tasks = _planned_tasks(inputs, conditions, out, params.axes)
+    _check_image_inputs(tasks, params)
     labels_skipped = None
     if labels is not None or labels_channel is not None:
         from napari_usignal3d.workflows.label_batches import label_tasks
@@ -280,18 +283,20 @@ def batch(
         raise
     finally:
         errors = [r for r in records if r["status"] != "ok"]
-        _write_errors(out, errors + plan.damaged_earlier)
+        _write_errors(out, errors + plan.damaged_earlier, batch_provenance(params, labels_skipped))
         _write_batch_json(out, params, tasks, plan, records, errors, interrupted, t0)
     for e in errors + plan.damaged_earlier:
         log(f"failed: {e['key']} ({e['file']}): {e['error_type']}: {e['error']}")
     spectra, summary, left_out = collect_cells(tasks + plan.earlier, params, out, verified=True)
     for t, why in left_out:
         log(f"left out of the tables: {t.key}: {why}; re-run to recompute it")
-    written = write_tables(out, spectra, summary)
+    written = write_tables(out, spectra, summary, batch_provenance(params, labels_skipped))
     if labels_skipped is not None:
         from napari_usignal3d.workflows.label_batches import write_skipped
 
-        labels_skipped, written["skipped.csv"] = write_skipped(out, labels_skipped, log)
+        labels_skipped, written["skipped.csv"] = write_skipped(
+            out, labels_skipped, log, batch_provenance(params, labels_skipped)
+        )
     warning_cells = _warning_cells(summary, records)
     for line in _warning_lines(warning_cells, summary):
         log(line)
@@ -314,14 +319,40 @@ def batch(
     )
 
 
-def _planned_tasks(inputs, conditions, out: Path) -> list[CellTask]:
+def _planned_tasks(inputs, conditions, out: Path, axes: str | None = None) -> list[CellTask]:
     files = collect_inputs(inputs) if inputs is not None else None
     if files is not None:
         # never analyse our own outputs (results folder inside an input folder)
         files = [f for f in files if not f.resolve().is_relative_to(out.resolve())]
         if not files:
             raise ValueError(f"every input lies inside the results folder {out}")
-    return plan_tasks(files, conditions)
+    return plan_tasks(files, conditions, n_times=functools.partial(image_n_times, axes=axes))
+
+
+def _check_image_inputs(tasks: list[CellTask], params: BatchParams) -> None:
+    """Refuse, before any work, images whose axes are unknown or whose voxel size is.
+
+    A plain 4D stack without axis names is not guessed (``axes=``), and no cell is analysed in
+    voxel units (``voxel_size_um=``); an unreadable file is left to its cell's error record.
+    """
+    from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
+
+    uncalibrated = []
+    for f in dict.fromkeys(t.file for t in tasks if t.kind == "image"):
+        try:
+            layout = image_layout(f, axes=params.axes)
+        except AmbiguousAxesError:
+            raise
+        except ValueError:
+            continue
+        if layout.voxel_size_um is None:
+            uncalibrated.append(f)
+    if uncalibrated and params.voxel_size_um is None:
+        eg = ", ".join(uncalibrated[:3]) + (", ..." if len(uncalibrated) > 3 else "")
+        raise ValueError(
+            f"{len(uncalibrated)} image(s) hold no voxel size ({eg}); nothing was analysed:"
+            " pass voxel_size_um=(dz, dy, dx) in micrometres"
+        )
 
 
 @dataclass
@@ -559,10 +590,13 @@ def _run_cells(plan: _RunPlan, params, out, records, progress, cell_options, cli
 _ERROR_COLUMNS = ["key", "cell", "condition", "time", "file", "error_type", "error", "traceback"]
 
 
-def _write_errors(out: Path, errors: list[dict]) -> None:
+def _write_errors(out: Path, errors: list[dict], provenance: dict) -> None:
     import pandas as pd
+
+    from napari_usignal3d.provenance import write_provenance
 
     rows = [{k: e.get(k) for k in _ERROR_COLUMNS} for e in errors]
     write_json(out / "errors.json", {"errors": rows}, overwrite=True)
     with atomic_path(out / "errors.csv", overwrite=True) as tmp:
         pd.DataFrame(rows, columns=_ERROR_COLUMNS).to_csv(tmp, index=False)
+    write_provenance(out / "errors.csv", kind="batch errors", **provenance)

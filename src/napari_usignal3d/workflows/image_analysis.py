@@ -8,17 +8,19 @@ and the spectra) and returns an :class:`~.pipeline.ImageAnalysis` that saves its
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 
 from napari_usignal3d.imaging.intensity import IntensityOptions
-from napari_usignal3d.imaging.io import channel_stack
+from napari_usignal3d.imaging.io import ImageData, channel_stack, read_image
 from napari_usignal3d.imaging.surface import surface_from_image
 from napari_usignal3d.mesh.container import Mesh
 from napari_usignal3d.workflows.pipeline import (
     ImageAnalysis,
     Progress,
     basis_and_spectra,
+    bleach_corrected,
     measure_on_surface,
     measured_channel_names,
     selected_channels,
@@ -43,6 +45,9 @@ def analyze_image(
     normalize: str | None = "mean",
     intensity_convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
+    bleach_correction: str | None = None,
     refine_for_max_level: bool = False,
     cache=None,
     progress: Progress | None = None,
@@ -69,8 +74,18 @@ def analyze_image(
     laplacian : {"cotan", "robust", "auto"}
     eigensolver : str
         ``method`` of :func:`napari_usignal3d.compute_basis`.
-    sampling_radius_um, background, normalize, positive_only
-        See :func:`napari_usignal3d.measure_intensity`.
+    sampling_radius_um, background, normalize, positive_only, region, depth_normalize
+        See :func:`napari_usignal3d.measure_intensity`: ``region="outside"`` measures a
+        channel outside the cell (e.g. a matrix around it), ``depth_normalize=True`` divides
+        every voxel by the mean at its distance from the surface, ``normalize="inside_mean"``
+        divides by the cell's mean.
+    bleach_correction : {None, "ratio", "exponential", "histogram"}
+        Time-lapse inputs (an ImageData or a path with a T axis): correct the measured
+        channels for photobleaching before measuring (:func:`napari_usignal3d.bleach_correction`,
+        fitted on every time point of each channel); the fit is in
+        ``info["bleach_correction"]``.  With ``normalize="mean"`` or ``"inside_mean"`` a
+        ratio or exponential correction (a factor per time point) changes no value: it
+        matters for ``normalize="none"``; histogram matching changes the values' spread.
     intensity_convention : {"paper", "u-signal3d"}
         ``convention`` of :func:`napari_usignal3d.measure_intensity`: ``"paper"`` (default)
         subtracts the median inside the cell and averages the cell's voxels in a physical
@@ -107,27 +122,36 @@ def analyze_image(
             raise ValueError(f"{bad}= is set by analyze_image itself; do not pass it")
     max_level = check_max_level(max_level)
     intensity = IntensityOptions(
-        sampling_radius_um, background, normalize, intensity_convention, positive_only
-    )
+        sampling_radius_um, background, normalize, intensity_convention, positive_only, region,
+        bool(depth_normalize),
+    )  # fmt: skip
     surface_record = _surface_record(surface_options)
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image, voxel_size_um=voxel_size_um)
     stack = channel_stack(image, voxel_size_um, time_point=time_point)
     vox = stack.voxel_size_um
     n = stack.n_channels
     seg_c = selected_channels(n, segmentation_channel)[0]
     chans = selected_channels(n, channels)
     names = measured_channel_names(chans, channel_names, stack.channel_names, n)
+    data, bleach = stack.data, {}
+    if bleach_correction is not None:
+        if not isinstance(image, ImageData):
+            raise ValueError(
+                "bleach_correction needs the whole time-lapse: pass the file path or"
+                " us.read_image(path) with time_point=, not one stack as an array"
+            )
+        data, bleach = bleach_corrected(image, data, chans, time_point or 0, bleach_correction)
 
     report(0, 1, "surface")
-    surf = surface_from_image(stack.data[seg_c], voxel_size_um=vox, **surface_options)
+    surf = surface_from_image(data[seg_c], voxel_size_um=vox, **surface_options)
     mesh, sinfo = surf.mesh, surf.info
     report(1, 1, "surface")
     if refine_for_max_level:
         mesh = _refined_for(mesh, max_level, sinfo)
     t = time.perf_counter()
     report(0, len(chans), "intensity")
-    measured = measure_on_surface(
-        stack.data, dict(zip(names, chans)), mesh, surf.mask, vox, intensity
-    )
+    measured = measure_on_surface(data, dict(zip(names, chans)), mesh, surf.mask, vox, intensity)
     report(len(chans), len(chans), "intensity")
     seconds = dict(sinfo.pop("seconds", {}))
     seconds["intensity"] = time.perf_counter() - t
@@ -153,14 +177,17 @@ def analyze_image(
         "laplacian": laplacian,
         "eigensolver": eigensolver,
         **intensity.record(),
+        "bleach_correction": bleach_correction,
         "refine_for_max_level": bool(refine_for_max_level),
         **surface_record,
     }
     info = {
         "surface": sinfo,
         "intensity": {name: r.info.to_dict() for name, r in measured.items()},
+        "bleach_correction": {names[chans.index(c)]: rec for c, rec in bleach.items()},
         "seconds": seconds,
-        "resolved_level": basis.resolution.resolved_level,
+        # of the spectra, as their summaries give it (the mesh may resolve higher levels)
+        "resolved_level": min(basis.resolution.resolved_level, int(max_level)),
     }
     intensities = {name: r.values for name, r in measured.items()}
     return ImageAnalysis(mesh, surf.mask, intensities, basis, spectra, params, info)

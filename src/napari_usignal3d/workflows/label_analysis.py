@@ -82,7 +82,7 @@ __all__ = [
 SKIP_REASONS = ("too_small", "border", "failed", "cancelled")
 
 SKIPPED_COLUMNS = ["label", "n_voxels", "touches_border", "reason", "message"]
-_SPECTRA_START = ["label", "channel", "level", "energy", "density"]
+_SPECTRA_START = ["label", "signal", "level", "energy", "density"]
 
 #: below this many estimated seconds of work per process to start, spawned processes
 #: (~0.5-2 s of CPU each to start) do not pay: the objects run in this process
@@ -104,13 +104,15 @@ class LabelsAnalysis:
     table : pandas.DataFrame
         One row per analysed label: ``label``, ``n_voxels``, ``n_pieces`` (connected pieces of
         the label; the largest is meshed), ``n_vertices``, ``area_um2``, ``volume_um3``,
-        ``touches_border``, ``resolved_level``, ``centroid_z_um``/``_y_um``/``_x_um`` (mean
-        vertex), per measured channel ``<channel>_peak_level``, ``_median_level``,
-        ``_fwhm``, ``_auc``, ``_total_energy``, and the seconds of its stages ``mesh_s``,
-        ``intensity_s``, ``basis_s``.
+        ``touches_border``, ``resolved_level``, the surface's quality (``genus``,
+        ``n_components_removed``, ``sphericity``, ``volume_change_fraction``: see
+        :func:`~napari_usignal3d.imaging.surface.surface_quality`),
+        ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex), per measured channel
+        ``<channel>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``,
+        and the seconds of its stages ``mesh_s``, ``intensity_s``, ``basis_s``.
     spectra : pandas.DataFrame
         Tidy per-level table of every analysed label and channel (columns ``label``,
-        ``channel``, ``level``, ``energy``, ``density``, ...).
+        ``signal`` (the channel's name), ``level``, ``energy``, ``density``, ...).
     skipped : pandas.DataFrame
         One row per label left out: ``label``, ``n_voxels``, ``touches_border``, ``reason``
         (one of :data:`SKIP_REASONS`) and ``message``.
@@ -168,11 +170,12 @@ class LabelsAnalysis:
         """
         from napari_usignal3d._version import __version__
         from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_json
+        from napari_usignal3d.provenance import write_provenance
 
         folder = Path(folder)
         tables = {name: folder / f"{name}.csv" for name in ("table", "spectra", "skipped")}
         subs = {k: folder / _label_folder(k) for k in self.results}
-        per_label = ("mesh.ply", "spectrum.csv", "parameters.json")
+        per_label = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json")
         if not overwrite:
             planned = [*tables.values(), folder / "parameters.json"]
             planned += [d / f for d in subs.values() for f in per_label]
@@ -196,6 +199,7 @@ class LabelsAnalysis:
         for name, path in tables.items():
             with atomic_path(path, overwrite=overwrite) as tmp:
                 getattr(self, name).to_csv(tmp, index=False)
+            write_provenance(path, kind=f"labels {name}", **_labels_provenance(self))
             paths[name] = path
         record = {
             "package": "napari-usignal3d",
@@ -208,6 +212,19 @@ class LabelsAnalysis:
         }
         paths["parameters"] = write_json(marker, record, overwrite=True)
         return paths
+
+
+def _labels_provenance(analysis: LabelsAnalysis) -> dict:
+    p = analysis.parameters
+    return {
+        "mask": "each label",
+        "intensity_convention": p.get("intensity_convention", "paper"),
+        "sampling_radius_um": p.get("sampling_radius_um"),
+        "max_level": p.get("max_level"),
+        "voxel_size_um": p.get("voxel_size_um"),
+        "laplacian": p.get("laplacian"),
+        "parameters_file": "parameters.json",
+    }
 
 
 def _label_folder(label: int) -> str:
@@ -276,6 +293,8 @@ def analyze_labels(
     normalize: str | None = "mean",
     intensity_convention: str = "paper",
     positive_only: bool | None = None,
+    region: str = "inside",
+    depth_normalize: bool = False,
     cache=None,
     workers: int | None = None,
     client=None,
@@ -320,8 +339,9 @@ def analyze_labels(
         whose surface cotan refuses gets the robust Laplacian, with a warning).
     eigensolver : str
         ``method`` of :func:`napari_usignal3d.compute_basis`.
-    sampling_radius_um, background, normalize, positive_only
-        See :func:`napari_usignal3d.measure_intensity`.
+    sampling_radius_um, background, normalize, positive_only, region, depth_normalize
+        See :func:`napari_usignal3d.measure_intensity` (``region="outside"``: the voxels of the
+        label's cut-out outside the label).
     intensity_convention : {"paper", "u-signal3d"}
         ``convention`` of :func:`napari_usignal3d.measure_intensity`, applied on each label's
         cut-out.  With ``"paper"`` (default) a label's numbers equal the single-object path
@@ -391,8 +411,9 @@ def analyze_labels(
     n_workers = check_workers(workers)
     surface = label_surface_options(surface_options)
     intensity = IntensityOptions(
-        sampling_radius_um, background, normalize, intensity_convention, positive_only
-    )
+        sampling_radius_um, background, normalize, intensity_convention, positive_only, region,
+        bool(depth_normalize),
+    )  # fmt: skip
     stack = channel_stack(image, voxel_size_um, time_point=time_point)
     vox = stack.voxel_size_um
     chans = selected_channels(stack.n_channels, channels)

@@ -18,11 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from napari_usignal3d.imaging.io import image_layout
+from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
 from napari_usignal3d.imaging.labels import label_objects, labels_of, read_quietly
 from napari_usignal3d.workflows.batch_tasks import file_stem
 from napari_usignal3d.workflows.label_analysis import plan_objects
 from napari_usignal3d.workflows.pipeline import (
+    bleach_corrected,
     cut_margin,
     cut_out,
     label_surface_options,
@@ -64,26 +65,29 @@ def labels_path(pattern: str | os.PathLike, image: str | os.PathLike) -> Path:
     return Path(str(pattern).replace("{stem}", file_stem(p)).replace("{parent}", str(p.parent)))
 
 
-def _image_grid(path: str) -> tuple[int, int, int]:
+def _image_grid(path: str, axes: str | None = None) -> tuple[int, int, int]:
     """(Z, Y, X) of an image file, from the metadata only."""
-    size = image_layout(path)
+    layout = image_layout(path, axes=axes)
+    size = dict(zip(layout.axes, layout.shape))
     if "Z" not in size:
-        raise ValueError(
-            f"{path}: the image has axes {''.join(size)!r} (no Z): it needs a 3D stack"
-        )
+        raise ValueError(f"{path}: the image has axes {layout.axes!r} (no Z): it needs a 3D stack")
     return size["Z"], size["Y"], size["X"]
 
 
-def _task_labels(task, cache: dict | None = None) -> np.ndarray:
+def _task_labels(task, params, cache: dict | None = None) -> np.ndarray:
     """The label image of a cell task's time point (from its file or the image's channel)."""
     key = (task.labels, task.file, task.labels_channel, task.frame)
     if cache is not None and key in cache:
         return cache[key]
     if task.labels is not None:
         # a (T, Z, Y, X) label image follows the image's time points; a 3D one serves them all
-        a = labels_of(read_quietly(task.labels), task.frame or 0, task.labels)
+        try:
+            img = read_quietly(task.labels, params.labels_axes)
+        except AmbiguousAxesError as exc:  # the label images have their own option
+            raise AmbiguousAxesError(str(exc).replace("with axes=", "with labels_axes=")) from None
+        a = labels_of(img, task.frame or 0, task.labels)
     else:
-        img = read_quietly(task.file)
+        img = read_quietly(task.file, params.axes)
         a = labels_of(img, task.frame or 0, task.file, channel=task.labels_channel)
     if cache is not None:
         cache.clear()  # one label image at a time
@@ -159,9 +163,9 @@ def label_tasks(
     for t in tasks:
         lab = str(labels_path(labels, t.file)) if labels is not None else None
         base = dataclasses.replace(t, labels=lab, labels_channel=labels_channel)
-        grid = _image_grid(t.file)
+        grid = _image_grid(t.file, params.axes)
         try:
-            arr = _task_labels(base, cache)
+            arr = _task_labels(base, params, cache)
         except ValueError as exc:
             if "holds no object" not in str(exc):
                 raise
@@ -205,13 +209,12 @@ def label_signals(task, params):
     import json
 
     from napari_usignal3d.atomic_files import json_default
-    from napari_usignal3d.imaging.intensity import IntensityOptions
     from napari_usignal3d.imaging.io import channel_stack, read_image
 
-    img = read_image(task.file, voxel_size_um=params.voxel_size_um)
+    img = read_image(task.file, voxel_size_um=params.voxel_size_um, axes=params.axes)
     stack = channel_stack(img, params.voxel_size_um, time_point=task.frame)
     vox = stack.voxel_size_um
-    labels = _task_labels(task)
+    labels = _task_labels(task, params)
     if labels.shape != stack.data.shape[1:]:
         raise ValueError(
             f"the label image has shape {labels.shape} but the image grid is {stack.data.shape[1:]}"
@@ -223,19 +226,20 @@ def label_signals(task, params):
         chans = [c for c in range(stack.n_channels) if c != lc]
     if not chans:
         raise ValueError(f"{task.file}: no channel left to measure besides the labels channel")
+    data, bleach = stack.data, {}
+    if params.bleach_correction is not None:
+        data, bleach = bleach_corrected(
+            img, stack.data, chans, task.frame or 0, params.bleach_correction
+        )
     ob = next((o for o in label_objects(labels) if o.label == task.label), None)
     if ob is None:
         raise ValueError(f"label {task.label} does not occur in the label image")
     surface = label_surface_options(params.surface_options, "batch --labels")
-    cut = cut_out(ob, stack.data, labels, chans, cut_margin(surface.mask_sigma_px, vox))
+    cut = cut_out(ob, data, labels, chans, cut_margin(surface.mask_sigma_px, vox))
     mesh, mask, sinfo = object_surface(cut, vox, surface)
-    intensity = IntensityOptions(
-        params.sampling_radius_um, convention=params.intensity_convention,
-        **params.intensity_options,
-    )  # fmt: skip
     names = {f"c{c}": i for i, c in enumerate(chans)}
     measured = measure_on_surface(
-        cut.channels, names, mesh, mask, vox, intensity, offset=cut.offset
+        cut.channels, names, mesh, mask, vox, params.intensity(), offset=cut.offset
     )
     info = {
         "voxel_size_um": list(vox),
@@ -244,16 +248,23 @@ def label_signals(task, params):
         "n_voxels": ob.n_voxels,
         "channels": chans,
         "n_unreached": {c: measured[f"c{c}"].info.n_unreached for c in chans},
+        "intensity": {c: measured[f"c{c}"].info.to_dict() for c in chans},
         "surface": json.loads(json.dumps(sinfo, default=json_default)),
     }
+    if params.bleach_correction is not None:
+        info["bleach_correction"] = bleach
     return mesh, {c: measured[f"c{c}"].values for c in chans}, info
 
 
-def write_skipped(output_dir, rows: list[dict], log: Callable[[str], None]):
-    """``skipped.csv`` of a batch (regenerated each run) and a one-line summary in ``log``."""
+def write_skipped(
+    output_dir, rows: list[dict], log: Callable[[str], None], provenance: dict | None = None
+):
+    """``skipped.csv`` of a batch (regenerated each run, with its provenance sidecar when
+    ``provenance`` is given) and a one-line summary in ``log``."""
     import pandas as pd
 
     from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.provenance import write_provenance
 
     df = pd.DataFrame(rows, columns=SKIPPED_COLUMNS)
     df["label"] = df["label"].astype("Int64")
@@ -261,6 +272,8 @@ def write_skipped(output_dir, rows: list[dict], log: Callable[[str], None]):
     path = Path(output_dir) / "skipped.csv"
     with atomic_path(path, overwrite=True) as tmp:
         df.to_csv(tmp, index=False)
+    if provenance is not None:
+        write_provenance(path, kind="batch skipped labels", **provenance)
     if len(df):
         why = ", ".join(f"{n} {r}" for r, n in df["reason"].value_counts().items())
         log(f"{len(df)} labels left out ({why}); see {path}")

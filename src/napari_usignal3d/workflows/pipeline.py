@@ -7,8 +7,8 @@ Every workflow runs one object through the same steps, from this module:
 napari docks that call them.
 
 1. **channels**: :func:`~napari_usignal3d.imaging.io.channel_stack` reads the ``(C, Z, Y, X)``
-   channels of one time point; :func:`selected_channels` and :func:`measured_channel_names` pick the
-   measured ones and name them.
+   channels of one time point; :func:`selected_channels` and :func:`measured_channel_names`
+   pick the measured ones and name them; :func:`bleach_corrected` corrects a time-lapse's.
 2. **cut-out** (label images): :func:`cut_out` takes an object's box with the margin
    (:func:`cut_margin`) that keeps it exact: the cut-out's mesh is the one
    ``surface_from_image(image, mode="mask", mask=labels, label=k)`` gives on the whole image
@@ -26,7 +26,6 @@ and returns a :class:`LabelResult` (an :class:`ImageAnalysis` of one object), or
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 import traceback
@@ -41,7 +40,7 @@ import numpy as np
 from napari_usignal3d._version import __version__
 from napari_usignal3d.atomic_files import atomic_path, write_json
 from napari_usignal3d.imaging.intensity import IntensityOptions, IntensityResult, measure_channels
-from napari_usignal3d.imaging.io import VoxelSize
+from napari_usignal3d.imaging.io import ImageData, VoxelSize
 from napari_usignal3d.imaging.labels import LabelObject
 from napari_usignal3d.mesh.container import Mesh
 
@@ -50,6 +49,7 @@ if TYPE_CHECKING:  # the basis module is imported when a basis is computed
 
 __all__ = [
     "selected_channels",
+    "bleach_corrected",
     "measured_channel_names",
     "ObjectCutout",
     "cut_margin",
@@ -86,6 +86,10 @@ TABLE_COLUMNS = [
     "volume_um3",
     "touches_border",
     "resolved_level",
+    "genus",
+    "n_components_removed",
+    "sphericity",
+    "volume_change_fraction",
     "centroid_z_um",
     "centroid_y_um",
     "centroid_x_um",
@@ -125,6 +129,40 @@ def measured_channel_names(
     if file_names and len(file_names) == n_channels:
         return [file_names[c] for c in chans]
     return [f"c{c}" for c in chans]
+
+
+class _Frames(Sequence):
+    """The time points of one channel of an image, read one at a time (no copy of all)."""
+
+    def __init__(self, image: ImageData, channel: int | None) -> None:
+        self.image, self.channel = image, channel
+
+    def __len__(self) -> int:
+        return self.image.n_timepoints
+
+    def __getitem__(self, i):  # a Sequence's: an int here
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return self.image.stack(time_point=int(i), channel=self.channel)
+
+
+def bleach_corrected(
+    image: ImageData, stack: np.ndarray, chans: Sequence[int], time_point: int, method: str
+) -> tuple[np.ndarray, dict[int, dict]]:
+    """``stack`` (one time point, (C, Z, Y, X)) with the channels ``chans`` corrected for
+    bleaching, fitted on every time point of ``image``; and the fits by channel
+    (:func:`napari_usignal3d.bleach_correction`)."""
+    from napari_usignal3d.imaging.bleach import bleach_correction as fit
+
+    n_t = image.n_timepoints
+    t = int(time_point) % n_t
+    out = stack.astype(np.float32, copy=True)
+    records = {}
+    for c in dict.fromkeys(int(x) % stack.shape[0] for x in chans):
+        bc = fit(_Frames(image, c if image.n_channels > 1 else None), method)
+        out[c] = bc.correct(stack[c], t)
+        records[c] = {**bc.to_dict(), "time_point": t, "factor": float(bc.factors[t])}
+    return out, records
 
 
 # -- 2. the cut-out -------------------------------------------------------------------------
@@ -290,11 +328,10 @@ def object_surface(
         cut.labels, voxel_size_um, mode="mask", mask=cut.labels, label=cut.label,
         mask_sigma_px=options.mask_sigma_px,
     )  # fmt: skip
-    # the same box in the whole image: marching cubes places the vertices exactly as
+    # the cut-out placed in the whole image: marching cubes places the vertices exactly as
     # surface_from_image(label=k) does on the whole image
-    z, y, x = (slice(s.start + o, s.stop + o) for s, o in zip(seg.bbox, cut.offset))
-    mesh, minfo = mesh_from_segmentation(
-        dataclasses.replace(seg, bbox=(z, y, x)), voxel_size_um, **options.mesh_options
+    mesh, seg, minfo = mesh_from_segmentation(
+        seg, voxel_size_um, origin_index=cut.offset, **options.mesh_options
     )
     info = surface_info(
         seg, mesh, minfo, touches_border=list(cut.touches_border), offset=list(cut.offset)
@@ -396,39 +433,68 @@ class ImageAnalysis:
         return next(iter(self.spectra.values()))
 
     def summary(self) -> dict:
-        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh."""
+        """Per channel: peak level, FWHM, median level, AUC, total energy; plus the mesh:
+        size, ``resolved_level`` and the quality columns (``genus``, ``n_components_removed``,
+        ``sphericity``, ``volume_change_fraction``; see
+        :func:`~napari_usignal3d.imaging.surface.surface_quality`)."""
+        from napari_usignal3d.imaging.surface import surface_quality
+
         out = {name: s.summary() for name, s in self.spectra.items()}
         out["mesh"] = {
             "n_vertices": self.mesh.n_vertices,
             "area_um2": self.mesh.area,
             "volume_um3": self.mesh.volume,
-            "genus": self.mesh.genus,
+            "resolved_level": self.info.get("resolved_level"),
+            **surface_quality(self.mesh, self.info.get("surface") or {}),
         }
         return out
 
     def spectra_frame(self):
-        """One tidy table (pandas) of every channel's spectrum (column ``channel``)."""
+        """One tidy table (pandas) of every channel's spectrum (column ``signal``: the name of
+        the measured channel)."""
         import pandas as pd
 
         frames = []
         for name, s in self.spectra.items():
             df = s.to_frame().drop(columns=["signal"], errors="ignore")
-            df.insert(0, "channel", name)
+            df.insert(0, "signal", name)
             frames.append(df)
         return pd.concat(frames, ignore_index=True)
 
+    def provenance(self) -> dict:
+        """How the spectra were made: the keywords of
+        :func:`~napari_usignal3d.provenance.write_provenance` for the tables written."""
+        p = self.parameters
+        return {
+            "mask": self._mask_name(),
+            "intensity_convention": p.get("intensity_convention"),
+            "sampling_radius_um": p.get("sampling_radius_um"),
+            "max_level": p.get("max_level"),
+            "voxel_size_um": p.get("voxel_size_um"),
+            "laplacian": p.get("laplacian"),
+            "background": p.get("background"),
+            "normalize": p.get("normalize"),
+            "resolved_level": self.info.get("resolved_level"),
+        }
+
+    def _mask_name(self) -> str:
+        return "segmented cell"
+
     def save(self, folder: str | os.PathLike, *, overwrite: bool = False) -> dict[str, Path]:
-        """Write ``mesh.ply`` (with values), ``spectrum.csv`` and ``parameters.json``.
+        """Write ``mesh.ply`` (with values), ``spectrum.csv`` (with its provenance sidecar
+        ``spectrum.csv.json``) and ``parameters.json``.
 
         Every file is written atomically; existing files are refused unless ``overwrite``.
         Returns the paths by kind.
         """
         from napari_usignal3d.mesh.io import save_mesh
+        from napari_usignal3d.provenance import provenance_path, write_provenance
 
         folder = Path(folder)
         paths = {
             "mesh": folder / "mesh.ply",
             "spectrum": folder / "spectrum.csv",
+            "provenance": provenance_path(folder / "spectrum.csv"),
             "parameters": folder / "parameters.json",
         }
         if not overwrite:
@@ -443,6 +509,10 @@ class ImageAnalysis:
         save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
         with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
             self.spectra_frame().to_csv(tmp, index=False)
+        write_provenance(
+            paths["spectrum"], kind="spectra of one cell", parameters_file="parameters.json",
+            **self.provenance(),
+        )  # fmt: skip
         record = {
             "package": "napari-usignal3d",
             "version": __version__,
@@ -459,11 +529,15 @@ def label_layer_name(prefix: str, label: int) -> str:
     return f"{prefix} label {int(label)}"
 
 
-def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
-    """The geometry and spectrum columns of one analysed surface.
+def surface_row(
+    mesh, spectra: dict, resolved_level: int | None, surface_info: dict | None = None
+) -> dict:
+    """The geometry, quality and spectrum columns of one analysed surface.
 
     The columns of :attr:`~napari_usignal3d.LabelsAnalysis.table` that any surface has (not
-    the label's own): ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``,
+    the label's own): ``n_vertices``, ``area_um2``, ``volume_um3``, ``resolved_level``, the
+    quality columns ``genus``, ``n_components_removed``, ``sphericity``,
+    ``volume_change_fraction`` (:func:`~napari_usignal3d.imaging.surface.surface_quality`),
     ``centroid_z_um``/``_y_um``/``_x_um`` (mean vertex, micrometres) and per spectrum
     ``<name>_peak_level``, ``_median_level``, ``_fwhm``, ``_auc``, ``_total_energy``.
 
@@ -474,13 +548,19 @@ def surface_row(mesh, spectra: dict, resolved_level: int | None) -> dict:
         By signal (channel) name.
     resolved_level : int or None
         The highest level the mesh resolves (``basis.resolution.resolved_level``).
+    surface_info : dict, optional
+        :attr:`SurfaceResult.info` of a surface made from an image (without it the quality
+        columns that need it are None).
     """
+    from napari_usignal3d.imaging.surface import surface_quality
+
     centre = np.asarray(mesh.vertices, float).mean(axis=0)
     row = {
         "n_vertices": int(mesh.n_vertices),
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "resolved_level": None if resolved_level is None else int(resolved_level),
+        **surface_quality(mesh, surface_info or {}),
         "centroid_z_um": float(centre[0]),
         "centroid_y_um": float(centre[1]),
         "centroid_x_um": float(centre[2]),
@@ -530,6 +610,9 @@ class LabelResult(ImageAnalysis):
         out[box] = self.mask
         return out
 
+    def _mask_name(self) -> str:
+        return f"label {self.label}"
+
     def layer_name(self, prefix: str = "labels") -> str:
         """Name of its napari layer, e.g. ``"nuclei label 7"``."""
         return label_layer_name(prefix, self.label)
@@ -542,7 +625,9 @@ class LabelResult(ImageAnalysis):
             "n_voxels": self.n_voxels,
             "n_pieces": int(self.info["surface"].get("n_mask_components", 1)),
             "touches_border": bool(self.touches_border),
-            **surface_row(self.mesh, self.spectra, self.info["resolved_level"]),
+            **surface_row(
+                self.mesh, self.spectra, self.info["resolved_level"], self.info["surface"]
+            ),
         }
         first = {k: row.pop(k) for k in TABLE_COLUMNS}
         seconds = self.info.get("seconds", {})
@@ -659,7 +744,8 @@ def _object_analysis(job: ObjectJob, solver_workers) -> LabelResult:
         "surface": sinfo,
         "intensity": {n: r.info.to_dict() for n, r in measured.items()},
         "seconds": seconds,
-        "resolved_level": basis.resolution.resolved_level,
+        # of the spectra, as their summaries give it (the mesh may resolve higher levels)
+        "resolved_level": min(basis.resolution.resolved_level, int(st.max_level)),
     }
     return LabelResult(
         mesh=mesh,
