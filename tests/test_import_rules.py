@@ -18,7 +18,15 @@ ROOT = Path(us.__file__).parent
 PACKAGE = "napari_usignal3d"
 
 #: modules every part may use (no package imports of their own but each other)
-BASE = {"settings", "warning_types", "_version", "atomic_files", "processes", "child_process"}
+BASE = {
+    "settings",
+    "warning_types",
+    "_version",
+    "atomic_files",
+    "provenance",
+    "processes",
+    "child_process",
+}
 
 #: each subpackage (or top-level module) and the subpackages it may import, besides BASE
 LAYERS: dict[str, set[str]] = {

@@ -85,9 +85,9 @@ def check_mode_options(options: Mapping[str, Any]) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"unknown segmentation options {unknown}; known: {sorted(MODE_DEFAULTS)}")
     o = {**MODE_DEFAULTS, **options}
-    from napari_usignal3d.imaging.sheet_filter import _check_scales
+    from napari_usignal3d.imaging.sheet_filter import check_scales
 
-    o["filter_scales_px"] = _check_scales(o["filter_scales_px"])
+    o["filter_scales_px"] = check_scales(o["filter_scales_px"])
     for name in ("filter_n_std", "inside_dilate_px", "inside_erode_px", "multicell_dilate_px"):
         o[name] = _positive(name, o[name], zero=True)
     for name in ("inside_gamma", "inside_blur_px", "multicell_min_volume_um3"):
@@ -115,12 +115,12 @@ def inside_image(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info: d
     ``inside_erode_px``, Gaussian (sigma 1 px); kernels round in physical space.
     """
     from napari_usignal3d.imaging.segmentation import (
-        _ball_dilate,
-        _ball_erode,
-        _bbox,
+        ball_dilate,
+        ball_erode,
         fill_holes,
         largest_mask_component,
         otsu_threshold,
+        padded_bbox,
     )
 
     src = gaussian_smooth(
@@ -131,9 +131,9 @@ def inside_image(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info: d
     if n_in == 0:
         raise ValueError("the inside image is empty: no cell found (check the channel)")
     # a box around the inside mask that leaves room for the dilation and the blur
-    box = _bbox(binary, margin=max(12, int(np.ceil(o["inside_dilate_px"])) + 7))
-    b = _ball_dilate(binary[box], o["inside_dilate_px"], vox)
-    b = _ball_erode(fill_holes(b), o["inside_erode_px"], vox)
+    box = padded_bbox(binary, margin=max(12, int(np.ceil(o["inside_dilate_px"])) + 7))
+    b = ball_dilate(binary[box], o["inside_dilate_px"], vox)
+    b = ball_erode(fill_holes(b), o["inside_erode_px"], vox)
     out = np.zeros(img.shape, dtype=np.float32)
     out[box] = gaussian_smooth(b.astype(np.float32), 1.0, voxel_size_um=vox)
     info["inside_threshold"] = t_in
@@ -147,7 +147,7 @@ def three_level(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info: di
     shifted by its mean + ``filter_n_std`` standard deviations and divided by its standard
     deviation, so each of the three is above 1 where it says "cell".
     """
-    from napari_usignal3d.imaging.segmentation import _cell_and_surface, otsu_threshold
+    from napari_usignal3d.imaging.segmentation import cell_and_surface, otsu_threshold
 
     inside = inside_image(img, vox, o, info)
     otsu = otsu_threshold(img)
@@ -162,7 +162,7 @@ def three_level(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info: di
     combined = np.maximum(np.maximum(inside, cell), resp)
     np.clip(combined, 0, None, out=combined)
     info.update(otsu=otsu, std=std, filter_threshold=thr)
-    mask, surf, box, n = _cell_and_surface(combined > _LEVEL, combined, _LEVEL, 2, info)
+    mask, surf, box, n = cell_and_surface(combined > _LEVEL, combined, _LEVEL, 2, info)
     return mask, surf, box, n, otsu, _LEVEL
 
 
@@ -175,7 +175,7 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
     along the sheet; a band that encloses nothing is meshed at its outer boundary.
     """
     from napari_usignal3d.imaging.segmentation import (
-        _cell_and_surface,
+        cell_and_surface,
         fill_holes,
         largest_mask_component,
     )
@@ -193,7 +193,7 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
         filter_threshold=thr, band_voxels=int(band.sum()), interior_voxels=int(interior.sum())
     )
     if not interior.any():
-        mask, surf, box, n2 = _cell_and_surface(band, resp, thr, 2, info)
+        mask, surf, box, n2 = cell_and_surface(band, resp, thr, 2, info)
         return mask, surf, box, n, thr, thr
     # the band is split along its ridge: the interior and the outside flood the response
     # from below and meet where it peaks, i.e. on the sheet
@@ -209,7 +209,7 @@ def surface_filter(img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], info:
         - ndi.distance_transform_edt(~cell, sampling=vox)
     )
     mid = mid.astype(np.float32)
-    mask, surf, box, _ = _cell_and_surface(mid > 0, mid, 0.0, 2, info)
+    mask, surf, box, _ = cell_and_surface(mid > 0, mid, 0.0, 2, info)
     return mask, surf, box, n, thr, 0.0
 
 
@@ -260,7 +260,7 @@ def active_contour(
     """
     from skimage import segmentation as skseg
 
-    from napari_usignal3d.imaging.segmentation import _cell_and_surface, otsu_threshold
+    from napari_usignal3d.imaging.segmentation import cell_and_surface, otsu_threshold
 
     otsu = otsu_threshold(img)
     init = img > otsu * threshold_scale
@@ -294,7 +294,7 @@ def active_contour(
         )
     surf = gaussian_smooth(binary.astype(np.float32), _CONTOUR_SIGMA_PX, voxel_size_um=vox)
     info.update(otsu=otsu, contour_voxels_start=int(init.sum()), contour_voxels=int(binary.sum()))
-    mask, s, box, n = _cell_and_surface(binary, surf, 0.5, 4, info)
+    mask, s, box, n = cell_and_surface(binary, surf, 0.5, 4, info)
     return mask, s, box, n, otsu * threshold_scale, 0.5
 
 
@@ -361,9 +361,9 @@ def _one_cell(
     and its Otsu threshold (x ``threshold_scale``) separates the cell from the background
     around it, whatever the brightness of the other cells.  Returns (the image within the
     region, its minimum elsewhere; the threshold)."""
-    from napari_usignal3d.imaging.segmentation import _ball_dilate, otsu_threshold
+    from napari_usignal3d.imaging.segmentation import ball_dilate, otsu_threshold
 
-    region = _ball_dilate(cores == k, dilate_px, vox) & (near == k)
+    region = ball_dilate(cores == k, dilate_px, vox) & (near == k)
     vals = img[region]
     thr = otsu_threshold(vals) * threshold_scale
     out = np.full(img.shape, np.float32(vals.min()), dtype=np.float32)
@@ -375,7 +375,7 @@ def otsu_multicell(
     img: np.ndarray, vox: np.ndarray, o: Mapping[str, Any], threshold_scale: float, info: dict
 ):
     """``mode="otsu_multicell"``: cell number ``multicell_index`` by total brightness."""
-    from napari_usignal3d.imaging.segmentation import _cell_and_surface
+    from napari_usignal3d.imaging.segmentation import cell_and_surface
 
     ranks, n = _candidates(img, vox, o, threshold_scale, info)
     k = o["multicell_index"]
@@ -387,7 +387,7 @@ def otsu_multicell(
     near = _nearest_cell(ranks, vox)
     masked, thr = _one_cell(img, vox, near, ranks, k, o["multicell_dilate_px"], threshold_scale)
     info.update(multicell_chosen=k, cell_threshold=thr)
-    mask, s, box, n_comp = _cell_and_surface(masked > thr, masked, thr, 2, info)
+    mask, s, box, n_comp = cell_and_surface(masked > thr, masked, thr, 2, info)
     return mask, s, box, n_comp, thr, thr
 
 

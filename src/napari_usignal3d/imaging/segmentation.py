@@ -167,7 +167,8 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return ndi.binary_fill_holes(mask)
 
 
-def _bbox(mask: np.ndarray, margin: int) -> tuple[slice, slice, slice]:
+def padded_bbox(mask: np.ndarray, margin: int) -> tuple[slice, slice, slice]:
+    """The bounding box of ``mask``'s voxels grown by ``margin`` voxels, within the image."""
     idx = [np.flatnonzero(mask.any(axis=tuple(j for j in range(3) if j != i))) for i in range(3)]
     z, y, x = (
         slice(max(int(ix[0]) - margin, 0), min(int(ix[-1]) + margin + 1, n))
@@ -187,19 +188,21 @@ def _border_faces(mask: np.ndarray) -> list[str]:
     return out
 
 
-def _ball_dilate(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarray:
+def ball_dilate(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarray:
     """Dilation by a physically round ball of ``radius_px`` finest-axis pixels (exact, via EDT)."""
     d = ndi.distance_transform_edt(~mask, sampling=vox / vox.min())
     return d <= radius_px
 
 
-def _ball_erode(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarray:
+def ball_erode(mask: np.ndarray, radius_px: float, vox: np.ndarray) -> np.ndarray:
+    """Erosion by a physically round ball of ``radius_px`` finest-axis pixels (exact, via EDT;
+    outside the image counts as background)."""
     pad = np.pad(mask, 1, constant_values=False)  # outside the image counts as background
     d = ndi.distance_transform_edt(pad, sampling=vox / vox.min())[1:-1, 1:-1, 1:-1]
     return d > radius_px
 
 
-def _cell_and_surface(
+def cell_and_surface(
     binary: np.ndarray,
     surface: np.ndarray | None,
     level: float,
@@ -218,7 +221,7 @@ def _cell_and_surface(
             "no voxel is inside the cell at this threshold: the segmentation is empty; lower"
             " the threshold (threshold_scale < 1) or check the channel"
         )
-    box = _bbox(comp, margin)
+    box = padded_bbox(comp, margin)
     c = comp[box]
     filled = fill_holes(c)
     cavities = filled & ~c
@@ -336,7 +339,7 @@ def segment(
             else:
                 thr = _user_level(a, img, threshold, intensity_range, gamma)
             level = thr  # the surface is the iso-surface at the threshold
-            cell, s, box, n = _cell_and_surface(img > thr, img, level, 2, info)
+            cell, s, box, n = cell_and_surface(img > thr, img, level, 2, info)
     touches = _border_faces(cell)
     if touches:
         warnings.warn(
@@ -373,10 +376,10 @@ def _from_mask(shape, mask, label, sigma_px: float, vox: np.ndarray, info: dict)
     level = 0.5
     if sigma_px:
         surf = gaussian_smooth(binary.astype(np.float32), sigma_px, voxel_size_um=vox)
-        cell, s, box, n = _cell_and_surface(binary, surf, level, 2 + int(3 * sigma_px), info)
+        cell, s, box, n = cell_and_surface(binary, surf, level, 2 + int(3 * sigma_px), info)
     else:  # drawn as it is: 18-connected, as its marching-cubes surface
         info["binary"] = True
-        cell, s, box, n = _cell_and_surface(binary, None, level, 2, info, connectivity=2)
+        cell, s, box, n = cell_and_surface(binary, None, level, 2, info, connectivity=2)
     return cell, s, box, n, level, level
 
 
@@ -448,5 +451,5 @@ def _two_level(img: np.ndarray, vox: np.ndarray, options, info: dict):
     np.clip(combined, 0, None, out=combined)
     level = TWO_LEVEL_SURFACE
     info.update(otsu=otsu, std=std)  # inside_threshold: set by inside_image
-    mask, s, box2, n = _cell_and_surface(combined > level, combined, level, 2, info)
+    mask, s, box2, n = cell_and_surface(combined > level, combined, level, 2, info)
     return mask, s, box2, n, otsu, level

@@ -40,7 +40,8 @@ FILTER_SCALES_PX = (1.5, 2.0, 4.0)
 _BLOCK = 1 << 20
 
 
-def _check_scales(scales_px: Sequence[float] | float) -> tuple[float, ...]:
+def check_scales(scales_px: Sequence[float] | float) -> tuple[float, ...]:
+    """The filter scales (pixels) as a tuple of positive floats, or a ValueError."""
     try:
         s = tuple(float(x) for x in np.atleast_1d(np.asarray(scales_px, dtype=float)))
     except (TypeError, ValueError):
@@ -141,7 +142,7 @@ def sheet_filter(
     Memory: six float32 images per scale plus the result (~30 bytes per voxel).
     """
     vox = np.asarray(check_voxel_size(voxel_size_um))
-    scales = _check_scales(scales_px)
+    scales = check_scales(scales_px)
     a = np.asarray(image, dtype=np.float32)
     if a.ndim != 3:
         raise ValueError(f"image must be a 3D (Z, Y, X) stack, got shape {a.shape}")

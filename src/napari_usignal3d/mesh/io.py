@@ -351,7 +351,7 @@ def load_mesh(
             )
         verts, faces, values = _load_file(path, ext, axis_order)
         if voxel_size_um is not None:
-            from napari_usignal3d.imaging.io import check_voxel_size
+            from napari_usignal3d.mesh.arrays import check_voxel_size
 
             verts = verts * np.asarray(check_voxel_size(voxel_size_um))
     if len(faces) == 0:

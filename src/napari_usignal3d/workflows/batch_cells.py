@@ -149,11 +149,9 @@ def _image_signals(task: CellTask, params: BatchParams):
     else:
         seg_c = selected_channels(stack.n_channels, params.surface_channel)[0]
     surf = surface_from_image(stack.data[seg_c], voxel_size_um=vox, **params.surface_options)
-    data, bleach = stack.data, {}
+    data, bleach = stack.data, dict[int, dict]()
     if params.bleach_correction is not None:
-        data, bleach = bleach_corrected(
-            img, data, chans, task.frame or 0, params.bleach_correction
-        )
+        data, bleach = bleach_corrected(img, data, chans, task.frame or 0, params.bleach_correction)
     measured = measure_on_surface(
         data, {f"c{c}": c for c in chans}, surf.mesh, surf.mask, vox, params.intensity()
     )

@@ -134,7 +134,7 @@ def analyze_image(
     seg_c = selected_channels(n, segmentation_channel)[0]
     chans = selected_channels(n, channels)
     names = measured_channel_names(chans, channel_names, stack.channel_names, n)
-    data, bleach = stack.data, {}
+    data, bleach = stack.data, dict[int, dict]()
     if bleach_correction is not None:
         if not isinstance(image, ImageData):
             raise ValueError(

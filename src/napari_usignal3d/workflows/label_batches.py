@@ -226,7 +226,7 @@ def label_signals(task, params):
         chans = [c for c in range(stack.n_channels) if c != lc]
     if not chans:
         raise ValueError(f"{task.file}: no channel left to measure besides the labels channel")
-    data, bleach = stack.data, {}
+    data, bleach = stack.data, dict[int, dict]()
     if params.bleach_correction is not None:
         data, bleach = bleach_corrected(
             img, stack.data, chans, task.frame or 0, params.bleach_correction
