@@ -186,7 +186,11 @@ def _add_spectrum(sub) -> None:
     p.add_argument("--signal", help="name of the per-vertex field (default: the only one)")
     p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
-    p.add_argument("--cache", help="folder for cached bases (default: no cache)")
+    p.add_argument(
+        "--cache",
+        help="folder for cached bases; a cached basis of a lower --max-level grows"
+        " (default: no cache)",
+    )
     p.add_argument(
         "--workers",
         type=_positive_int,
@@ -625,7 +629,11 @@ def _add_batch(sub) -> None:
         help="CSV with columns file, condition[, cell][, time]"
         " (default: conditions from folder names)",
     )
-    p.add_argument("--cache", help="folder for cached bases shared by the cells (default: none)")
+    p.add_argument(
+        "--cache",
+        help="folder for cached bases shared by the cells; one of a lower --max-level grows"
+        " (default: none)",
+    )
     p.add_argument(
         "--scheduler",
         help="address of a running Dask scheduler, e.g. tcp://host:8786 (default: a local"
@@ -1289,6 +1297,9 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"us\.largest_component\(mesh\)", _REPAIR),
     (r"mesh\.flipped\(\)", _REPAIR),
     (r"\bshape_signals=", "--shape-signals"),
+    (r"us\.decimate_mesh", "a coarser mesh"),
+    (r"\bmemory_limit_gb= or ", ""),
+    (r"\bworkers=(\d+)", r"--workers \1"),
     (r"\bmax_level=(\d+)", r"--max-level \1"),
     (r"\bmax_level\b", "--max-level"),
 ]
