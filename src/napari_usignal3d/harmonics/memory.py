@@ -38,7 +38,7 @@ GB = 1e9
 #: bytes per vertex of the sparse matrices (stiffness, mass, their ordered copies)
 _MATRIX_BYTES = 400
 #: factorisation bytes per ``N log2 N`` (PARDISO's permanent + numeric memory; SuperLU's L U)
-_FACTOR_BYTES = {"pardiso": 60.0, "cholmod": 60.0, "superlu": 100.0}
+_FACTOR_BYTES = {"pardiso": 60.0, "superlu": 100.0}
 #: resident memory of a spawned worker's interpreter (numpy, scipy imported)
 _SPAWNED_BYTES = 40e6
 #: Lanczos vectors first allocated per window (``SlicingProblem.cap`` + one block)
