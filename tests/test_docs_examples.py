@@ -74,13 +74,7 @@ def _blocks(lang: str):
 
 # Blocks that fail today for a reason outside the docs: (page, a line of the block) -> why.
 # Strict xfail: the entry must go when the block passes.
-EXPECTED_FAILURES: dict[tuple[str, str], str] = {
-    ("README.md", "res = us.analyze_labels(image, labels, voxel_size_um=voxel_um, max_level=15,"): (
-        "analyze_labels(workers=2) starts Dask worker processes that re-run an unguarded"
-        " script file ('Nanny failed to start'); the workflows' own worker pool removes the"
-        " need for an `if __name__ == '__main__':` guard"
-    ),
-}
+EXPECTED_FAILURES: dict[tuple[str, str], str] = {}
 
 
 def _python_params():
