@@ -13,7 +13,7 @@ Exit status 1 when any difference exceeds ``--tolerance`` (default 1e-12, absolu
 densities that sum to 1 and energies relative to their largest).
 
     python benchmarks/check_same_results.py
-    python benchmarks/check_same_results.py --before main
+    python benchmarks/check_same_results.py --before main     # the code this branch started from
 """
 
 from __future__ import annotations
@@ -53,9 +53,13 @@ def _spectra(spectra: dict) -> dict:
 def _tables(folder: Path) -> dict:
     import pandas as pd
 
-    df = pd.read_csv(folder / "spectra.csv", dtype={"cell": str, "condition": str, "channel": str})
+    df = pd.read_csv(
+        folder / "spectra.csv",
+        dtype={"cell": str, "condition": str, "channel": str, "signal": str},
+    )
+    signal = "signal" if "signal" in df.columns else "channel"  # earlier versions: "channel"
     out = {}
-    for key, g in df.groupby(["condition", "cell", "time", "channel"]):
+    for key, g in df.groupby(["condition", "cell", "time", signal]):
         g = g.sort_values("level")
         out["/".join(map(str, key))] = {
             "energy": g["energy"].tolist(),
