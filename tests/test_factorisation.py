@@ -1,4 +1,4 @@
-"""Factorisation backends of the slicing eigensolver (SuperLU, MKL PARDISO, CHOLMOD) and the
+"""Factorisation backends of the slicing eigensolver (SuperLU, MKL PARDISO) and the
 cheaper partial reorthogonalisation: same inertia, same eigenpairs, whichever runs."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from napari_usignal3d.harmonics.laplacian import cotan_stiffness, lumped_mass
 from napari_usignal3d.synthetic.cell_shapes import bumpy_sphere
 
 BACKENDS = fz.available_backends()
-OPTIONAL = [b for b in ("pardiso", "cholmod") if b in BACKENDS]
+OPTIONAL = [b for b in ("pardiso",) if b in BACKENDS]
 
 
 def _pencil(subdivisions: int):
@@ -148,17 +148,18 @@ def _kmp_registrations(pids) -> list[str]:
 def test_pardiso_workers_leave_no_openmp_registrations(monkeypatch, method):
     """A worker runs MKL sequentially (spawn: no OpenMP runtime at all) or ends the runtime it
     inherited (fork) before it exits: no ``__KMP_REGISTERED_LIB_<pid>`` file outlives it."""
+    from napari_usignal3d import processes
     from napari_usignal3d.harmonics.eigen import workers as ew
 
     W, A = _pencil(3)
     pids: list[int] = []
-    real = ew._Worker.__init__
+    real = processes.Worker.__init__
 
     def spy(self, *args, **kwargs):
         real(self, *args, **kwargs)
         pids.append(self.proc.pid)
 
-    monkeypatch.setattr(ew._Worker, "__init__", spy)
+    monkeypatch.setattr(processes.Worker, "__init__", spy)
     ew.close_worker_pools()
     try:
         for _ in range(2):  # spawn: the second solve reuses the pooled workers

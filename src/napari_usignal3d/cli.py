@@ -40,7 +40,7 @@ def _basis_with_progress(mesh, max_level: int, laplacian: str, *, cache=None, wo
 
     bar = _progress_bar("cellular harmonics", max_level + 1)
 
-    def cb(done: int, total: int) -> None:
+    def cb(done: int, total: int, stage: str) -> None:
         bar.n = done
         bar.refresh()
 
@@ -435,8 +435,9 @@ def _stage_bar(enabled: bool):
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
     )
 
-    def progress(stage: str, frac: float) -> None:
+    def progress(done: int, total: int, stage: str) -> None:
         lo, hi = spans.get(stage, (bar.n, bar.n))
+        frac = done / total if total else 1.0
         bar.set_description(stage)
         bar.n = int(lo + (hi - lo) * min(max(frac, 0.0), 1.0))
         bar.refresh()
@@ -641,7 +642,8 @@ def _add_batch(sub) -> None:
     p.add_argument(
         "--workers",
         type=_cluster_size,
-        help="local worker processes (default or 0: one per core; 1 = serial, no Dask)",
+        help="worker processes on this machine (default or 0: one per core; 1: one cell after"
+        " another in this process); Dask only with --scheduler",
     )
     p.add_argument(
         "--cell-timeout",
@@ -1158,7 +1160,7 @@ def _cmd_validate(args) -> int:
         args.output,
         quick=args.quick,
         overwrite=args.overwrite,
-        progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+        log=lambda msg: print(msg, file=sys.stderr, flush=True),
     )
     print(result.summary_table())
     n_pass = sum(c.passed for c in result.checks)

@@ -11,8 +11,8 @@
                             (METIS when ``pymetis`` is installed, else scipy), ``metis`` or
                             ``scipy``
 ``USIGNAL3D_FACTORISATION`` sparse ``LDL^T`` backend of the eigensolver: ``auto`` (MKL PARDISO
-                            when ``pypardiso`` is installed, else SuperLU), ``pardiso``,
-                            ``superlu`` or ``cholmod`` (``kvxopt``)
+                            when ``pypardiso`` is installed, else SuperLU), ``pardiso`` or
+                            ``superlu``
 ``USIGNAL3D_CACHE``         folder of cached bases (``compute_basis(..., cache=True)``)
 ``USIGNAL3D_MEMORY_LIMIT_GB`` the memory a basis computation may need (gigabytes, a number > 0;
                             ``off``: no check); unset: the memory available, see

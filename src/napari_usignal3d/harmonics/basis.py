@@ -39,6 +39,7 @@ from napari_usignal3d.harmonics.resolution import (
 )
 from napari_usignal3d.mesh.arrays import ProblemCode
 from napari_usignal3d.mesh.container import Mesh, MeshError, as_mesh, mesh_hash
+from napari_usignal3d.processes import usable_cores
 from napari_usignal3d.warning_types import (
     CacheWarning,
     MeshDefectWarning,
@@ -54,6 +55,7 @@ __all__ = [
     "default_cache_dir",
     "load_cached_basis",
     "LAPLACIANS",
+    "check_max_level",
     "MemoryLimitError",
 ]
 
@@ -302,7 +304,7 @@ def _members_checksum(members: dict, names=None) -> str:
         parts = [b[i : i + step] for i in range(0, b.shape[0], step)] or [b]
         pieces.append((f"{name}|{a.dtype.str}|{a.shape}|".encode(), parts))
     blocks = [p for _, parts in pieces for p in parts]
-    workers = min(4, os.cpu_count() or 1, len(blocks))
+    workers = min(4, usable_cores(), len(blocks))
     if workers > 1 and len(blocks) > 2:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             digests = iter(list(pool.map(_piece_digest, blocks)))
@@ -402,7 +404,7 @@ def compute_basis(
     dtype=np.float64,
     cache: bool | str | os.PathLike | None = None,
     reuse: Basis | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
     resolution_tolerance: float = DEFAULT_TOLERANCE,
     warn_resolution: bool = True,
     workers: int | None = None,
@@ -448,7 +450,7 @@ def compute_basis(
         A basis of this mesh and Laplacian computed before (e.g. at a lower ``max_level``):
         truncated when it has at least ``max_level`` levels, else grown like a cache entry
         (the higher of it and a cache entry is used).
-    progress : callable(levels_done, levels_total), optional
+    progress : callable(levels_done, levels_total, "basis"), optional
     resolution_tolerance : float
         Relative eigenvalue error up to which a level counts as resolved (default 5 %).
     warn_resolution : bool
@@ -540,7 +542,7 @@ def compute_basis(
         else:
             b.info["cached"] = source
         if progress:
-            progress(max_level + 1, max_level + 1)
+            progress(max_level + 1, max_level + 1, "basis")
         b.resolution = resolution
         return b
 
@@ -551,7 +553,7 @@ def compute_basis(
 
     def _progress(done: int, total: int) -> None:
         if progress:
-            progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1)
+            progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1, "basis")
 
     solve = dict(
         method=method, tol=tol, progress=_progress, workers=workers,
@@ -717,14 +719,7 @@ def _checked_arguments(laplacian: str, max_level, dtype) -> tuple[int, np.dtype]
     """``max_level`` and ``dtype`` of :func:`compute_basis`, or a ValueError saying why not."""
     if laplacian not in LAPLACIANS:
         raise ValueError(f"laplacian must be one of {LAPLACIANS}, got {laplacian!r}")
-    try:
-        whole = not isinstance(max_level, (bool, np.bool_)) and float(max_level).is_integer()
-    except (TypeError, ValueError):
-        whole = False
-    if not whole:
-        raise ValueError(f"max_level must be a whole number >= 0, got {max_level!r}")
-    if int(max_level) < 0:
-        raise ValueError(f"max_level must be >= 0, got {int(max_level)}")
+    max_level = check_max_level(max_level)
     try:
         dt = np.dtype(dtype)
     except TypeError as exc:
@@ -733,7 +728,20 @@ def _checked_arguments(laplacian: str, max_level, dtype) -> tuple[int, np.dtype]
         raise ValueError(
             f"dtype must be np.float64 or np.float32 (the eigenvectors are real), got {dt}"
         )
-    return int(max_level), dt
+    return max_level, dt
+
+
+def check_max_level(max_level, minimum: int = 0) -> int:
+    """``max_level`` as an int, or a ValueError saying why it is not a level >= ``minimum``."""
+    try:
+        whole = not isinstance(max_level, (bool, np.bool_)) and float(max_level).is_integer()
+    except (TypeError, ValueError):
+        whole = False
+    if not whole:
+        raise ValueError(f"max_level must be a whole number >= {minimum}, got {max_level!r}")
+    if int(max_level) < minimum:
+        raise ValueError(f"max_level must be >= {minimum}, got {int(max_level)}")
+    return int(max_level)
 
 
 def _check_for_basis(mesh: Mesh, laplacian: str) -> str:

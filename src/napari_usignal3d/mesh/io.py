@@ -119,7 +119,7 @@ def file_axis_order(path: str | os.PathLike) -> str | None:
         try:
             with open(path, "rb") as fh:
                 raw = fh.read(formats.MAX_HEADER_BYTES)
-            _, _, comments, _ = formats._ply_header(raw)
+            _, _, comments, _ = formats.ply_header(raw)
         except (OSError, formats.FormatError):
             return None
         return _marker_in(path, ext, comments)
@@ -351,7 +351,7 @@ def load_mesh(
             )
         verts, faces, values = _load_file(path, ext, axis_order)
         if voxel_size_um is not None:
-            from napari_usignal3d.imaging.io import check_voxel_size
+            from napari_usignal3d.mesh.arrays import check_voxel_size
 
             verts = verts * np.asarray(check_voxel_size(voxel_size_um))
     if len(faces) == 0:

@@ -11,12 +11,14 @@ are recomputed from the curves with the definitions of :mod:`napari_usignal3d.ha
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from napari_usignal3d.harmonics.spectra import _fwhm, median_level
+from napari_usignal3d.harmonics.spectra import fwhm, median_level
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -28,11 +30,13 @@ __all__ = [
     "with_signal_column",
     "spectra_matrix",
     "curve_summaries",
+    "read_results",
+    "has_parquet",
 ]
 
 
-def _stats():
-    # scipy.stats costs ~1 s to import; only the tests that need it pay
+def scipy_stats():
+    """``scipy.stats``, imported when first needed (~1 s: only the tests that need it pay)."""
     from scipy import stats
 
     return stats
@@ -89,7 +93,8 @@ def tidy_table(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def _check_table(spectra, value: str) -> None:
+def check_table(spectra, value: str) -> None:
+    """A ValueError unless ``spectra`` has the :data:`KEY` columns, ``level`` and ``value``."""
     spectra = with_signal_column(spectra)
     need = set(KEY) | {"level", value}
     missing = sorted(need - set(spectra.columns))
@@ -102,7 +107,7 @@ def _check_table(spectra, value: str) -> None:
         raise ValueError("the spectra table is empty")
 
 
-def _select(spectra, *, channel=None, time=None, conditions=None):
+def select_rows(spectra, *, channel=None, time=None, conditions=None):
     """Rows of one signal (``channel``: a value of the ``signal`` column), time, conditions."""
     df = with_signal_column(spectra).copy()
     for c in ("cell", "condition", "signal"):
@@ -164,8 +169,8 @@ def spectra_matrix(
     X : (n, L+1) float array
     """
     spectra = with_signal_column(spectra)
-    _check_table(spectra, value)
-    df = _select(spectra, channel=channel, time=time, conditions=conditions)
+    check_table(spectra, value)
+    df = select_rows(spectra, channel=channel, time=time, conditions=conditions)
     if len(df) == 0:
         raise ValueError("no spectra left after selecting channel/time/conditions")
     wide = df.pivot_table(index=KEY, columns="level", values=value, aggfunc="mean")
@@ -189,7 +194,7 @@ def spectra_matrix(
 
 
 def _fwhm_rows(d: np.ndarray) -> np.ndarray:
-    return np.array([_fwhm(r) for r in d])
+    return np.array([fwhm(r) for r in d])
 
 
 def curve_summaries(levels: np.ndarray, energy: np.ndarray) -> dict[str, np.ndarray]:
@@ -215,3 +220,54 @@ def curve_summaries(levels: np.ndarray, energy: np.ndarray) -> dict[str, np.ndar
         "auc": np.trapezoid(e, dx=1.0, axis=1),
         "total_energy": (e * (2 * np.asarray(levels)[None, :] + 1)).sum(axis=1),
     }
+
+
+def has_parquet() -> bool:
+    """Whether pyarrow is installed (Parquet tables can be read and written)."""
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def read_results(path: str | os.PathLike):
+    """``(spectra, summary)`` tables of a results folder (Parquet if present, else CSV).
+
+    Raises
+    ------
+    ValueError
+        If the folder holds no ``spectra`` table.
+    """
+    import pandas as pd
+
+    p = Path(path)
+    if p.is_file():  # a spectra table given directly
+        spectra = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+        return _typed(spectra), None
+    tables = {}
+    for name in ("spectra", "summary"):
+        pq, csv = p / f"{name}.parquet", p / f"{name}.csv"
+        if pq.exists() and has_parquet():
+            tables[name] = _typed(pd.read_parquet(pq))
+        elif csv.exists():
+            tables[name] = _typed(pd.read_csv(csv))
+        else:
+            tables[name] = None
+    if tables["spectra"] is None:
+        raise ValueError(
+            f"{p} holds no spectra table (spectra.parquet or spectra.csv); run"
+            " `usignal3d batch ... -o` into it first"
+        )
+    return tables["spectra"], tables["summary"]
+
+
+def _typed(df):
+    """Identifier columns as strings, ``label`` as nullable integers."""
+    df = with_signal_column(df)  # tables of earlier versions call it "channel"
+    for c in ("cell", "condition", "signal"):
+        if c in df.columns:
+            df[c] = df[c].astype(str)
+    if "label" in df.columns:
+        df["label"] = df["label"].astype("Int64")
+    return df

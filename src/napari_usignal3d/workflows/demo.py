@@ -71,7 +71,7 @@ def run_demo(
         data, options = _own_image(image, axes, voxel_size_um, surface_channel, channels, say)
     seen: set[str] = set()
 
-    def stage(name: str, frac: float) -> None:
+    def stage(done: int, total: int, name: str) -> None:
         if name not in seen:
             seen.add(name)
             say(f"  {name} ...")
