@@ -446,7 +446,7 @@ class HarmonicsWidget(PluginWidget):
         """The surface's (object's) row of the Results table: geometry, quality, resolution
         and this spectrum (a row that has its geometry gets only the spectrum's columns)."""
         from napari_usignal3d._napari._results_widget import results_changed
-        from napari_usignal3d.workflows.label_analysis import CHANNEL_STATS, surface_row
+        from napari_usignal3d.workflows.pipeline import CHANNEL_STATS, surface_row
 
         key = (fr.t, fr.label)
         cached = (self.signal_label(surf), fr.t, b.mesh_hash, b.laplacian, b.max_level)

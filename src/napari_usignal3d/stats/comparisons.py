@@ -409,7 +409,7 @@ def _permutation_columns(x: np.ndarray, y: np.ndarray, n_permutations: int, seed
 def _per_level(ca: GroupCurves, cb: GroupCurves, n_permutations: int, seed: int):
     import pandas as pd
 
-    st = _stats()
+    st = scipy_stats()
     p_perm = _permutation_columns(ca.curves, cb.curves, n_permutations, seed)
     rows = []
     for j, level in enumerate(ca.levels):
