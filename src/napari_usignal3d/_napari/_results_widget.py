@@ -278,7 +278,8 @@ class ResultsTableWidget(QWidget):
         self.save_button.clicked.connect(self._save_clicked)
         self.open_button = QPushButton("Open analysis...")
         self.open_button.setToolTip(
-            "Reopen an analysis folder saved here (File > Open Folder too)."
+            "Reopen an analysis folder saved here (also: File > IO Utilities > Open a"
+            " cellular-harmonics analysis folder...)."
         )
         self.open_button.clicked.connect(self._open_clicked)
         self.refresh_button = QPushButton("Refresh")

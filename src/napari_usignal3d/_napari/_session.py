@@ -14,7 +14,8 @@ The folder holds:
   density``, one row per level), which ``usignal3d plot FOLDER``
   reads as it reads a batch results folder.
 
-Reopening (the Results table's "Open analysis...", or ``File > Open Folder...``) adds the
+Reopening (the Results table's "Open analysis...", or ``File > IO Utilities > Open a
+cellular-harmonics analysis folder...``) adds the
 surfaces with their signals, result rows and conditions; the bases are loaded from the basis
 cache when it still holds them (:func:`napari_usignal3d.load_cached_basis`), so the docks
 show spectra at once, and are recomputed on request otherwise.
