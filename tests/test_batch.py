@@ -12,6 +12,7 @@ import pytest
 import napari_usignal3d as us
 from napari_usignal3d.cli import main
 from napari_usignal3d.mesh.geometry import sphericity
+from napari_usignal3d.stats.tables import read_results
 from napari_usignal3d.workflows.batches import (
     MARKER,
     SPECTRA_COLUMNS,
@@ -19,7 +20,6 @@ from napari_usignal3d.workflows.batches import (
     BatchParams,
     collect_inputs,
     plan_tasks,
-    read_results,
 )
 
 L = 6
@@ -286,7 +286,8 @@ def test_params_validation():
     assert BatchParams(max_level=5).key() != BatchParams(max_level=6).key()
 
 
-def test_serial_path_needs_no_dask(dataset, tmp_path, monkeypatch):
+def test_local_runs_need_no_dask(dataset, tmp_path, monkeypatch):
+    """Serial and parallel runs on this machine use no Dask; only a scheduler needs it."""
     root, files = dataset
     monkeypatch.setitem(sys.modules, "distributed", None)
     monkeypatch.setitem(sys.modules, "dask", None)
@@ -294,8 +295,13 @@ def test_serial_path_needs_no_dask(dataset, tmp_path, monkeypatch):
         files[:1], {"max_level": 3}, output_dir=tmp_path / "r", workers=1, progress=False
     )
     assert res.n_computed == 1
+    res = us.batch(
+        files[:3], {"max_level": 3}, output_dir=tmp_path / "r2", workers=2, progress=False
+    )
+    assert res.n_computed == 3 and res.n_failed == 0
     with pytest.raises(ImportError, match=r"napari-usignal3d\[batch\]"):
-        us.batch(files[:1], {"max_level": 3}, output_dir=tmp_path / "r2", workers=2, progress=False)
+        us.batch(files[:1], {"max_level": 3}, output_dir=tmp_path / "r3",
+                 client="tcp://127.0.0.1:1", progress=False)  # fmt: skip
 
 
 def test_cli_batch_and_plot(dataset, tmp_path, capsys):
@@ -316,11 +322,17 @@ def test_cli_batch_and_plot(dataset, tmp_path, capsys):
     )
     assert rc == 0
     assert "6 computed" in capsys.readouterr().out
-    for kind, ext in (("groups", "png"), ("pca", "svg"), ("paired", "png"), ("time", "png")):
+    for kind, ext in (("groups", "png"), ("pca", "svg"), ("paired", "png")):
         fig = tmp_path / f"{kind}.{ext}"
         assert main(["plot", str(out), "--kind", kind, "-o", str(fig)]) == 0
         head = fig.read_bytes()[:64]
         assert head.startswith(b"\x89PNG") if ext == "png" else b"<svg" in fig.read_bytes()
+    # one time point per cell: a time plot is refused with one line, not drawn as -0.4..0.4
+    capsys.readouterr()
+    assert main(["plot", str(out), "--kind", "time", "-o", str(tmp_path / "time.png")]) == 2
+    err = capsys.readouterr().err
+    assert "time-lapse" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "time.png").exists()
     assert main(["plot", str(out), "--kind", "groups", "-o", str(tmp_path / "groups.png")]) == 2
     assert "exists" in capsys.readouterr().err
     assert main(["batch", str(tmp_path / "none*.tif"), "-o", str(out), "--workers", "1"]) == 2

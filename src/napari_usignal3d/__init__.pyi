@@ -5,8 +5,15 @@
 from . import stats as analysis
 from ._version import __version__
 from .atomic_files import OutputExistsError
-from .harmonics.basis import Basis, compute_basis, default_cache_dir, level_of_index, n_pairs
-from .harmonics.laplacian import cotan_stiffness, laplacian_matrices, lumped_mass, robust_matrices
+from .harmonics.basis import (
+    Basis,
+    compute_basis,
+    default_cache_dir,
+    level_of_index,
+    load_cached_basis,
+    n_pairs,
+)
+from .harmonics.laplacian import laplacian_matrices, lumped_mass, robust_matrices
 from .harmonics.memory import MemoryLimitError, estimate_basis_memory
 from .harmonics.resolution import ResolutionReport, estimate_resolution
 from .harmonics.spectra import (
@@ -37,6 +44,7 @@ from .mapping.orbifold import (
     signal_map,
 )
 from .mesh.container import Mesh, MeshError, as_mesh
+from .mesh.geometry import cotan_stiffness
 from .mesh.io import MeshReadError, load_mesh, save_mesh
 from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
@@ -47,6 +55,7 @@ from .shape.curvature import gaussian_curvature, mean_curvature
 from .shape.regions import enrichment
 from .shape.signals import SHAPE_SIGNALS, shape_signals
 from .stats import plots as plots
+from .stats.tables import read_results
 from .synthetic import cell_shapes as cell_shapes
 from .synthetic import patterns as patterns
 from .synthetic import sample_data as data
@@ -67,14 +76,16 @@ from .warning_types import (
     ResolutionWarning,
     RobustLaplacianWarning,
     SignalRangeWarning,
+    SmallSampleWarning,
     TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
     VertexCountWarning,
 )
-from .workflows.batches import BatchParams, BatchResult, batch, read_results
-from .workflows.image_analysis import ImageAnalysis, analyze_image
-from .workflows.label_analysis import LabelResult, LabelsAnalysis, analyze_labels
+from .workflows.batches import BatchParams, BatchResult, batch
+from .workflows.image_analysis import analyze_image
+from .workflows.label_analysis import LabelsAnalysis, analyze_labels
+from .workflows.pipeline import ImageAnalysis, LabelResult
 
 __all__ = [
     "__version__",
@@ -135,6 +146,7 @@ __all__ = [
     "as_mesh",
     "check_mesh",
     "compute_basis",
+    "load_cached_basis",
     "cotan_stiffness",
     "default_cache_dir",
     "ellipsoid",
@@ -161,6 +173,7 @@ __all__ = [
     "spectrum",
     "spectrum_from_coefficients",
     "USignal3DWarning",
+    "SmallSampleWarning",
     "BorderContactWarning",
     "CacheWarning",
     "CalibrationWarning",

@@ -33,6 +33,7 @@ __all__ = [
     "CacheWarning",
     "MissingDependencyWarning",
     "EigensolverFallbackWarning",
+    "SmallSampleWarning",
     "WARNING_TYPES",
     "warning_code",
 ]
@@ -154,6 +155,12 @@ class EigensolverFallbackWarning(USignal3DWarning):
     code = "eigensolver_fallback"
 
 
+class SmallSampleWarning(USignal3DWarning):
+    """A condition holds fewer than 3 cells: its tests cannot reach significance."""
+
+    code = "small_sample"
+
+
 WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     USignal3DWarning,
     ResolutionWarning,
@@ -174,6 +181,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     CacheWarning,
     MissingDependencyWarning,
     EigensolverFallbackWarning,
+    SmallSampleWarning,
 )
 
 

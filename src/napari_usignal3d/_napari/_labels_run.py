@@ -5,9 +5,11 @@
   the first object along the ray) for the chooser.
 - :func:`start_all_labels`: every label through :func:`napari_usignal3d.analyze_labels` in the
   widget's task runner (a child process; progress per label; Cancel stops it), then one
-  Surface layer per object named after its label (``nuclei label 7``), each with its measured
-  signal, basis and spectrum (the Harmonics dock shows them without recomputing), a row in the
-  Results table, and the labels left out kept with their reason.
+  Surface layer holding every object (``nuclei: 20 surfaces``; a per-vertex ``label`` feature
+  says which object a vertex belongs to), each object with its measured signal, basis and
+  spectrum (the Harmonics dock shows them without recomputing) and a row in the Results
+  table; the labels left out are kept with their reason.  One layer, so that 500 nuclei add
+  as fast as one.
 """
 
 from __future__ import annotations
@@ -29,10 +31,8 @@ if TYPE_CHECKING:
 ALL = "all"
 #: the chooser's text for "no label chosen yet" (its value is None)
 ASK_TEXT = "(choose a label, or all)"
-# surfaces added to the viewer per turn of the event loop: napari's own work for a new
-# layer (its controls, the layer list, the vispy node) is ~0.1 s on a 2-core machine
-_LAYERS_PER_TURN = 1
-# and a pause between those turns, for input events and napari's own timers
+# a pause between the turns that add the layer, select it and fill the table, for input
+# events and napari's own timers
 _TURN_GAP_MS = 30
 
 
@@ -155,19 +155,20 @@ def start_all_labels(
     channel = image.name
 
     def work(report):
-        return analyze_labels(
+        res = analyze_labels(
             img,
             lab,
             voxel_size_um=voxel,
             channel_names=[channel],
-            progress=lambda k, total: report(k, total, f"labels ({total} to analyse)"),
+            progress=lambda k, total, stage: report(k, total, f"labels ({total} to analyse)"),
             **report.core_options(analyze_labels),
             **options,
         )
+        return res, layer_arrays(res, channel)  # the stacking here, not in the GUI thread
 
     widget.task.start(
         work,
-        lambda res: add_label_layers(widget, image, labels, res, t, done=done),
+        lambda out: add_label_layers(widget, image, labels, *out, t, done=done),
         desc=f"all labels ({n})",
         total=n,
         process=True,  # meshing holds the interpreter lock: the GUI would freeze
@@ -182,82 +183,152 @@ def label_layer_name(labels: Labels, label: int, t: int | None = None) -> str:
     return name if t is None else f"{name} t={t}"
 
 
+def objects_layer_name(labels: Labels, n: int, t: int | None = None) -> str:
+    """``"nuclei: 20 surfaces"`` (``"nuclei: 20 surfaces t=2"`` for a time point)."""
+    name = f"{labels.name}: {n} surface{'s' if n != 1 else ''}"
+    return name if t is None else f"{name} t={t}"
+
+
+def layer_arrays(res: LabelsAnalysis, channel: str) -> dict:
+    """What the layer of every object of ``res`` is made of: stacked vertices and faces, the
+    object table, per-vertex labels and signal, and each object's table row.
+
+    Computed where the analysis ran (a worker process), so that the GUI only wraps it.
+    """
+    items = res.results
+    v, f, table, labs = L.stack_objects({k: r.mesh for k, r in items.items()})
+    values = (
+        np.concatenate([np.asarray(r.intensities[channel], float) for r in items.values()])
+        if items
+        else np.zeros(0)
+    )
+    rows = {int(rec["label"]): rec for rec in res.table.to_dict("records")}
+    return {"vertices": v, "faces": f, "objects": table, "labels": labs, "values": values,
+            "rows": rows}  # fmt: skip
+
+
 def add_label_layers(
     widget: SurfaceFromImageWidget,
     image: Image,
     labels: Labels,
     res: LabelsAnalysis,
+    arrays: dict | None,
     t: int | None,
     *,
     done: Callable[[list], str | None] | None = None,
 ) -> str:
-    """One Surface layer per analysed label, made and added one per turn of the event loop
-    (napari spends ~0.1 s on each new layer), then the Results table (opened if needed)
-    lists them and the labels left out."""
+    """One Surface layer holding every analysed label (an object each, a per-vertex ``label``
+    feature), added at once; the Labels layer is hidden; then the Results table (opened if
+    needed) lists the objects and the labels left out.
+
+    Each step has its own turn of the event loop (making the layer, napari adding it, hiding
+    the Labels layer, filling the table), so that no turn holds the viewer long.
+    """
     from napari_usignal3d._napari._results_widget import results_table, store_skipped
 
-    store_skipped(labels, res.skipped, image.name)
-    items = list(res.results.items())
-    clim = _common_limits([r.intensities[image.name] for _, r in items])
-    widget.label_layers = []
     viewer = widget.viewer
+    layer = objects_layer(image, labels, res, t, arrays=arrays) if res.results else None
+    store_skipped(layer if layer is not None else labels, res.skipped, image.name)
+    widget.label_layers = [] if layer is None else [layer]
 
-    def add_some(start: int) -> None:
-        for k, r in items[start : start + _LAYERS_PER_TURN]:
-            layer = _label_layer(image, labels, k, r, t, res.parameters, clim)
-            viewer.add_layer(layer)
-            widget.label_layers.append(layer)
-        if start + _LAYERS_PER_TURN < len(items):
-            widget.later(lambda: add_some(start + _LAYERS_PER_TURN), _TURN_GAP_MS)
-        else:  # each its own turn: a selection swaps napari's layer controls (~0.2 s)
-            widget.later(select, _TURN_GAP_MS)
+    def add() -> None:
+        if layer is not None:
+            viewer.add_layer(layer)  # napari selects it
+        widget.later(hide, _TURN_GAP_MS)
 
-    def select() -> None:
-        if widget.label_layers:
-            viewer.layers.selection.active = widget.label_layers[0]
+    def hide() -> None:
+        if layer is not None:
+            labels.visible = False  # the surfaces, not the painted labels over them
+            if layer in viewer.layers and viewer.layers.selection.active is not layer:
+                viewer.layers.selection.active = layer
         widget.later(finish, _TURN_GAP_MS)
 
     def finish() -> None:
+        known = results_table(viewer) is not None
         table = results_table(viewer, open_it=True)
-        if table is not None:
+        if table is not None and known:  # a new table has read the rows already
             table.refresh()
         extra = done(widget.label_layers) if done is not None else None
         if extra:
             widget._set_status(extra)
 
-    add_some(0)
+    widget.later(add)
     return _summary(res)
 
 
-def _label_layer(image, labels, k: int, r, t, parameters: dict, clim):
-    """The Surface layer of label ``k``: its signal, basis, spectra and result row."""
-    from napari.layers import Layer
+def objects_layer(
+    image, labels, res: LabelsAnalysis, t: int | None = None, *, arrays: dict | None = None
+):
+    """The Surface layer of every label of ``res``: each object's mesh, signal, basis,
+    spectra and result row, and where it came from (image, Labels layer, voxel size, ...).
+
+    ``arrays`` are :func:`layer_arrays` of ``res`` (computed here if not given).
+    """
+    import pandas as pd
+    from napari.layers import Surface
 
     from napari_usignal3d._napari._base import world_offset
 
-    info = {key: v for key, v in r.info["surface"].items() if key != "segmentation"}
-    data, kw, _ = L.surface_layer_data(
-        r.mesh,
-        name=label_layer_name(labels, k, t),
-        translate=world_offset(image),
-        metadata={
-            "source_image": image.name,
-            "labels_layer": labels.name,
-            "label": int(k),
-            "parameters": parameters,
-            "surface_info": {-1: info},
+    items = res.results
+    channel = image.name
+    arrays = arrays if arrays is not None else layer_arrays(res, channel)
+    v, f, table, labs = arrays["vertices"], arrays["faces"], arrays["objects"], arrays["labels"]
+    values = arrays["values"]
+    voxel = [float(x) for x in image.scale[-3:]]
+    meta = {
+        "basis": {},
+        "spectra": {},
+        "signal": channel,
+        "objects": table,
+        "source_image": image.name,
+        "labels_layer": labels.name,
+        "mask_layer": labels.name,
+        "voxel_size_um": voxel,
+        "parameters": dict(res.parameters),
+        "surface_info": {
+            k: {key: x for key, x in r.info["surface"].items() if key != "segmentation"}
+            for k, r in items.items()
         },
-    )
+        "intensity": {
+            channel: {
+                k: {
+                    **r.info["intensity"][channel],
+                    "mask": f"label {k} of {labels.name!r}",
+                    "image": channel,
+                }
+                for k, r in items.items()
+            }
+        },
+    }
+    if t is not None:
+        meta["time_point"] = int(t)
+    kw = {}
+    clim = _common_limits([r.intensities[channel] for r in items.values()])
     if clim is not None:
         kw["contrast_limits"] = clim
-    layer = Layer.create(data, kw, "surface")
-    fr = L.layer_frame(layer, validate="none")
-    b = r.basis
-    L.store_basis(layer, fr, b, requested=parameters.get("laplacian", "cotan"))
-    spectra = L.state(layer)["spectra"]
-    for name, s in r.spectra.items():  # the Harmonics dock's cache keys
-        spectra[(name, None, b.mesh_hash, b.laplacian, b.max_level)] = s
-    L.set_result_row(layer, r.row())
+    layer = Surface(
+        (v, f, values),
+        name=objects_layer_name(labels, len(items), t),
+        colormap="viridis",
+        translate=world_offset(image),
+        features=pd.DataFrame({channel: values, L.LABEL: labs}),
+        metadata={L.META: meta},
+        **kw,
+    )
+    lap = res.parameters.get("laplacian", "cotan")
+    st = L.state(layer)
+    auto = st.setdefault("auto_laplacian", {})
+    for k, r in items.items():
+        b = r.basis  # the object's mesh hash is its cache key (the layer holds the same data)
+        st["basis"][(b.mesh_hash, b.laplacian)] = b
+        if lap == "auto":
+            auto[b.mesh_hash] = b.laplacian
+        for name, s in r.spectra.items():  # the Harmonics dock's cache keys
+            st["spectra"][(name, None, b.mesh_hash, b.laplacian, b.max_level)] = s
+        row = dict(arrays["rows"].get(int(k)) or r.row())
+        if t is not None:
+            row["t"] = int(t)
+        L.set_result_row(layer, row, None, k)
     return layer
 
 

@@ -20,7 +20,9 @@ class SyntheticPatternWidget(PluginWidget):
     """Paint polka dots (:func:`napari_usignal3d.polka_dots`) on a Surface layer as a new signal."""
 
     title = "Synthetic pattern"
+    tab_title = "Pattern"
     run_text = "Paint"
+    run_tip = "Paint the polka dots on 'surface' (each object of a layer of many) as a new signal."
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
@@ -44,15 +46,21 @@ class SyntheticPatternWidget(PluginWidget):
             param="area_fraction",
         )
         self.tip(self.edge, "", source=polka_dots, param="edge")
-        self.tip(self.placement, "", source=polka_dots, param="placement")
+        self.tip(
+            self.placement,
+            "uniform: centres spread evenly over the surface; random: centres at random;"
+            " patchy: centres gathered on one side.",
+        )
         self.tip(self.distance, "", source=polka_dots, param="distance")
         self.tip(
             self.seed, "Seed of the random placement (integer).", source=polka_dots, param="seed"
         )
 
     def run(self) -> None:
-        surf = self._require(self.surface.value, "a Surface layer")
-        fr = L.layer_frame(surf, L.layer_time(self.viewer, surf), validate="none")
+        surf = self._require(self.surface.value, "a Surface layer in 'surface'")
+        frames = L.layer_frames(
+            surf, L.layer_time(self.viewer, surf), label="all" if L.is_multi(surf) else None
+        )
         kw = {
             "n_dots": int(self.n_dots.value),
             "area_fraction": float(self.area_fraction.value),
@@ -64,12 +72,17 @@ class SyntheticPatternWidget(PluginWidget):
         name = f"dots{kw['n_dots']}_{kw['placement']}_{kw['edge']}"
 
         def work(report):
-            report(0, 1)
-            return polka_dots(fr.mesh, **kw)
+            out = []
+            for j, fr in enumerate(frames):
+                report(j, len(frames))
+                out.append((fr, polka_dots(fr.mesh, **kw)))
+            return out
 
-        def done(values):
-            rows = None if fr.t is None else fr.vertex_slice
-            L.set_signal(surf, name, np.asarray(values, float), rows=rows)
+        def done(out):
+            for fr, values in out:
+                whole = fr.t is None and fr.label is None
+                rows = None if whole else fr.vertex_slice
+                L.set_signal(surf, name, np.asarray(values, float), rows=rows)
             return f"signal {name!r} painted on {surf.name!r}"
 
-        self.task.start(work, done, desc="polka dots", total=1)
+        self.task.start(work, done, desc="polka dots", total=len(frames))

@@ -18,9 +18,10 @@ that raises it inside a solve also ends every worker of that solve.
 Some core steps hold Python's global interpreter lock for a long time (mesh decimation: 0.25 s
 on the sample cell, more on a loaded machine), which would freeze the GUI thread however the
 work is scheduled.  Such tasks run in a forked child process instead (``start(...,
-process=True)``, Linux): the child inherits the task's inputs, sends progress, warnings and
-the pickled result back through a pipe, and Cancel kills its whole process group at once
-(the eigensolver's worker processes included).
+process=True)``, Linux; :class:`napari_usignal3d.child_process.ChildProcess`, the runner the
+batch's time-limited cells use too): the child inherits the task's inputs, sends progress,
+warnings and the pickled result back through a pipe, and Cancel kills its whole process
+group at once (the eigensolver's worker processes included).
 
 Warnings the core issues in the task thread are collected (not printed to the terminal) and
 shown as napari notifications in the GUI thread (:class:`WarningCollector`).
@@ -29,11 +30,7 @@ shown as napari notifications in the GUI thread (:class:`WarningCollector`).
 from __future__ import annotations
 
 import inspect
-import os
-import pickle
 import queue
-import signal
-import sys
 import threading
 import time
 import warnings
@@ -44,6 +41,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from napari.utils.notifications import Notification, show_error, show_info, show_warning
 
+from napari_usignal3d.child_process import CAN_FORK, ChildCancelled, ChildDied, ChildProcess
 from napari_usignal3d.harmonics.eigen.errors import SolveCancelled
 
 if TYPE_CHECKING:
@@ -139,13 +137,14 @@ def _filters() -> list:
     return warnings.filters  # type: ignore[return-value]
 
 
-def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> None:
+def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> list[str]:
     """Show the collected warnings as one napari warning notification (each text once).
 
     ``translate(w)`` may return a GUI wording (``str``), a ``(message, actions)`` pair for a
     notification with buttons, or None to keep the core's message.  One notification for all
     of a task's warnings: each toast animates over napari's canvas, and every frame of a 3D
-    scene costs ~0.3 s.
+    scene costs ~0.3 s.  The first warning's text follows the title on the first line (a
+    notification shows one line until expanded); returns the texts shown.
     """
     texts: list[str] = []
     actions: list = []
@@ -159,13 +158,34 @@ def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> 
         if text not in texts:
             texts.append(text)
     if not texts:
-        return
-    body = texts[0] if len(texts) == 1 else "\n".join(f"- {t}" for t in texts)
-    sep = " " if len(texts) == 1 else "\n"
+        return texts
+    body = texts[0] if len(texts) == 1 else "\n".join(f"({i}) {t}" for i, t in enumerate(texts, 1))
+    message = f"{title}: {body}"
     if actions:
-        notify(f"{title}:{sep}{body}", "warning", actions=actions)
+        notify(message, "warning", actions=actions)
     else:
-        show_warning(f"{title}:{sep}{body}")
+        show_warning(message)
+    _expand_toast(message)
+    return texts
+
+
+def _expand_toast(message: str) -> None:
+    """Open napari's toast of ``message`` to its whole text (it shows one line until asked).
+
+    The toast is napari's own widget: if its interface changes, it stays folded (the dock's
+    message box has the whole text anyway).
+    """
+    try:
+        from napari._qt.dialogs.qt_notification import NapariQtNotification
+    except ImportError:  # pragma: no cover - napari without Qt
+        return
+    for toast in reversed(list(getattr(NapariQtNotification, "_instances", []))):
+        try:
+            if toast.message.text() == message and not toast.property("expanded"):
+                toast.expand()
+                return
+        except (AttributeError, RuntimeError):
+            return
 
 
 class _PluginNotification(Notification):
@@ -224,8 +244,8 @@ class Reporter:
         ``n * total``; pass ``offset=j`` and ``scale_total=n``.
         """
 
-        def progress(done: int, total: int) -> None:
-            self(offset * total + done, scale_total * total, text)
+        def progress(done: int, total: int, stage: str | None = None) -> None:
+            self(offset * total + done, scale_total * total, text or stage)
 
         return progress
 
@@ -291,8 +311,13 @@ class TaskRunner:
         self.last_seconds: float | None = None
         self.last_result_seconds: float | None = None  # GUI-thread time of on_result
         self.last_done_at: float | None = None  # perf_counter() when the result arrived
+        self.last_done_cpu: float | None = None  # thread_time() of the GUI thread then
         self.last_warnings: list[CaughtWarning] = []
         self.last_thread: threading.Thread | None = None
+        # the dock's GUI wording of an error message, and its box of messages in full
+        self.translate_error: Callable[[str], str] | None = None
+        self.show_messages: Callable[[list[str], str], None] | None = None
+        self.last_error_text: str | None = None
 
     @property
     def running(self) -> bool:
@@ -369,6 +394,7 @@ class TaskRunner:
 
     def _done(self, job: _Job) -> None:
         self.last_done_at = time.perf_counter()
+        self.last_done_cpu = time.thread_time()  # the GUI thread's own clock
         box = job.box
         self._finish()
         self.last_seconds = box.get("seconds")
@@ -399,21 +425,29 @@ class TaskRunner:
 
         if caught:
             warned = list(caught)
-            QTimer.singleShot(
-                0, lambda: notify_warnings(self.title, warned, self.translate_warning)
-            )
+
+            def show() -> None:
+                texts = notify_warnings(self.title, warned, self.translate_warning)
+                if texts and self.show_messages is not None:
+                    self.show_messages(texts, "warning")
+
+            QTimer.singleShot(0, show)
 
     def cancel(self) -> None:
         """Drop the running task's result; the core stops at its next progress report."""
         job = self._job
         if job is None:
             return
+        from qtpy.QtCore import QTimer
+
         job.cancel.set()
         job.kill()
         self._finish()
         self._set_progress(0, 1, "cancelled")
         self._set_status("cancelled")
-        show_info(f"{self.title}: cancelled")
+        # the toast a turn later: Cancel itself returns at once (a toast over a 3D canvas
+        # costs frames)
+        QTimer.singleShot(0, lambda: show_info(f"{self.title}: cancelled"))
 
     def _finish(self) -> None:
         job = self._job
@@ -425,58 +459,33 @@ class TaskRunner:
     def _report_error(self, exc: BaseException) -> None:
         if isinstance(exc, SolveCancelled):  # ours, or the core's after our cancel hook
             return
+        # the message is what is kept: a traceback would hold the dock (and the viewer) alive
+        exc.__traceback__ = None
         self.last_error = exc
         msg = str(exc) or type(exc).__name__
+        if self.translate_error is not None:
+            msg = self.translate_error(msg)
+        self.last_error_text = msg
         self._set_status(f"error: {msg.splitlines()[0]}")
         self._set_progress(0, 1, "error")
+        if self.show_messages is not None:
+            self.show_messages([msg], "error")
         show_error(f"{self.title}: {msg}")
 
 
-CAN_FORK = hasattr(os, "fork") and sys.platform.startswith("linux")
+class _SendSink:
+    """The queue interface :class:`Reporter` uses, on a child process's message channel."""
+
+    def __init__(self, send: Callable[..., None]) -> None:
+        self._send = send
+
+    def put(self, item) -> None:
+        self._send(*item)
 
 
-def _picklable(exc: BaseException) -> BaseException:
-    """``exc`` if it survives pickling, else a RuntimeError with its text."""
-    try:
-        pickle.loads(pickle.dumps(exc))
-        return exc
-    except Exception:
-        return RuntimeError(f"{type(exc).__name__}: {exc}")
-
-
-def _child_main(fn: Callable[[Reporter], Any], wfd: int) -> None:
-    """Body of a forked task process: run ``fn``, send everything back, exit without cleanup."""
-    code = 0
-    try:
-        os.setpgid(0, 0)  # its own process group: Cancel kills the solver's workers with it
-        out = os.fdopen(wfd, "wb")
-
-        def send(*msg) -> None:
-            pickle.dump(msg, out, protocol=pickle.HIGHEST_PROTOCOL)
-            out.flush()
-
-        class _Pipe:  # the queue interface Reporter uses
-            def put(self, item) -> None:
-                send(*item)
-
-        report = Reporter(_Pipe(), threading.Event())  # a cancel kills this process
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", UserWarning)
-            try:
-                msg: tuple = ("result", fn(report))
-            except BaseException as exc:
-                msg = ("error", _picklable(exc))
-        for w in caught:
-            if issubclass(w.category, UserWarning):
-                send("warning", w.category, str(w.message))
-        try:
-            send(*msg)
-        except Exception as exc:  # an unpicklable result
-            send("error", RuntimeError(f"the result could not be sent back: {exc}"))
-    except BaseException:
-        code = 1
-    finally:
-        os._exit(code)  # no atexit handlers, no Qt destructors in the child
+def _task_in_child(send: Callable[..., None], fn: Callable[[Reporter], Any]) -> Any:
+    """Body of a task's child process: ``fn`` with a reporter that sends its progress up."""
+    return fn(Reporter(_SendSink(send), threading.Event()))  # a cancel kills this process
 
 
 class _Job:
@@ -493,7 +502,7 @@ class _Job:
         self.timer: QTimer | None = None
         self.shown_at = 0.0
         self.process = process
-        self.pid: int | None = None
+        self.child: ChildProcess | None = None
         self.report = Reporter(self.q, self.cancel)
         self.thread = threading.Thread(target=self._target, args=(fn,), daemon=True)
         self.thread.name = "usignal3d-task"
@@ -516,57 +525,35 @@ class _Job:
             self.q.put(("done",))
 
     def _forked(self, fn, caught: list[CaughtWarning]):
-        r, w = os.pipe()
-        pid = os.fork()
-        if pid == 0:  # pragma: no cover - the child (coverage does not follow it)
-            os.close(r)
-            _child_main(fn, w)
-        os.close(w)
-        self.pid = pid
-        try:
-            os.setpgid(pid, pid)  # also here: a Cancel right after the fork finds the group
-        except OSError:
-            pass
+        child = ChildProcess(_task_in_child, (fn,), method="fork")
+        self.child = child
         if self.cancel.is_set():
-            self.kill()
+            child.kill()
+
+        def on_message(kind: str, *payload) -> None:
+            if kind == "progress":
+                self.report(*payload)  # raises Cancelled after a Cancel: the child is killed
+            elif kind == "warning":
+                caught.append(CaughtWarning(*payload))
+
         try:
-            with os.fdopen(r, "rb") as fh:
-                while True:
-                    try:
-                        kind, *rest = pickle.load(fh)
-                    except (EOFError, pickle.UnpicklingError, OSError):
-                        if self.cancel.is_set():
-                            raise Cancelled() from None
-                        raise RuntimeError(
-                            "the computation's process ended without a result (out of"
-                            " memory?); try again with a smaller image or mesh"
-                        ) from None
-                    if kind == "progress":
-                        try:
-                            self.report(*rest)
-                        except Cancelled:
-                            self.kill()
-                            raise
-                    elif kind == "warning":
-                        caught.append(CaughtWarning(rest[0], rest[1]))
-                    elif kind == "error":
-                        raise rest[0]
-                    else:
-                        return rest[0]
-        finally:
-            try:
-                os.waitpid(pid, 0)
-            except ChildProcessError:
-                pass
+            return child.start().wait(on_message)
+        except ChildCancelled:
+            raise Cancelled() from None
+        except ChildDied:
+            if self.cancel.is_set():
+                raise Cancelled() from None
+            raise RuntimeError(
+                "the computation's process ended without a result (out of memory?); try"
+                " again with a smaller image or mesh"
+            ) from None
+
+    @property
+    def pid(self) -> int | None:
+        """The child process's id (None for a thread task, or before it started)."""
+        return None if self.child is None else self.child.pid
 
     def kill(self) -> None:
         """Kill the child process and everything it started (no-op for a thread task)."""
-        pid = self.pid
-        if pid is None:
-            return
-        for send in (os.killpg, os.kill):
-            try:
-                send(pid, signal.SIGKILL)
-                return
-            except (ProcessLookupError, PermissionError):
-                continue
+        if self.child is not None:
+            self.child.kill()

@@ -15,6 +15,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -38,6 +39,7 @@ from napari_usignal3d.harmonics.resolution import (
 )
 from napari_usignal3d.mesh.arrays import ProblemCode
 from napari_usignal3d.mesh.container import Mesh, MeshError, as_mesh, mesh_hash
+from napari_usignal3d.processes import usable_cores
 from napari_usignal3d.warning_types import (
     CacheWarning,
     MeshDefectWarning,
@@ -51,7 +53,9 @@ __all__ = [
     "n_pairs",
     "level_of_index",
     "default_cache_dir",
+    "load_cached_basis",
     "LAPLACIANS",
+    "check_max_level",
     "MemoryLimitError",
 ]
 
@@ -300,7 +304,7 @@ def _members_checksum(members: dict, names=None) -> str:
         parts = [b[i : i + step] for i in range(0, b.shape[0], step)] or [b]
         pieces.append((f"{name}|{a.dtype.str}|{a.shape}|".encode(), parts))
     blocks = [p for _, parts in pieces for p in parts]
-    workers = min(4, os.cpu_count() or 1, len(blocks))
+    workers = min(4, usable_cores(), len(blocks))
     if workers > 1 and len(blocks) > 2:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             digests = iter(list(pool.map(_piece_digest, blocks)))
@@ -400,7 +404,7 @@ def compute_basis(
     dtype=np.float64,
     cache: bool | str | os.PathLike | None = None,
     reuse: Basis | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
     resolution_tolerance: float = DEFAULT_TOLERANCE,
     warn_resolution: bool = True,
     workers: int | None = None,
@@ -449,7 +453,7 @@ def compute_basis(
         A basis of this mesh and Laplacian computed before (e.g. at a lower ``max_level``):
         truncated when it has at least ``max_level`` levels, else grown like a cache entry
         (the higher of it and a cache entry is used).
-    progress : callable(levels_done, levels_total), optional
+    progress : callable(levels_done, levels_total, "basis"), optional
     resolution_tolerance : float
         Relative eigenvalue error up to which a level counts as resolved (default 5 %).
     warn_resolution : bool
@@ -541,7 +545,7 @@ def compute_basis(
         else:
             b.info["cached"] = source
         if progress:
-            progress(max_level + 1, max_level + 1)
+            progress(max_level + 1, max_level + 1, "basis")
         b.resolution = resolution
         return b
 
@@ -552,7 +556,7 @@ def compute_basis(
 
     def _progress(done: int, total: int) -> None:
         if progress:
-            progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1)
+            progress(min(int(np.floor(np.sqrt(done))), max_level + 1), max_level + 1, "basis")
 
     solve = dict(
         method=method, tol=tol, progress=_progress, workers=workers,
@@ -577,6 +581,42 @@ def compute_basis(
                 f"could not write the basis cache in {cache_dir}: {exc}", CacheWarning, stacklevel=2
             )
     return basis
+
+
+def load_cached_basis(
+    mesh_hash: str,
+    max_level: int,
+    laplacian: str = "cotan",
+    *,
+    cache: Literal[True] | str | os.PathLike = True,
+    dtype=np.float64,
+) -> Basis | None:
+    """The cached basis of the mesh whose :func:`~napari_usignal3d.mesh.container.mesh_hash`
+    is ``mesh_hash``, truncated to ``max_level``, or None; never computes one.
+
+    Parameters
+    ----------
+    mesh_hash : str
+        The cache key of the mesh (``Basis.mesh_hash`` of the basis once computed).
+    max_level : int
+        Levels wanted; an entry with fewer levels gives None.
+    laplacian : {"cotan", "robust"}
+        The Laplacian the basis was computed with.
+    cache : True or path
+        ``True``: :func:`default_cache_dir`; a path: that folder.
+    dtype : numpy dtype
+        Of the cached eigenvectors.
+
+    Returns
+    -------
+    Basis or None
+        A verified entry (its checksum and mesh hash checked), or None if there is none.
+    """
+    folder = default_cache_dir() if cache is True else Path(os.fspath(cache))
+    b = _cached_basis(_cache_file(folder, mesh_hash, laplacian, dtype), mesh_hash)
+    if b is None or b.max_level < int(max_level):
+        return None
+    return b if b.max_level == int(max_level) else b.truncated(int(max_level))
 
 
 #: the source of a prior basis passed as ``reuse=`` (cache entries are named by their path)
@@ -682,14 +722,7 @@ def _checked_arguments(laplacian: str, max_level, dtype) -> tuple[int, np.dtype]
     """``max_level`` and ``dtype`` of :func:`compute_basis`, or a ValueError saying why not."""
     if laplacian not in LAPLACIANS:
         raise ValueError(f"laplacian must be one of {LAPLACIANS}, got {laplacian!r}")
-    try:
-        whole = not isinstance(max_level, (bool, np.bool_)) and float(max_level).is_integer()
-    except (TypeError, ValueError):
-        whole = False
-    if not whole:
-        raise ValueError(f"max_level must be a whole number >= 0, got {max_level!r}")
-    if int(max_level) < 0:
-        raise ValueError(f"max_level must be >= 0, got {int(max_level)}")
+    max_level = check_max_level(max_level)
     try:
         dt = np.dtype(dtype)
     except TypeError as exc:
@@ -698,7 +731,20 @@ def _checked_arguments(laplacian: str, max_level, dtype) -> tuple[int, np.dtype]
         raise ValueError(
             f"dtype must be np.float64 or np.float32 (the eigenvectors are real), got {dt}"
         )
-    return int(max_level), dt
+    return max_level, dt
+
+
+def check_max_level(max_level, minimum: int = 0) -> int:
+    """``max_level`` as an int, or a ValueError saying why it is not a level >= ``minimum``."""
+    try:
+        whole = not isinstance(max_level, (bool, np.bool_)) and float(max_level).is_integer()
+    except (TypeError, ValueError):
+        whole = False
+    if not whole:
+        raise ValueError(f"max_level must be a whole number >= {minimum}, got {max_level!r}")
+    if int(max_level) < minimum:
+        raise ValueError(f"max_level must be >= {minimum}, got {int(max_level)}")
+    return int(max_level)
 
 
 def _check_for_basis(mesh: Mesh, laplacian: str) -> str:

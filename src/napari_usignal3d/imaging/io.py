@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import numpy.typing as npt
 
+from napari_usignal3d.mesh.arrays import VoxelSize, check_voxel_size
 from napari_usignal3d.warning_types import CalibrationWarning
 
 __all__ = [
@@ -27,7 +27,10 @@ __all__ = [
     "image_layout",
     "check_axes",
     "check_voxel_size",
+    "VoxelSize",
     "as_stack",
+    "ChannelStack",
+    "channel_stack",
     "CANONICAL_AXES",
 ]
 
@@ -62,50 +65,6 @@ _UNITS = {
     "å": 1e-4,
     "a": 1e-4,
 }
-
-
-def check_voxel_size(
-    voxel_size_um: npt.ArrayLike | None, *, what: str = "voxel_size_um"
-) -> tuple[float, float, float]:
-    """Validate a voxel size ``(dz, dy, dx)`` in micrometres and return it as floats.
-
-    A single number means isotropic voxels.
-
-    Raises
-    ------
-    ValueError
-        If the value is missing, has the wrong length, or holds non-finite, zero or negative
-        numbers.
-    """
-    if voxel_size_um is None:
-        raise ValueError(
-            f"{what} is required: pass the physical voxel size (dz, dy, dx) in micrometres,"
-            " e.g. voxel_size_um=(0.2, 0.1, 0.1); an array or an uncalibrated file carries"
-            " none, and nothing is analysed in voxel units"
-        )
-    try:
-        v = np.asarray(voxel_size_um, dtype=float).ravel()
-    except (TypeError, ValueError) as exc:
-        raise ValueError(
-            f"{what} must be numbers (dz, dy, dx) in um, got {voxel_size_um!r}"
-        ) from exc
-    if v.size == 1:
-        v = np.repeat(v, 3)
-    if v.size != 3:
-        raise ValueError(
-            f"{what} must have 3 entries (dz, dy, dx) in um, got {v.size}: {voxel_size_um!r}"
-        )
-    if not np.all(np.isfinite(v)) or np.any(v <= 0):
-        raise ValueError(f"{what} must be positive finite lengths in um, got {tuple(v.tolist())}")
-    ratio = v.max() / v.min()
-    if ratio > 50:
-        warnings.warn(
-            f"{what}={tuple(v.tolist())} is very anisotropic (ratio {ratio:.0f}); check the"
-            " order (dz, dy, dx) and the unit (micrometres)",
-            CalibrationWarning,
-            stacklevel=3,
-        )
-    return float(v[0]), float(v[1]), float(v[2])
 
 
 @dataclass
@@ -484,3 +443,88 @@ def read_image(
             dz = file_vox[0] if file_vox[0] is not None else dx
             vox = check_voxel_size((dz, dy, dx))
     return ImageData(data, vox, axes_out, source, path, names or None)
+
+
+@dataclass(frozen=True)
+class ChannelStack:
+    """The channels of one time point of an image, with its voxel size.
+
+    Attributes
+    ----------
+    data : (C, Z, Y, X) array
+    voxel_size_um : VoxelSize
+    channel_names : list of str or None
+        The file's names, when it has them.
+    source : ImageData or None
+        What was read, for a file or an :class:`ImageData`.
+    """
+
+    data: np.ndarray
+    voxel_size_um: VoxelSize
+    channel_names: list[str] | None = None
+    source: ImageData | None = None
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.data.shape[0])
+
+
+def channel_stack(
+    image, voxel_size_um: Sequence[float] | float | None = None, *, time_point: int | None = None
+) -> ChannelStack:
+    """The ``(C, Z, Y, X)`` channels of one time point of an array, an :class:`ImageData` or a
+    TIFF path, and its checked voxel size.
+
+    Parameters
+    ----------
+    image : (Z, Y, X) or (C, Z, Y, X) array, ImageData or path
+        A 4D array is (C, Z, Y, X), or (T, Z, Y, X) when ``time_point`` is given.
+    voxel_size_um : (dz, dy, dx) or float, optional
+        Micrometres; required for arrays, optional for files that carry a calibration.
+    time_point : int, optional
+        For time-lapse inputs: which time point (default the first).
+
+    Raises
+    ------
+    ValueError
+        For a missing or bad voxel size, an image without a Z axis (2D), or an array of
+        another dimension.
+    """
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image, voxel_size_um=voxel_size_um)
+    if isinstance(image, ImageData):
+        where = image.path or "the image"
+        vox = voxel_size_um if voxel_size_um is not None else image.voxel_size_um
+        if vox is None:
+            raise ValueError(
+                f"{where} holds no voxel size: pass voxel_size_um=(dz, dy, dx) in micrometres"
+            )
+        if "Z" not in image.axes:
+            raise ValueError(
+                f"{where}: the image has axes {image.axes!r} (no Z): a cell surface needs a 3D"
+                " stack"
+            )
+        a = as_stack(image.data, image.axes, time_point=time_point or 0)
+        if "C" not in image.axes:
+            a = a[None]
+        return ChannelStack(a, check_voxel_size(vox), image.channel_names, image)
+    a = np.asarray(image)
+    vox = check_voxel_size(voxel_size_um)
+    if a.ndim == 2:
+        raise ValueError(
+            f"the image is 2D (shape {a.shape}); a cell surface needs a 3D (Z, Y, X) stack"
+        )
+    if a.ndim == 3:
+        return ChannelStack(a[None], vox)
+    if a.ndim == 4:
+        if time_point is not None:  # (T, Z, Y, X)
+            if not -len(a) <= time_point < len(a):
+                raise ValueError(
+                    f"time_point {time_point} out of range: the image has {len(a)} time points"
+                )
+            return ChannelStack(a[time_point][None], vox)
+        return ChannelStack(a, vox)
+    raise ValueError(
+        f"the image has shape {a.shape}; give one (Z, Y, X) or (C, Z, Y, X) stack (select the"
+        " time point first) or read it with us.read_image"
+    )

@@ -70,8 +70,6 @@ __all__ = [
 
 REPORT_NAME = "report.md"
 
-Progress = Callable[[str], None]
-
 
 # -- configuration --------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -317,12 +315,16 @@ def _corr(x: np.ndarray, y: np.ndarray) -> float:
 # -- runner ---------------------------------------------------------------------------------
 class _Run:
     def __init__(
-        self, output_dir: Path, cfg: ValidationConfig, overwrite: bool, progress: Progress | None
+        self,
+        output_dir: Path,
+        cfg: ValidationConfig,
+        overwrite: bool,
+        log: Callable[[str], None] | None,
     ) -> None:
         self.out = output_dir
         self.cfg = cfg
         self.overwrite = overwrite
-        self.progress = progress
+        self.say = log
         self.t0 = time.perf_counter()
         self.timings: dict[str, float] = {}
         self.files: list[Path] = []
@@ -330,8 +332,8 @@ class _Run:
         self.notes: list[str] = []
 
     def log(self, msg: str) -> None:
-        if self.progress is not None:
-            self.progress(f"[{time.perf_counter() - self.t0:7.1f} s] {msg}")
+        if self.say is not None:
+            self.say(f"[{time.perf_counter() - self.t0:7.1f} s] {msg}")
 
     def timed(self, name: str, t_start: float) -> None:
         self.timings[name] = time.perf_counter() - t_start
@@ -342,8 +344,9 @@ class _Run:
 
     def save_fig(self, fig, name: str) -> str:
         path = self.out / name
+        # a tight box: no label or legend cut at the figure's edge
         with atomic_path(path, overwrite=self.overwrite) as tmp:
-            fig.savefig(tmp, format="png", dpi=100)
+            fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight", pad_inches=0.1)
         self.files.append(path)
         return name
 
@@ -426,7 +429,7 @@ def run_validation(
     *,
     quick: bool = False,
     overwrite: bool = False,
-    progress: Progress | None = None,
+    log: Callable[[str], None] | None = None,
     config: ValidationConfig | None = None,
 ) -> ValidationResult:
     """Run the validation experiments and write figures, tables and ``report.md``.
@@ -440,8 +443,8 @@ def run_validation(
         reproduces the paper's numbers of dots.
     overwrite : bool
         Replace existing report files.
-    progress : callable(str), optional
-        Receives one line per step (e.g. ``print``).
+    log : callable(str), optional
+        Receives one line per step (e.g. ``print``), as ``batch``'s ``log``.
     config : ValidationConfig, optional
         Explicit sizes (overrides ``quick``).
 
@@ -466,7 +469,7 @@ def run_validation(
                 " choose another folder"
             )
     out.mkdir(parents=True, exist_ok=True)
-    run = _Run(out, cfg, overwrite, progress)
+    run = _Run(out, cfg, overwrite, log)
     # One BLAS thread: the products here are small and threads only contend.
     with warnings.catch_warnings(), threadpool_limits(1):
         warnings.simplefilter("ignore", UserWarning)  # resolution notes go into the report
@@ -525,7 +528,8 @@ class _Figures:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
-        fig = Figure(figsize=figsize)
+        # constrained: axis labels and legends stay inside the saved figure
+        fig = Figure(figsize=figsize, layout="constrained")
         FigureCanvasAgg(fig)
         return fig
 
@@ -582,7 +586,7 @@ def _fine_sphere(run: _Run) -> _Fine:
     axes[1].set_title("smooth edges (Supp. 3B)")
     for ax in axes:
         ax.set_xlabel("level")
-        ax.set_ylabel("energy density")
+        ax.set_ylabel("energy density (fraction of total)")
         ax.legend(fontsize=7)
     name = run.save_fig(fig, "fig3a_sphere_dots.png")
     run.add_check(
@@ -619,7 +623,7 @@ def _check_area_fraction(run: _Run, fine: _Fine) -> None:
         )
     ax.set_xlim(0, min(cfg.fine_sphere_max_level, 4 * max(peaks) + 4))
     ax.set_xlabel("level")
-    ax.set_ylabel("energy density")
+    ax.set_ylabel("energy density (fraction of total)")
     ax.set_title(f"{n} dots, painted area fraction (Fig. 3B)")
     ax.legend(fontsize=7)
     name = run.save_fig(fig, "fig3b_area_fraction.png")
@@ -1025,7 +1029,7 @@ def _check_variants(run: _Run, fine: _Fine) -> None:
         ax.set_title(title)
         ax.set_xlabel("level")
         ax.legend(fontsize=7)
-    axes[0].set_ylabel("energy density")
+    axes[0].set_ylabel("energy density (fraction of total)")
     name = run.save_fig(fig, "supp6_variants.png")
     run.add_check(
         "5a",
@@ -1113,7 +1117,7 @@ def _check_noise(run: _Run, fine: _Fine) -> None:
     for ax in axes:
         ax.set_xlabel("level")
         ax.legend(fontsize=6) if ax is not axes[0] else None
-    axes[0].set_ylabel("energy density")
+    axes[0].set_ylabel("energy density (fraction of total)")
     name = run.save_fig(fig, "supp7_noise.png")
     run.add_check(
         "6a",
@@ -1188,7 +1192,7 @@ def _check_decimation(run: _Run) -> None:
             label=f"{f}x: {nv} vertices, r = {r:.3f} (levels 1-{sup})",
         )
     ax.set_xlabel("level")
-    ax.set_ylabel("energy density")
+    ax.set_ylabel("energy density (fraction of total)")
     ax.set_title("mesh decimation (Supp. 8A)")
     ax.legend(fontsize=7)
     name = run.save_fig(fig, "supp8a_decimation.png")

@@ -24,7 +24,7 @@ Every result of ``"dense"`` and of a fallback is verified like the slicing solve
 ``|X^T A X - I|`` at most 1e-8.  With ``method="auto"`` a numerical failure of the chosen
 solver (a residual, inertia or convergence check; not a dead worker process, not a cancel)
 is repaired by another: the dense solver up to :data:`DENSE_FALLBACK_MAX` vertices, else
-``"eigsh"``; an :class:`~napari_usignal3d.warning_types.EigensolverFallbackWarning` says so
+spectrum slicing once more in this thread and then ``"eigsh"``; an :class:`~napari_usignal3d.warning_types.EigensolverFallbackWarning` says so
 and ``info["fallback"]`` records what failed and what computed the result.
 
 Optional accelerator: with ``pymetis`` installed (``pip install pymetis``, MIT licence) the
@@ -282,7 +282,7 @@ def solve_eigenpairs(
         freed; a solve in this thread stops at its next Lanczos step -- and
         :class:`~napari_usignal3d.harmonics.eigen.SolveCancelled` is raised.  ``"eigsh"``
         checks it at every solve, ``"dense"`` only before and after its LAPACK call.
-    factorisation : {"auto", "pardiso", "superlu", "cholmod"}, optional
+    factorisation : {"auto", "pardiso", "superlu"}, optional
         The sparse ``LDL^T`` backend of ``"slicing"``
         (:mod:`~napari_usignal3d.harmonics.eigen.factorisation`).  ``None``:
         ``USIGNAL3D_FACTORISATION``, else ``"auto"``: MKL PARDISO where ``pypardiso`` is
