@@ -210,3 +210,26 @@ def test_a_tail_window_that_cannot_reach_its_pairs_cuts_anyway():
     assert max(wd.get("lanczos_vectors", 0) for wd in info["windows"]) < 600
     ref, _ = es.solve_eigenpairs(W, A, 121, method="eigsh", tol=1e-12)
     np.testing.assert_allclose(w[1:], ref[1:], rtol=1e-9)
+
+
+def test_an_eigsh_fallback_that_skips_a_degenerate_pair_is_refused(monkeypatch):
+    """ARPACK skips one pair of the l = 6 level of an icosphere (13-fold) and returns the first
+    of l = 7 instead, with residuals as small as any; the fallback's inertia count refuses
+    it, and a complete result passes."""
+    from napari_usignal3d.mesh.shapes import icosphere_arrays
+
+    v, f = icosphere_arrays(4)
+    W, A = laplacian_matrices(v, f, "cotan")
+    monkeypatch.setattr(solver, "DENSE_FALLBACK_MAX", 1000)  # slicing, slicing, eigsh
+
+    def fail(*args, **kwargs):
+        raise es.EigenSolverError("spectrum slicing did not converge near sigma = 1")
+
+    monkeypatch.setattr(solver, "slice_spectrum", fail)
+    with pytest.raises(es.EigenSolverError, match="eigsh: inertia check failed"):
+        es.solve_eigenpairs(W, A, 49)
+    info: dict = {}
+    with pytest.warns(EigensolverFallbackWarning, match="'eigsh' solver"):
+        es.solve_eigenpairs(W, A, 40, info=info)  # no pair skipped at this size
+    inertia = info["inertia"]
+    assert inertia["counted"] == inertia["found"] == 39  # below the top cluster (l = 6)

@@ -21,10 +21,12 @@
 
 Every result of ``"dense"`` and of a fallback is verified like the slicing solver's own
 (:mod:`.checks`): relative residuals ``||W x - lambda A x|| / lambda`` at most 1e-6,
-``|X^T A X - I|`` at most 1e-8.  With ``method="auto"`` a numerical failure of the chosen
-solver (a residual, inertia or convergence check; not a dead worker process, not a cancel)
-is repaired by another: the dense solver up to :data:`DENSE_FALLBACK_MAX` vertices, else
-spectrum slicing once more in this thread and then ``"eigsh"``; an :class:`~napari_usignal3d.warning_types.EigensolverFallbackWarning` says so
+``|X^T A X - I|`` at most 1e-8, and an ``"eigsh"`` fallback also by an inertia count under
+its top cluster (ARPACK can skip a pair of a degenerate level).  With ``method="auto"`` a
+numerical failure of the chosen solver (a residual, inertia or convergence check; not a dead
+worker process, not a cancel) is repaired by another: the dense solver up to
+:data:`DENSE_FALLBACK_MAX` vertices, else spectrum slicing once more in this thread and then
+``"eigsh"``; an :class:`~napari_usignal3d.warning_types.EigensolverFallbackWarning` says so
 and ``info["fallback"]`` records what failed and what computed the result.
 
 Optional accelerator: with ``pymetis`` installed (``pip install pymetis``, MIT licence) the
@@ -52,6 +54,7 @@ from threadpoolctl import threadpool_limits
 from napari_usignal3d import settings
 from napari_usignal3d.harmonics.eigen.checks import (
     MAX_RESIDUAL,
+    check_inertia,
     max_relative,
     rayleigh_residuals,
 )
@@ -61,6 +64,7 @@ from napari_usignal3d.harmonics.eigen.errors import (
     SolveCancelled,
     check_cancel,
 )
+from napari_usignal3d.harmonics.eigen.factorisation import ShiftFactor
 from napari_usignal3d.harmonics.eigen.ordering import fill_reducing_order
 from napari_usignal3d.harmonics.eigen.slicing import slice_spectrum
 from napari_usignal3d.harmonics.eigen.vectors import normalise_columns
@@ -185,6 +189,29 @@ def _verify(W, A, w: np.ndarray, x: np.ndarray, what: str, diag: dict) -> np.nda
             f" {orth:.2g} (limits {MAX_RESIDUAL:g}, {MAX_ORTHOGONALITY:g})"
         )
     return np.where(lam < 0, 0.0, lam)
+
+
+def _check_complete(W, A, w: np.ndarray, diag: dict) -> None:
+    """Sylvester's inertia count below the top cluster of ``w`` (sorted) must equal the pairs
+    found there: ARPACK can skip one pair of a (near-)degenerate level and return the next
+    one instead, with residuals as small as any (the lowest 49 pairs of an icosphere).  The
+    shift lies in the gap under the top cluster (within 1e-6 relative of ``w[-1]``), where
+    no exact multiplicity can straddle it.
+
+    Raises
+    ------
+    EigenSolverError
+        When the count differs.
+    """
+    c = int(np.searchsorted(w, w[-1] - 1e-6 * abs(w[-1])))
+    if c == 0 or not sp.issparse(A):
+        return
+    m = np.asarray(A.diagonal(), dtype=np.float64)
+    perm, _ = fill_reducing_order(W)
+    fac = ShiftFactor(sp.csr_matrix(W)[perm][:, perm].tocsc(), m[perm], 0.5 * (w[c - 1] + w[c]))
+    found = int(np.count_nonzero(w < fac.sigma))
+    diag["inertia"] = {"sigma": fac.sigma, "counted": fac.n_below, "found": found}
+    check_inertia(fac.n_below, found, f"inertia check failed at sigma = {fac.sigma:.6g}")
 
 
 def _stop_hook(cancel: CancelHook | None) -> Callable[[], bool] | None:
@@ -409,6 +436,8 @@ class _Run:
         )
         if method == "dense" or verify:
             w, x = _finish(_verify(W, A, w, x, method, diag), x, A, normalised=True)
+        if method == "eigsh" and verify:
+            _check_complete(W, A, w, diag)
         return w, x
 
 
