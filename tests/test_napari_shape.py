@@ -113,7 +113,7 @@ def test_time_lapse_and_errors(make_napari_viewer, wait_task, notifications):
     v0, v1, _, _ = table[1]
     np.testing.assert_array_equal(b[v0:v1], us.detect_blebs(frames[1]).signal("membership"))
     assert np.isnan(b[: table[0][1]]).all()  # frame 0 not computed
-    assert set(L.bleb_rows(lay)) == {1}
+    assert set(L.bleb_rows(lay)) == {(1, -1)}  # (time point, object: none)
     out = v.layers["movie bleb outlines"]
     assert out.data.shape[1:] == (2, 4) and np.all(out.data[:, 0, 0] == 1.0)
     # nothing ticked: a message that says what to do

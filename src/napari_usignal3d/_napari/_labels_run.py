@@ -303,7 +303,7 @@ def objects_layer(
     if t is not None:
         meta["time_point"] = int(t)
     kw = {}
-    clim = _common_limits([r.intensities[channel] for r in items.values()])
+    clim = common_limits([r.intensities[channel] for r in items.values()])
     if clim is not None:
         kw["contrast_limits"] = clim
     layer = Surface(
@@ -332,7 +332,7 @@ def objects_layer(
     return layer
 
 
-def _common_limits(values: list[np.ndarray]) -> tuple[float, float] | None:
+def common_limits(values: list[np.ndarray]) -> tuple[float, float] | None:
     """One colour range for every object, so that their colours compare."""
     finite = [v[np.isfinite(v)] for v in values if np.size(v)]
     finite = [v for v in finite if v.size]

@@ -187,7 +187,7 @@ class ReconstructWidget(PluginWidget):
 
     def _objects_layer(self, surf, signal: str, out):
         """A layer of the reconstructed objects (each object's rows of the reconstruction)."""
-        from napari_usignal3d._napari._labels_run import _common_limits
+        from napari_usignal3d._napari._labels_run import common_limits
 
         meshes = {fr.label: fr.mesh for fr, *_ in out}
         v, f, table, labs = L.stack_objects(meshes)
@@ -198,7 +198,7 @@ class ReconstructWidget(PluginWidget):
             colormap=surf.colormap.name,
             metadata={"objects": table, "labels_layer": L.state(surf).get("labels_layer")},
         )
-        lim = _common_limits([rec for *_, rec, _ in out])
+        lim = common_limits([rec for *_, rec, _ in out])
         if lim is not None:
             kw["contrast_limits"] = lim
         return self.viewer.add_surface(data, scale=surf.scale, translate=surf.translate, **kw)

@@ -194,8 +194,8 @@ def save_analysis(viewer, folder: str | os.PathLike, *, overwrite: bool = False)
     ValueError
         If no layer holds a result yet.
     """
-    from napari_usignal3d import __version__
     from napari_usignal3d._napari._results_widget import HIDDEN, table_rows
+    from napari_usignal3d._version import __version__
     from napari_usignal3d.atomic_files import OutputExistsError, atomic_path
 
     folder = Path(folder)
