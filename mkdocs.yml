@@ -83,6 +83,8 @@ nav:
   - Tutorials: tutorials
   - Command line: cli.md
   - Topics:
+      - Many cells in one image: many-cells.md
+      - Meshes from other tools: mesh-files.md
       - Batches on a cluster: cluster.md
       - Shape signals: shape-signals.md
       - TIFF layouts and units: tiff-layouts.md
@@ -93,8 +95,6 @@ nav:
       - Input checks and limits: input-checks.md
       - Growing a basis, and its memory: basis-growth-and-memory.md
       - "napari: a whole analysis in one window": napari-workflow.md
-      # phase 2: the pages being written alongside (add each as it lands; strict mode fails
-      # on a page left out of this list)
   - For users of u-signal3D (MATLAB): matlab-users.md
   - How it works: how-it-works.md
   - Performance: performance.md

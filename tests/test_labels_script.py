@@ -1,4 +1,4 @@
-"""The README's labels example, saved as a script file and run as one: no ``__main__`` guard
+"""The labels example of the docs, saved as a script file and run as one: no ``__main__`` guard
 needed (worker processes never re-run the script; no Dask nanny is started)."""
 
 from __future__ import annotations
@@ -14,25 +14,25 @@ import pytest
 
 import napari_usignal3d as us
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "many-cells.md"
 SRC = str(Path(us.__file__).resolve().parents[1])
 
 
 def _labels_example() -> str:
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), re.S)
+    blocks = re.findall(r"```python\n(.*?)```", PAGE.read_text(encoding="utf-8"), re.S)
     (block,) = [b for b in blocks if "us.analyze_labels(" in b]
     return block
 
 
 @pytest.mark.timeout(300)
-def test_the_readme_labels_example_runs_as_an_unguarded_script(tmp_path):
+def test_the_labels_example_of_the_docs_runs_as_an_unguarded_script(tmp_path):
     """As a user saves it (``python field.py``), with the workers spawned: what macOS and
     Windows do, and the case that re-ran the file in every Dask nanny (Linux forks them)."""
     code = _labels_example()
     assert "import napari_usignal3d as us" in code  # it runs pasted into a fresh file
     assert "__main__" not in code
     # a lower level keeps the test short; objects, workers and the start of the workers are
-    # the README's (level 8 is enough work for spawned workers to be worth starting)
+    # the page's (level 8 is enough work for spawned workers to be worth starting)
     code = code.replace("max_level=15", "max_level=8")
     marker = tmp_path / "runs.txt"
     script = tmp_path / "field.py"
