@@ -39,16 +39,23 @@ reporter = reporter.astype(np.float32)
 # two touching nuclei stay two), measures the reporter and computes its spectrum. Nuclei
 # cut by the image border are marked in the `touches_border` column (or left out with
 # `exclude_border=True`). `workers=` runs the nuclei in parallel processes; one worker keeps
-# this page simple.
-res = us.analyze_labels(
-    reporter,
-    labels,
-    voxel_size_um=voxel_um,
-    channel_names=["reporter"],
-    max_level=8,
-    workers=1,
-)
+# this page simple. What deserves a look comes as warnings (one per kind, naming the
+# labels); here we collect them to print their messages.
+import warnings
+
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    res = us.analyze_labels(
+        reporter,
+        labels,
+        voxel_size_um=voxel_um,
+        channel_names=["reporter"],
+        max_level=8,
+        workers=1,
+    )
 print(f"{len(res)} nuclei analysed, {len(res.skipped)} left out")
+for w in caught:
+    print(f"{type(w.message).__name__}: {w.message}")
 
 # %%
 # One row per nucleus: its size, whether it touches the border, the level its mesh
