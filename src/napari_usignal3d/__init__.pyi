@@ -34,6 +34,7 @@ from .imaging.intensity import (
     measure_intensity_result,
 )
 from .imaging.io import ImageData, image_layout, read_image
+from .imaging.mesh_mask import mask_from_mesh
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .mapping.orbifold import (
@@ -110,6 +111,7 @@ __all__ = [
     "bleach_correction",
     "BleachCorrection",
     "label_cells",
+    "mask_from_mesh",
     "read_image",
     "image_layout",
     "refine_mesh",

@@ -12,6 +12,8 @@ import os
 import time
 from collections.abc import Sequence
 
+import numpy as np
+
 from napari_usignal3d.imaging.intensity import IntensityOptions
 from napari_usignal3d.imaging.io import ImageData, channel_stack, read_image
 from napari_usignal3d.imaging.surface import surface_from_image
@@ -51,6 +53,8 @@ def analyze_image(
     refine_for_max_level: bool = False,
     cache=None,
     progress: Progress | None = None,
+    surface: Mesh | str | os.PathLike | None = None,
+    surface_units: str = "auto",
     **surface_options,
 ) -> ImageAnalysis:
     """Image -> surface -> per-vertex intensities -> basis -> spectrum, in one call.
@@ -99,6 +103,15 @@ def analyze_image(
     progress : callable(done, total, stage), optional
         Called with the stage (``"surface"``, ``"intensity"``, ``"basis"``, ``"spectrum"``)
         and how far it is (``done`` of ``total``: channels, levels).
+    surface : Mesh or path, optional
+        A surface made elsewhere for this image (an Imaris or u-signal3D Collada export, a
+        u-shape3D ``.mat``, any file :func:`napari_usignal3d.load_mesh` reads): the image is
+        then not segmented, and the voxels inside the surface are the cell mask
+        (:func:`napari_usignal3d.mask_from_mesh`). The original tool's ``readDaeFile`` mode.
+    surface_units : {"auto", "um", "px"}
+        The units of a ``surface`` file's coordinates: ``"px"`` (pixels of this image,
+        scaled by its voxel size), ``"um"``, or ``"auto"`` (default): pixels for ``.dae`` and
+        ``.mat`` files (as u-signal3D and u-shape3D write them), micrometres otherwise.
     **surface_options
         Arguments of :func:`surface_from_image`: the parameter objects (``deconvolution=``,
         ``segmentation=``, ``meshing=``), their fields as keywords (``mode``, ``threshold``,
@@ -144,14 +157,22 @@ def analyze_image(
         data, bleach = bleach_corrected(image, data, chans, time_point or 0, bleach_correction)
 
     report(0, 1, "surface")
-    surf = surface_from_image(data[seg_c], voxel_size_um=vox, **surface_options)
-    mesh, sinfo = surf.mesh, surf.info
+    if surface is not None:
+        if surface_options:
+            raise ValueError(
+                f"surface= replaces the segmentation: drop {sorted(surface_options)}, or drop"
+                " surface= to segment the image"
+            )
+        mesh, mask, sinfo = given_surface(surface, data[seg_c].shape, vox, surface_units)
+    else:
+        surf = surface_from_image(data[seg_c], voxel_size_um=vox, **surface_options)
+        mesh, mask, sinfo = surf.mesh, surf.mask, surf.info
     report(1, 1, "surface")
     if refine_for_max_level:
         mesh = _refined_for(mesh, max_level, sinfo)
     t = time.perf_counter()
     report(0, len(chans), "intensity")
-    measured = measure_on_surface(data, dict(zip(names, chans)), mesh, surf.mask, vox, intensity)
+    measured = measure_on_surface(data, dict(zip(names, chans)), mesh, mask, vox, intensity)
     report(len(chans), len(chans), "intensity")
     seconds = dict(sinfo.pop("seconds", {}))
     seconds["intensity"] = time.perf_counter() - t
@@ -190,7 +211,47 @@ def analyze_image(
         "resolved_level": min(basis.resolution.resolved_level, int(max_level)),
     }
     intensities = {name: r.values for name, r in measured.items()}
-    return ImageAnalysis(mesh, surf.mask, intensities, basis, spectra, params, info)
+    if surface is not None:
+        params["surface_file"] = sinfo["file"]
+        params["surface_units"] = sinfo["units"]
+    return ImageAnalysis(mesh, mask, intensities, basis, spectra, params, info)
+
+
+SURFACE_UNITS = ("auto", "um", "px")
+
+
+def given_surface(
+    surface: Mesh | str | os.PathLike, shape: tuple[int, ...], vox, units: str = "auto"
+) -> tuple[Mesh, np.ndarray, dict]:
+    """A surface made elsewhere, on the grid of an image of ``shape``: the mesh (micrometres),
+    the voxels it encloses, and a record of where it came from."""
+    from napari_usignal3d.imaging.mesh_mask import mask_from_mesh
+    from napari_usignal3d.mesh.io import load_mesh
+
+    if units not in SURFACE_UNITS:
+        raise ValueError(f"surface_units must be one of {SURFACE_UNITS}, got {units!r}")
+    t = time.perf_counter()
+    file = None
+    if isinstance(surface, Mesh):
+        mesh, units = surface, "um"
+    else:
+        file = os.fspath(surface)
+        ext = os.path.splitext(file)[1].lower()
+        if units == "auto":
+            units = "px" if ext in (".dae", ".mat") else "um"
+        if units == "px" and ext not in (".dae", ".mat"):
+            mesh = load_mesh(file)
+            mesh = Mesh(mesh.vertices * np.asarray(vox), mesh.faces, mesh.values, validate="none")
+        else:
+            mesh = load_mesh(file, voxel_size_um=vox if units == "px" else None)
+    mask = mask_from_mesh(mesh, shape, vox)
+    info = {
+        "file": file,
+        "units": units,
+        "mask_voxels": int(np.count_nonzero(mask)),
+        "seconds": {"surface": time.perf_counter() - t},
+    }
+    return mesh, mask, info
 
 
 def _refined_for(mesh: Mesh, max_level: int, sinfo: dict) -> Mesh:
