@@ -1,5 +1,17 @@
-"""Safe file output: atomic writes that never clobber a user's file unless asked, and the
-checksums with which finished outputs are verified before they are trusted."""
+"""Safe file output: atomic writes that never clobber a user's file unless asked, CSV tables
+that a spreadsheet opens as text, and the checksums with which finished outputs are verified
+before they are trusted.
+
+Every CSV the package writes goes through :func:`write_csv`: a text cell that a spreadsheet
+would run as a formula (it starts with ``=``, ``+``, ``-``, ``@``, a tab or a carriage return)
+gets a leading ``'``, as OWASP advises against CSV injection [1]_, and a text cell with a
+carriage return is quoted so that it stays one cell.  :func:`plain_text` undoes the escape
+(:func:`napari_usignal3d.read_results` does); Parquet and JSON files keep the text as it is.
+
+References
+----------
+.. [1] OWASP Foundation. CSV Injection. https://owasp.org/www-community/attacks/CSV_Injection
+"""
 
 from __future__ import annotations
 
@@ -17,6 +29,10 @@ import numpy as np
 
 __all__ = [
     "atomic_path",
+    "make_folder",
+    "write_csv",
+    "spreadsheet_text",
+    "plain_text",
     "OutputExistsError",
     "OutputWriteError",
     "json_default",
@@ -120,6 +136,81 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def make_folder(path: str | os.PathLike) -> Path:
+    """Create a folder (and its parents) for outputs; an error names the folder and says
+    what is wrong (:class:`OutputWriteError`: read-only, full disk) instead of ``[Errno 13]``."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        err = _write_error(exc, path / ".", None)
+        if err is None:
+            raise
+        raise err from exc
+    return path
+
+
+# -- CSV tables that a spreadsheet opens as text ----------------------------------------------
+#: what makes a spreadsheet read a text cell as a formula (OWASP), and the escape itself
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r", "'")
+
+
+def spreadsheet_text(value):
+    """``value`` with a leading ``'`` when a spreadsheet would read it as a formula (it starts
+    with ``=``, ``+``, ``-``, ``@``, a tab or a carriage return) or when it starts with ``'``
+    itself (so that :func:`plain_text` gives every text back); anything but text unchanged."""
+    if isinstance(value, str) and value.startswith(_FORMULA_START):
+        return "'" + value
+    return value
+
+
+def plain_text(value):
+    """The text :func:`spreadsheet_text` escaped (its leading ``'`` removed)."""
+    if isinstance(value, str) and len(value) > 1 and value[0] == "'":
+        if value[1:].startswith(_FORMULA_START):
+            return value[1:]
+    return value
+
+
+def _text_columns(frame) -> list:
+    import pandas as pd
+
+    return [
+        c
+        for c in frame.columns
+        if frame[c].dtype == object or pd.api.types.is_string_dtype(frame[c].dtype)
+    ]
+
+
+def write_csv(frame, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Write a DataFrame as CSV (no index), atomically, with spreadsheet-safe text cells.
+
+    Text cells and column names go through :func:`spreadsheet_text`; when any holds a
+    carriage return, every text cell is quoted (``csv.QUOTE_NONNUMERIC``: a bare CR would
+    end the row for most readers).  Rows end with ``\\n`` on every platform.
+
+    Raises
+    ------
+    OutputExistsError
+        If ``path`` exists and ``overwrite`` is False.
+    OutputWriteError
+        When it cannot be written (full disk, read-only folder).
+    """
+    import csv
+
+    out = frame.copy(deep=False)  # copy-on-write: the caller's frame stays as it is
+    has_cr = False
+    for c in _text_columns(out):
+        out[c] = out[c].map(spreadsheet_text, na_action="ignore")
+        has_cr = has_cr or bool(out[c].map(lambda v: isinstance(v, str) and "\r" in v).any())
+    out.columns = [spreadsheet_text(str(c)) for c in out.columns]
+    has_cr = has_cr or any("\r" in c for c in out.columns)
+    quoting = csv.QUOTE_NONNUMERIC if has_cr else csv.QUOTE_MINIMAL
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        out.to_csv(tmp, index=False, quoting=quoting, lineterminator="\n")
+    return Path(path)
 
 
 def json_default(o):

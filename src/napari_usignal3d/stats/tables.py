@@ -31,6 +31,8 @@ __all__ = [
     "spectra_matrix",
     "curve_summaries",
     "read_results",
+    "read_table",
+    "label_ids",
     "has_parquet",
 ]
 
@@ -243,15 +245,14 @@ def read_results(path: str | os.PathLike):
 
     p = Path(path)
     if p.is_file():  # a spectra table given directly
-        spectra = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
-        return _typed(spectra), None
+        return read_table(p), None
     tables = {}
     for name in ("spectra", "summary"):
         pq, csv = p / f"{name}.parquet", p / f"{name}.csv"
         if pq.exists() and has_parquet():
-            tables[name] = _typed(pd.read_parquet(pq))
+            tables[name] = read_table(pq)
         elif csv.exists():
-            tables[name] = _typed(pd.read_csv(csv))
+            tables[name] = read_table(csv)
         else:
             tables[name] = None
     if tables["spectra"] is None:
@@ -262,6 +263,79 @@ def read_results(path: str | os.PathLike):
     return tables["spectra"], tables["summary"]
 
 
+def read_table(path: str | os.PathLike) -> pd.DataFrame:
+    """One table this package wrote (Parquet, or CSV), with its identifiers as written.
+
+    A CSV's text cells and column names lose the ``'`` that kept a spreadsheet from reading
+    them as formulas (:func:`~napari_usignal3d.atomic_files.write_csv`); ``label`` is read as
+    exact integers (``UInt64``: ids up to 2**64 - 1 stay exact), ``cell``, ``condition`` and
+    ``signal`` as text.
+    """
+    import pandas as pd
+
+    from napari_usignal3d.atomic_files import plain_text
+
+    p = Path(path)
+    if p.suffix == ".parquet":
+        return _typed(pd.read_parquet(p))
+    text = {c: str for c in ("cell", "condition", "signal", "channel", "file")}
+    df = pd.read_csv(p, dtype={**text, "label": str}, keep_default_na=False, na_values=[""])
+    df.columns = [plain_text(c) for c in df.columns]
+    for c in df.columns:
+        if df[c].dtype == object or pd.api.types.is_string_dtype(df[c].dtype):
+            df[c] = df[c].map(plain_text, na_action="ignore")
+    return _typed(df)
+
+
+def label_ids(values) -> pd.api.extensions.ExtensionArray:
+    """Label ids as exact, nullable unsigned 64-bit integers (pandas ``UInt64``).
+
+    Accepts integers (numpy or Python, up to 2**64 - 1), their text, None/NaN (no label) and
+    the whole-number floats that tables of earlier versions hold (exact below 2**53).
+
+    Raises
+    ------
+    ValueError
+        For a negative, fractional or non-numeric label.
+    """
+    import pandas as pd
+
+    series = pd.Series(values, copy=False)
+    if pd.api.types.is_integer_dtype(series.dtype) and not pd.api.types.is_bool_dtype(
+        series.dtype
+    ):
+        low = series.min()  # NA for an empty or all-NA column
+        if not pd.isna(low) and low < 0:
+            raise ValueError(f"label {low} is outside 0 .. 2**64 - 1")
+        return pd.array(series.to_numpy(dtype=object, na_value=None), dtype="UInt64")
+    exact = {v: _label_id(v) for v in series.dropna().unique()}  # each distinct value once
+    return pd.array(
+        [None if pd.isna(v) else exact[v] for v in series.to_numpy(dtype=object)],
+        dtype="UInt64",
+    )
+
+
+def _label_id(v) -> int:
+    """One label id as an exact int (see :func:`label_ids`)."""
+    if isinstance(v, str):
+        try:
+            k = int(v.strip())
+        except ValueError:
+            f = float(v)  # a ValueError for text that is no number
+            if not (np.isfinite(f) and f == int(f)):
+                raise ValueError(f"label {v!r} is not a whole number") from None
+            k = int(f)
+    elif isinstance(v, (float, np.floating)):
+        if not (np.isfinite(v) and v == int(v)):
+            raise ValueError(f"label {v!r} is not a whole number")
+        k = int(v)
+    else:
+        k = int(v)
+    if not 0 <= k < 2**64:
+        raise ValueError(f"label {k} is outside 0 .. 2**64 - 1")
+    return k
+
+
 def _typed(df):
     """Identifier columns as strings, ``label`` as nullable integers."""
     df = with_signal_column(df)  # tables of earlier versions call it "channel"
@@ -269,5 +343,5 @@ def _typed(df):
         if c in df.columns:
             df[c] = df[c].astype(str)
     if "label" in df.columns:
-        df["label"] = df["label"].astype("Int64")
+        df["label"] = label_ids(df["label"])
     return df

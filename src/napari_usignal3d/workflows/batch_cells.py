@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d._version import __version__
-from napari_usignal3d.atomic_files import atomic_path, write_json
+from napari_usignal3d.atomic_files import make_folder, write_csv, write_json
 from napari_usignal3d.mesh.ushape3d import USHAPE3D_EXTENSION
 from napari_usignal3d.workflows.batch_tasks import (
     BatchParams,
@@ -304,8 +304,7 @@ def _run_cell(
     from napari_usignal3d.mesh.io import save_mesh
     from napari_usignal3d.warning_types import warning_code
 
-    folder = task.folder(output_dir)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = make_folder(task.folder(output_dir))
     clear_cell_folder(folder)
     # hashed before reading: if the file changes meanwhile, the next run sees the difference
     fingerprint = fingerprint or task_fingerprint(task)
@@ -365,6 +364,7 @@ def _run_cell(
         "area_um2": float(mesh.area),
         "volume_um3": float(mesh.volume),
         "touches_border": bool(info.get("surface", {}).get("touches_border")),
+        **({"pieces": info["pieces"]} if "pieces" in info else {}),
         "quality": surface_quality(mesh, info.get("surface") or {}),
         "channels": summaries,
         **shape_info,
@@ -399,13 +399,8 @@ def _add_shape_signals(task: CellTask, params: BatchParams, mesh, signals: dict,
         signals[name] = values
     if blebs is None:
         return [], {}
-    with atomic_path(folder / "blebs.csv", overwrite=True) as tmp:
-        blebs.table.to_csv(tmp, index=False)
+    write_csv(blebs.table, folder / "blebs.csv", overwrite=True)
     return ["blebs.csv"], {"shape": {"n_blebs": blebs.n_blebs, "blebs_file": "blebs.csv"}}
-
-
-# warnings about this run's environment (cache, missing packages), not about a cell's data: not
-# in the tables' ``warnings`` column (a recomputed cell's row stays the same), but reported
 
 
 # warnings about this run's environment (cache, missing packages), not about a cell's data: not
@@ -418,6 +413,7 @@ def _write_spectrum(folder: Path, fname: str, task: CellTask, basis, ch, values)
     import pandas as pd
 
     from napari_usignal3d.harmonics.spectra import spectrum
+    from napari_usignal3d.stats.tables import label_ids
 
     spec = spectrum(basis, np.asarray(values, float), name=str(ch))
     df = spec.to_frame().drop(columns=["signal"], errors="ignore")
@@ -426,11 +422,10 @@ def _write_spectrum(folder: Path, fname: str, task: CellTask, basis, ch, values)
             "cell": task.cell,
             "condition": task.condition,
             "time": task.time,
-            "label": pd.array([task.label] * len(df), dtype="Int64"),
+            "label": label_ids([task.label] * len(df)),
             "signal": str(ch),
         },
         index=df.index,
     )
-    with atomic_path(folder / fname, overwrite=True) as tmp:
-        pd.concat([ident, df], axis=1).to_csv(tmp, index=False)
+    write_csv(pd.concat([ident, df], axis=1), folder / fname, overwrite=True)
     return {**spec.summary(), "spectrum_file": fname}

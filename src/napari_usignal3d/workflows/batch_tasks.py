@@ -18,6 +18,7 @@ import json
 import os
 import re
 import sys
+import unicodedata
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -341,6 +342,12 @@ def collect_inputs(inputs) -> list[Path]:
 
 
 def _read_conditions(conditions) -> tuple[list[dict], Path]:
+    """The rows of a conditions table (``file`` and, where given, ``condition``, ``cell``,
+    ``time`` and ``where``: the line or row, for messages), every entry checked.
+
+    A CSV is read as text (a ``cell`` column of numbers with a blank stays ``"1"``, not
+    ``"1.0"``; ``NA`` is a name); a blank entry takes the default.
+    """
     import pandas as pd
 
     if isinstance(conditions, pd.DataFrame):
@@ -350,11 +357,11 @@ def _read_conditions(conditions) -> tuple[list[dict], Path]:
         if not path.exists():
             raise ValueError(f"conditions table {path} does not exist")
         try:
-            df = pd.read_csv(path)
+            df = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
         except Exception as exc:
             raise ValueError(f"{path}: cannot read the conditions table as CSV ({exc})") from exc
         base = path.parent
-    cols = {c.lower().strip(): c for c in df.columns}
+    cols = {str(c).lower().strip(): c for c in df.columns}
     if "file" not in cols:
         raise ValueError(
             "the conditions table needs a 'file' column (and 'condition', optionally 'cell',"
@@ -363,27 +370,75 @@ def _read_conditions(conditions) -> tuple[list[dict], Path]:
     rows = []
     from_csv = not isinstance(conditions, pd.DataFrame)
     for n, (_, r) in enumerate(df.iterrows()):
-        rec: dict = {"file": str(r[cols["file"]])}
+        where = f"{conditions}, line {n + 2}" if from_csv else f"conditions table, row {n}"
+        if pd.isna(r[cols["file"]]) or not str(r[cols["file"]]).strip():
+            raise ValueError(f"{where}: the file entry is blank; every row names one input file")
+        rec: dict = {"file": str(r[cols["file"]]), "where": where}
         for k in ("condition", "cell", "time"):
             if k in cols and not pd.isna(r[cols[k]]):
                 rec[k] = r[cols[k]]
+        at = f"{where} ({rec['file']})"
+        for k in ("condition", "cell"):
+            if k in rec:
+                rec[k] = check_id(_table_text(rec[k]), k, at)
         if "time" in rec:
-            where = f"{conditions}, line {n + 2}" if from_csv else f"conditions table, row {n}"
-            rec["time"] = _time_point(rec["time"], f"{where} ({rec['file']})")
+            rec["time"] = _time_point(rec["time"], at)
         rows.append(rec)
     return rows, base
 
 
-def _time_point(value, where: str) -> int:
-    """A conditions table's ``time`` entry as a whole number >= 0, or a clear error."""
-    try:
-        t = float(str(value).strip())
-    except ValueError:
-        t = float("nan")
-    if not (np.isfinite(t) and t == int(t) and t >= 0):
+def _table_text(value) -> str:
+    """An id from a table as text: a whole-number float (a DataFrame column of numbers with a
+    blank is float) without its ``.0``."""
+    if isinstance(value, (float, np.floating)) and np.isfinite(value) and value == int(value):
+        return str(int(value))
+    return str(value)
+
+
+def check_id(value: str, what: str, where: str) -> str:
+    """A cell or condition id that every output can hold: refuses control characters (a
+    line break, a tab, NUL) and text that is not valid Unicode, naming ``where``."""
+    bad = next((ch for ch in value if unicodedata.category(ch) == "Cc"), None)
+    if bad is not None:
         raise ValueError(
-            f"{where}: time must be a whole number >= 0 (the index of the time point),"
-            f" got {value!r}"
+            f"{where}: the {what} id {value!r} holds the control character {bad!r}; ids are"
+            " text without line breaks, tabs or other control characters: correct the table"
+        )
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError(
+            f"{where}: the {what} id {value!r} is not valid Unicode text (bytes of another"
+            " encoding); correct the table"
+        ) from None
+    if not value.strip():
+        raise ValueError(f"{where}: the {what} id is blank")
+    return value
+
+
+#: the largest time point a table may give (the tables hold times as 64-bit integers)
+MAX_TIME = 10**18
+
+
+def _time_point(value, where: str) -> int:
+    """A conditions table's ``time`` entry as a whole number from 0 to :data:`MAX_TIME`, or a
+    clear error."""
+    text = str(value).strip()
+    try:
+        t: float | int = int(text)
+    except ValueError:
+        try:
+            t = float(text)
+        except ValueError:
+            t = float("nan")
+        if not (np.isfinite(t) and t == int(t)):
+            t = -1
+        else:
+            t = int(t)
+    if not 0 <= t <= MAX_TIME:
+        raise ValueError(
+            f"{where}: time must be a whole number from 0 to 10^18 (the index of the time"
+            f" point), got {value!r}"
         )
     return int(t)
 
@@ -466,6 +521,7 @@ def plan_tasks(
             cell = str(rec.get("cell", cell))
             if "time" in rec:
                 t = int(rec["time"])
+        _check_encodable(p, cell, condition)
         nt = n_times(p) if kind == "image" else None
         if nt is None:
             tasks.append(CellTask(str(p), kind, cell, condition, t or 0, None))
@@ -480,20 +536,55 @@ def plan_tasks(
     return tasks
 
 
+def _check_encodable(path: Path, cell: str, condition: str) -> None:
+    """Refuse ids (from file and folder names) that no table can hold: names in bytes of
+    another encoding than the file system's (Parquet and CSV hold Unicode text)."""
+    for what, value in (("cell", cell), ("condition", condition)):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            raise ValueError(
+                f"{path}: its {what} id {value!r} (from the file or folder name) is not valid"
+                " Unicode text (bytes of another encoding); rename it, or give its ids in a"
+                " conditions table (--conditions)"
+            ) from None
+
+
 def _conditions_index(conditions) -> tuple[dict, dict, list[Path]]:
-    """The conditions table by resolved path and by file name, and the files it lists."""
+    """The conditions table by resolved path and by file name, and the files it lists.
+
+    Raises
+    ------
+    ValueError
+        For a file listed twice (one file is one cell: naming both rows).
+    """
     rows, base = _read_conditions(conditions)
     table: dict[str, dict] = {}
     by_name: dict[str, list] = {}
     for rec in rows:
         p = Path(rec["file"])
         p = p if p.is_absolute() else base / p
-        table[str(p.resolve())] = rec
+        key = str(p.resolve())
+        if key in table:
+            first = table[key]
+            raise ValueError(
+                f"{first['where']} and {rec['where'].split(', ')[-1]} both list {p}"
+                f" ({_row_text(first)}; {_row_text(rec)}): a file is analysed once, as one"
+                " cell; list it once (copy the file to analyse it under another condition)"
+            )
+        table[key] = rec
         by_name.setdefault(p.name, []).append(rec)
     files = [
         Path(rec["file"]) if Path(rec["file"]).is_absolute() else base / rec["file"] for rec in rows
     ]
     return table, by_name, files
+
+
+def _row_text(rec: dict) -> str:
+    """``condition 'ctrl', cell 'c1', time 1`` of a conditions row (what it gives)."""
+    parts = [f"{k} {rec[k]!r}" for k in ("condition", "cell") if k in rec]
+    parts += [f"time {rec['time']}"] if "time" in rec else []
+    return ", ".join(parts) or "no condition"
 
 
 def _check_unique(tasks: list[CellTask]) -> None:
