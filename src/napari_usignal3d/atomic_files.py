@@ -30,6 +30,7 @@ import numpy as np
 __all__ = [
     "atomic_path",
     "make_folder",
+    "write_error",
     "write_csv",
     "spreadsheet_text",
     "plain_text",
@@ -136,6 +137,12 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def write_error(exc: OSError, path: str | os.PathLike) -> OutputWriteError | None:
+    """The :class:`OutputWriteError` (naming ``path``, saying what is wrong) for an OSError
+    raised while writing ``path``; None when ``exc`` is about something else."""
+    return _write_error(exc, Path(path), None)
 
 
 def make_folder(path: str | os.PathLike) -> Path:

@@ -821,6 +821,13 @@ def _add_label_options(p) -> None:
         action="store_true",
         help="leave out labels that touch the image border (listed in OUTPUT/skipped.csv)",
     )
+    g.add_argument(
+        "--pieces",
+        choices=["largest", "skip"],
+        help="a label made of separate pieces: analyse its largest piece, with a warning and"
+        " the summary's n_pieces and largest_piece_fraction (largest, default), or leave it"
+        " out (skip; listed in OUTPUT/skipped.csv)",
+    )
 
 
 def _label_options(args) -> dict:
@@ -828,8 +835,10 @@ def _label_options(args) -> dict:
     if args.labels is not None and args.labels_channel is not None:
         raise CLIError("--labels and --labels-channel exclude each other; give one")
     if args.labels is None and args.labels_channel is None:
-        if args.min_voxels is not None or args.exclude_border:
-            raise CLIError("--min-voxels and --exclude-border need --labels or --labels-channel")
+        if args.min_voxels is not None or args.exclude_border or args.pieces is not None:
+            raise CLIError(
+                "--min-voxels, --exclude-border and --pieces need --labels or --labels-channel"
+            )
         if args.labels_axes is not None:
             raise CLIError("--labels-axes needs --labels")
         return {}
@@ -838,6 +847,7 @@ def _label_options(args) -> dict:
         "labels_channel": args.labels_channel,
         "min_voxels": 64 if args.min_voxels is None else args.min_voxels,
         "exclude_border": args.exclude_border,
+        "pieces": args.pieces or "largest",
     }
 
 

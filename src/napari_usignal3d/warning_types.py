@@ -19,6 +19,7 @@ __all__ = [
     "ConstantSignalWarning",
     "SignalRangeWarning",
     "BorderContactWarning",
+    "LabelPiecesWarning",
     "TopologyWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
@@ -66,6 +67,12 @@ class BorderContactWarning(USignal3DWarning):
     """The segmented cell touches the image border: the surface there is the border's."""
 
     code = "border"
+
+
+class LabelPiecesWarning(USignal3DWarning):
+    """A label is made of separate pieces: only its largest piece is analysed."""
+
+    code = "label_pieces"
 
 
 class TopologyWarning(USignal3DWarning):
@@ -152,6 +159,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     ConstantSignalWarning,
     SignalRangeWarning,
     BorderContactWarning,
+    LabelPiecesWarning,
     TopologyWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,

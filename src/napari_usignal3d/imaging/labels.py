@@ -4,7 +4,11 @@ A label image names many cells or nuclei at once: 0 is background, each other va
 object.  :func:`check_labels` turns an array into a checked integer (Z, Y, X) label image (or
 says what is wrong with it), :func:`read_labels` reads one from a TIFF, and
 :func:`label_objects` lists its objects (:class:`LabelObject`: label, voxel count, bounding
-box, image faces it touches) in one pass over the image.
+box, image faces it touches, connected pieces) in one pass over the image.  A label made of
+separate pieces (two blobs given one value) has one surface per piece, and the
+Laplace-Beltrami basis of a surface of several pieces has one constant eigenvector per piece:
+its spectrum would mix the pieces.  So :func:`label_pieces` counts the pieces of a label
+within its box, and :func:`largest_piece_only` keeps its largest one.
 """
 
 from __future__ import annotations
@@ -18,7 +22,15 @@ import numpy as np
 
 from napari_usignal3d.imaging.io import ImageData, as_stack, read_image
 
-__all__ = ["LabelObject", "check_labels", "label_objects", "read_labels", "labels_of"]
+__all__ = [
+    "LabelObject",
+    "check_labels",
+    "label_objects",
+    "label_pieces",
+    "largest_piece_only",
+    "read_labels",
+    "labels_of",
+]
 
 
 @dataclass(frozen=True)
@@ -33,12 +45,25 @@ class LabelObject:
         Its bounding box in the image (z, y, x).
     touches_border : tuple of str
         Image faces it touches (``"z=0"``, ``"y=255"``, ...); empty when inside.
+    n_pieces : int
+        Its connected pieces (26-connected voxels; see :func:`label_pieces`).
+    largest_piece_voxels : int
+        Voxels of its largest piece (``n_voxels`` for a label of one piece).
     """
 
     label: int
     n_voxels: int
     bbox: tuple[slice, slice, slice]
     touches_border: tuple[str, ...] = ()
+    n_pieces: int = 1
+    largest_piece_voxels: int = 0
+
+    @property
+    def largest_piece_fraction(self) -> float:
+        """The share of its voxels in its largest piece (1.0 for a label of one piece)."""
+        if self.n_pieces <= 1 or not self.largest_piece_voxels:
+            return 1.0
+        return self.largest_piece_voxels / self.n_voxels
 
 
 def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
@@ -90,11 +115,13 @@ def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
     return a
 
 
-def label_objects(labels) -> list[LabelObject]:
-    """Every object of a label image: its label, voxel count, bounding box and border contact.
+def label_objects(labels, *, pieces: bool = True) -> list[LabelObject]:
+    """Every object of a label image: its label, voxel count, bounding box, border contact and
+    (``pieces``) its connected pieces.
 
-    Cost is one pass over the image (``ndimage.find_objects`` and a bincount); label values
-    far above the number of objects are compacted first.
+    Cost is one pass over the image (``ndimage.find_objects`` and a bincount), plus, for the
+    pieces, a connected-component labelling of each object's box (:func:`label_pieces`);
+    label values far above the number of objects are compacted first.
     """
     from scipy import ndimage as ndi
 
@@ -119,7 +146,43 @@ def label_objects(labels) -> list[LabelObject]:
             if s.stop == n:
                 faces.append(f"{'zyx'[axis]}={n - 1}")
         label = int(ids[i]) if ids is not None else i
-        out.append(LabelObject(label, int(counts[i]), tuple(box), tuple(faces)))
+        n_pieces, largest = label_pieces(compact[box], i) if pieces else (1, int(counts[i]))
+        out.append(
+            LabelObject(label, int(counts[i]), tuple(box), tuple(faces), n_pieces, largest)
+        )
+    return out
+
+
+#: 26-connectivity: voxels that share a face, an edge or a corner are one piece
+_CONNECTED = np.ones((3, 3, 3), dtype=bool)
+
+
+def label_pieces(box: np.ndarray, label: int) -> tuple[int, int]:
+    """``(pieces, voxels of the largest)`` of ``label`` within ``box`` (a part of a label
+    image that holds the whole label, e.g. its bounding box).
+
+    Pieces are 26-connected: voxels that touch at a face, an edge or a corner are one piece.
+    The cost follows the box (one connected-component labelling of it).
+    """
+    from scipy import ndimage as ndi
+
+    mask = np.asarray(box) == label
+    pieces, n = ndi.label(mask, structure=_CONNECTED)
+    if n <= 1:
+        return int(n), int(np.count_nonzero(mask))
+    return int(n), int(np.bincount(pieces.ravel())[1:].max())
+
+
+def largest_piece_only(box: np.ndarray, label: int) -> np.ndarray:
+    """``box`` (a copy) with every piece of ``label`` but its largest set to 0 (background);
+    of pieces of equal size the first in scan order is kept."""
+    from scipy import ndimage as ndi
+
+    out = np.array(box, copy=True)
+    pieces, n = ndi.label(out == label, structure=_CONNECTED)
+    if n > 1:
+        keep = 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))
+        out[(pieces > 0) & (pieces != keep)] = 0
     return out
 
 

@@ -176,6 +176,7 @@ def batch(
     labels_channel: int | None = None,
     min_voxels: int = 64,
     exclude_border: bool = False,
+    pieces: str = "largest",
 ) -> BatchResult:
     """Analyse every cell of ``inputs`` and collect the spectra in tidy tables.
 
@@ -228,6 +229,10 @@ def batch(
     min_voxels, exclude_border
         With labels: leave out labels with fewer voxels, or touching the image border; they
         are listed with their reason in ``skipped.csv``.
+    pieces : {"largest", "skip"}
+        With labels: a label made of separate pieces is analysed by its largest piece (a
+        ``label_pieces`` warning; the summary's ``n_pieces`` and ``largest_piece_fraction``)
+        or left out (``"skip"``); see :func:`napari_usignal3d.analyze_labels`.
 
     Returns
     -------
@@ -266,6 +271,7 @@ def batch(
             labels_channel=labels_channel,
             min_voxels=min_voxels,
             exclude_border=exclude_border,
+            pieces=pieces,
         )
     plan = _plan_run(tasks, params, out, overwrite, log, progress)
     if labels_skipped is not None:

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from napari_usignal3d.imaging.intensity import IntensityOptions
 from napari_usignal3d.imaging.io import channel_stack
 from napari_usignal3d.imaging.labels import (
@@ -70,7 +72,10 @@ __all__ = [
     "check_labels",
     "read_labels",
     "plan_objects",
+    "check_pieces",
+    "warn_pieces",
     "SKIP_REASONS",
+    "PIECES",
     "TABLE_COLUMNS",
     "SKIPPED_COLUMNS",
     "surface_row",
@@ -78,8 +83,14 @@ __all__ = [
 ]
 
 #: Why a label is left out: fewer voxels than ``min_voxels`` (or a mesh too coarse for
-#: ``max_level``), on the image border with ``exclude_border``, an error, or a cancelled run.
-SKIP_REASONS = ("too_small", "border", "failed", "cancelled")
+#: ``max_level``), on the image border with ``exclude_border``, made of separate pieces with
+#: ``pieces="skip"``, an error, or a cancelled run.
+SKIP_REASONS = ("too_small", "border", "pieces", "failed", "cancelled")
+
+#: What to do with a label made of separate pieces: analyse its largest piece (and say so), or
+#: leave it out.  (One surface of several pieces has no single basis: each piece would add
+#: its own constant eigenvector and the spectrum would mix the pieces.)
+PIECES = ("largest", "skip")
 
 SKIPPED_COLUMNS = ["label", "n_voxels", "touches_border", "reason", "message"]
 _SPECTRA_START = ["label", "signal", "level", "energy", "density"]
@@ -169,7 +180,7 @@ class LabelsAnalysis:
         folder).
         """
         from napari_usignal3d._version import __version__
-        from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_json
+        from napari_usignal3d.atomic_files import OutputExistsError, write_csv, write_json
         from napari_usignal3d.provenance import write_provenance
 
         folder = Path(folder)
@@ -197,8 +208,7 @@ class LabelsAnalysis:
             res.save(subs[k], overwrite=overwrite)
             paths[f"label_{k}"] = subs[k]
         for name, path in tables.items():
-            with atomic_path(path, overwrite=overwrite) as tmp:
-                getattr(self, name).to_csv(tmp, index=False)
+            write_csv(getattr(self, name), path, overwrite=overwrite)
             write_provenance(path, kind=f"labels {name}", **_labels_provenance(self))
             paths[name] = path
         record = {
@@ -243,26 +253,69 @@ def _remove_stale_label_folders(folder: Path, keep: set, names: Sequence[str]) -
             d.rmdir()  # only when nothing else is left in it
 
 
-def plan_objects(objects, min_voxels: int, exclude_border: bool):
+def check_pieces(pieces: str) -> str:
+    """``pieces`` if it is one of :data:`PIECES`, else a ValueError."""
+    if pieces not in PIECES:
+        raise ValueError(
+            f"pieces must be one of {list(PIECES)} (what to do with a label made of separate"
+            f" pieces), got {pieces!r}"
+        )
+    return pieces
+
+
+def _pieces_text(ob) -> str:
+    return (
+        f"{ob.n_pieces} separate pieces (the largest holds"
+        f" {100 * ob.largest_piece_fraction:.0f} % of its {ob.n_voxels} voxels)"
+    )
+
+
+def plan_objects(objects, min_voxels: int, exclude_border: bool, pieces: str = "largest"):
     """``(objects to analyse, skipped rows)``: the objects left out by size (fewer than
-    ``min_voxels``) or border contact (with ``exclude_border``), each with its reason."""
+    ``min_voxels``), border contact (with ``exclude_border``) or pieces (a label of several
+    with ``pieces="skip"``), each with its reason."""
     todo, skipped = [], []
     for ob in objects:
         if ob.n_voxels < min_voxels:
-            skipped.append(
-                _skip_row(
-                    ob, "too_small", f"{ob.n_voxels} voxels, fewer than min_voxels={min_voxels}"
-                )
-            )
+            why = f"{ob.n_voxels} voxels, fewer than min_voxels={min_voxels}"
+            skipped.append(_skip_row(ob, "too_small", why))
         elif exclude_border and ob.touches_border:
-            skipped.append(
-                _skip_row(
-                    ob, "border", f"touches the image border ({', '.join(ob.touches_border)})"
-                )
-            )
+            why = f"touches the image border ({', '.join(ob.touches_border)})"
+            skipped.append(_skip_row(ob, "border", why))
+        elif pieces == "skip" and ob.n_pieces > 1:
+            skipped.append(_skip_row(ob, "pieces", f"made of {_pieces_text(ob)}; pieces='skip'"))
         else:
             todo.append(ob)
     return todo, skipped
+
+
+def warn_pieces(objects, stacklevel: int = 2) -> None:
+    """One :class:`~napari_usignal3d.LabelPiecesWarning` naming the analysed labels made of
+    separate pieces (only the largest piece of each is analysed)."""
+    from napari_usignal3d.warning_types import LabelPiecesWarning
+
+    multi = [ob for ob in objects if ob.n_pieces > 1]
+    if not multi:
+        return
+    if len(multi) == 1:
+        what = f"label {multi[0].label} is made of {_pieces_text(multi[0])}: only the largest is"
+    else:
+        each = "; ".join(
+            f"{ob.label}: {ob.n_pieces}, the largest {100 * ob.largest_piece_fraction:.0f} %"
+            for ob in multi[:5]
+        )
+        more = f" and {len(multi) - 5} more" if len(multi) > 5 else ""
+        what = (
+            f"{len(multi)} labels are made of separate pieces ({each}{more}): only the largest"
+            " piece of each is"
+        )
+    warnings.warn(
+        f"{what} analysed (the table's n_pieces and largest_piece_fraction); pieces='skip'"
+        " leaves such labels out, or give each piece a label of its own"
+        " (scipy.ndimage.label) to analyse it",
+        LabelPiecesWarning,
+        stacklevel=stacklevel + 1,
+    )
 
 
 def _skip_row(ob: LabelObject, reason: str, message: str) -> dict:
@@ -286,6 +339,7 @@ def analyze_labels(
     max_level: int = 30,
     min_voxels: int = 64,
     exclude_border: bool = False,
+    pieces: str = "largest",
     laplacian: str = "cotan",
     eigensolver: str = "auto",
     sampling_radius_um: float = 1.0,
@@ -334,6 +388,14 @@ def analyze_labels(
     exclude_border : bool
         Leave out the labels that touch the image border (reason ``"border"``); by default
         they are analysed and marked in the table's ``touches_border`` column.
+    pieces : {"largest", "skip"}
+        A label made of separate pieces (two blobs with one value; 26-connected voxels are
+        one piece): ``"largest"`` (default) analyses its largest piece, with a
+        :class:`~napari_usignal3d.LabelPiecesWarning` (the table's ``n_pieces`` and
+        ``largest_piece_fraction`` say what was analysed); ``"skip"`` leaves it out (reason
+        ``"pieces"``).  The pieces cannot be analysed as one surface: the basis of a surface
+        of several pieces has a constant eigenvector per piece, and its spectrum would mix
+        them; give each piece its own label to analyse it.
     laplacian : {"cotan", "robust", "auto"}
         Of :func:`napari_usignal3d.compute_basis`; ``"auto"`` decides per label (a label
         whose surface cotan refuses gets the robust Laplacian, with a warning).
@@ -391,6 +453,8 @@ def analyze_labels(
     -----
     BorderContactWarning
         Once, listing the analysed labels that touch the image border.
+    LabelPiecesWarning
+        Once, listing the analysed labels made of separate pieces.
     USignal3DWarning
         Other warnings of the labels (e.g. ``ResolutionWarning``), one per kind, naming the
         labels.
@@ -422,7 +486,10 @@ def analyze_labels(
         labels = read_labels(labels)
     labels = check_labels(labels, stack.data.shape[1:])
     objects = label_objects(labels)
-    todo, skipped = plan_objects(objects, int(min_voxels), bool(exclude_border))
+    todo, skipped = plan_objects(
+        objects, int(min_voxels), bool(exclude_border), check_pieces(pieces)
+    )
+    warn_pieces(todo)
     params = {
         "voxel_size_um": list(vox),
         "channels": chans,
@@ -431,6 +498,7 @@ def analyze_labels(
         "max_level": max_level,
         "min_voxels": int(min_voxels),
         "exclude_border": bool(exclude_border),
+        "pieces": pieces,
         "laplacian": laplacian,
         "eigensolver": eigensolver,
         **intensity.record(),
@@ -531,6 +599,8 @@ class _Collector:
     def analysis(self, params: dict, info: dict) -> LabelsAnalysis:
         import pandas as pd
 
+        from napari_usignal3d.stats.tables import label_ids
+
         results = dict(sorted(self.results.items()))
         table = pd.DataFrame([r.row() for r in results.values()])
         if table.empty:
@@ -541,6 +611,8 @@ class _Collector:
         spectra = (
             pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=_SPECTRA_START)
         )
+        for df in (table, skipped, spectra):  # exact ids (uint64 too), never floats
+            df["label"] = label_ids(df["label"])
         info = {
             **info,
             "n_analysed": len(results),
@@ -552,8 +624,16 @@ class _Collector:
 
 def _label_spectra(res: LabelResult):
     df = res.spectra_frame()
-    df.insert(0, "label", res.label)
+    df.insert(0, "label", _object_column(res.label, len(df)))
     return df
+
+
+def _object_column(value, n: int) -> np.ndarray:
+    """``n`` copies of ``value`` as an object array: frames of labels below and above 2**63
+    then concatenate without turning the labels into floats."""
+    out = np.empty(n, dtype=object)
+    out[:] = value
+    return out
 
 
 def _warn_grouped(caught: list[tuple[int, type, str]], analysed: list[LabelObject]) -> None:

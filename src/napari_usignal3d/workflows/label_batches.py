@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
-from napari_usignal3d.imaging.labels import label_objects, labels_of, read_quietly
+from napari_usignal3d.imaging.labels import label_objects, label_pieces, labels_of, read_quietly
 from napari_usignal3d.workflows.batch_tasks import file_stem
-from napari_usignal3d.workflows.label_analysis import plan_objects
+from napari_usignal3d.workflows.label_analysis import check_pieces, plan_objects, warn_pieces
 from napari_usignal3d.workflows.pipeline import (
     bleach_corrected,
     cut_margin,
@@ -103,6 +103,7 @@ def label_tasks(
     labels_channel: int | None = None,
     min_voxels: int = 64,
     exclude_border: bool = False,
+    pieces: str = "largest",
 ):
     """Every label of every image task as a cell task of its own.
 
@@ -116,7 +117,7 @@ def label_tasks(
         (:func:`labels_path`).
     labels_channel : int, optional
         Read the labels from this channel of each image instead.
-    min_voxels, exclude_border
+    min_voxels, exclude_border, pieces
         Which objects become tasks (see :func:`analyze_labels`).
 
     Returns
@@ -176,7 +177,9 @@ def label_tasks(
                 f"{lab or t.file}: the label image has shape {arr.shape} but {t.file} has the"
                 f" grid {grid} (Z, Y, X); labels must be on the image's own grid"
             )
-        todo, left = plan_objects(label_objects(arr), int(min_voxels), bool(exclude_border))
+        todo, left = plan_objects(
+            label_objects(arr), int(min_voxels), bool(exclude_border), check_pieces(pieces)
+        )
         for row in left:
             skipped.append(_batch_skip(base, row["label"], row["n_voxels"], row["reason"],
                                        row["message"]))  # fmt: skip
@@ -231,9 +234,12 @@ def label_signals(task, params):
         data, bleach = bleach_corrected(
             img, stack.data, chans, task.frame or 0, params.bleach_correction
         )
-    ob = next((o for o in label_objects(labels) if o.label == task.label), None)
+    ob = next((o for o in label_objects(labels, pieces=False) if o.label == task.label), None)
     if ob is None:
         raise ValueError(f"label {task.label} does not occur in the label image")
+    n_pieces, largest = label_pieces(labels[ob.bbox], ob.label)
+    ob = dataclasses.replace(ob, n_pieces=n_pieces, largest_piece_voxels=largest)
+    warn_pieces([ob])  # caught by the cell: its warnings column and the run's count
     surface = label_surface_options(params.surface_options, "batch --labels")
     cut = cut_out(ob, data, labels, chans, cut_margin(surface.mask_sigma_px, vox))
     mesh, mask, sinfo = object_surface(cut, vox, surface)
@@ -246,6 +252,10 @@ def label_signals(task, params):
         "voxel_size_source": img.voxel_size_source,
         "label": ob.label,
         "n_voxels": ob.n_voxels,
+        "pieces": {
+            "n_pieces": ob.n_pieces,
+            "largest_piece_fraction": ob.largest_piece_fraction,
+        },
         "channels": chans,
         "n_unreached": {c: measured[f"c{c}"].info.n_unreached for c in chans},
         "intensity": {c: measured[f"c{c}"].info.to_dict() for c in chans},
@@ -263,15 +273,14 @@ def write_skipped(
     ``provenance`` is given) and a one-line summary in ``log``."""
     import pandas as pd
 
-    from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.atomic_files import write_csv
     from napari_usignal3d.provenance import write_provenance
+    from napari_usignal3d.stats.tables import label_ids
 
     df = pd.DataFrame(rows, columns=SKIPPED_COLUMNS)
-    df["label"] = df["label"].astype("Int64")
+    df["label"] = label_ids(df["label"])
     df["n_voxels"] = df["n_voxels"].astype("Int64")
-    path = Path(output_dir) / "skipped.csv"
-    with atomic_path(path, overwrite=True) as tmp:
-        df.to_csv(tmp, index=False)
+    path = write_csv(df, Path(output_dir) / "skipped.csv", overwrite=True)
     if provenance is not None:
         write_provenance(path, kind="batch skipped labels", **provenance)
     if len(df):

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_usignal3d._version import __version__
-from napari_usignal3d.atomic_files import atomic_path, write_json
+from napari_usignal3d.atomic_files import write_csv, write_json
 from napari_usignal3d.imaging.intensity import IntensityOptions, IntensityResult, measure_channels
 from napari_usignal3d.imaging.io import ImageData, VoxelSize
 from napari_usignal3d.imaging.labels import LabelObject
@@ -81,6 +81,7 @@ TABLE_COLUMNS = [
     "label",
     "n_voxels",
     "n_pieces",
+    "largest_piece_fraction",
     "n_vertices",
     "area_um2",
     "volume_um3",
@@ -180,8 +181,14 @@ class ObjectCutout:
     channels : (C, z, y, x) array
         The cut-out of the measured channels.
     n_voxels : int
+        Voxels of the label (every piece).
     touches_border : tuple of str
         Image faces the object touches.
+    n_pieces : int
+        Connected pieces of the label; of several, only the largest is left in ``labels``
+        (the others are background there): one surface, one basis.
+    largest_piece_voxels : int
+        Voxels of the piece analysed.
     """
 
     label: int
@@ -190,6 +197,8 @@ class ObjectCutout:
     channels: np.ndarray
     n_voxels: int
     touches_border: tuple[str, ...]
+    n_pieces: int = 1
+    largest_piece_voxels: int = 0
 
 
 def cut_margin(mask_sigma_px: float, voxel_size_um: Sequence[float]) -> np.ndarray:
@@ -208,19 +217,29 @@ def cut_margin(mask_sigma_px: float, voxel_size_um: Sequence[float]) -> np.ndarr
 def cut_out(
     ob: LabelObject, stack: np.ndarray, labels: np.ndarray, chans: Sequence[int], margin
 ) -> ObjectCutout:
-    """The cut-out of one object: its box grown by ``margin`` voxels, within the image."""
+    """The cut-out of one object: its box grown by ``margin`` voxels, within the image.
+
+    A label of several pieces (:attr:`LabelObject.n_pieces`) keeps only its largest piece
+    in the cut-out (:func:`~napari_usignal3d.imaging.labels.largest_piece_only`).
+    """
+    from napari_usignal3d.imaging.labels import largest_piece_only
+
     z, y, x = (
         slice(max(s.start - int(m), 0), min(s.stop + int(m), n))
         for s, m, n in zip(ob.bbox, margin, labels.shape)
     )
     box = (z, y, x)
+    cut = labels[box]
+    cut = largest_piece_only(cut, ob.label) if ob.n_pieces > 1 else np.ascontiguousarray(cut)
     return ObjectCutout(
         label=ob.label,
         offset=(int(z.start), int(y.start), int(x.start)),
-        labels=np.ascontiguousarray(labels[box]),
+        labels=cut,
         channels=np.ascontiguousarray(stack[(list(chans), *box)]),
         n_voxels=ob.n_voxels,
         touches_border=ob.touches_border,
+        n_pieces=ob.n_pieces,
+        largest_piece_voxels=ob.largest_piece_voxels or ob.n_voxels,
     )
 
 
@@ -507,8 +526,7 @@ class ImageAnalysis:
                 )
         folder.mkdir(parents=True, exist_ok=True)
         save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
-        with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
-            self.spectra_frame().to_csv(tmp, index=False)
+        write_csv(self.spectra_frame(), paths["spectrum"], overwrite=overwrite)
         write_provenance(
             paths["spectrum"], kind="spectra of one cell", parameters_file="parameters.json",
             **self.provenance(),
@@ -596,12 +614,25 @@ class LabelResult(ImageAnalysis):
         Voxels of the label in the label image.
     touches_border : tuple of str
         Image faces the label touches.
+    n_pieces : int
+        Connected pieces of the label; of several, only the largest was analysed.
+    largest_piece_voxels : int
+        Voxels of the piece analysed.
     """
 
     label: int = 0
     offset: tuple[int, int, int] = (0, 0, 0)
     n_voxels: int = 0
     touches_border: tuple[str, ...] = ()
+    n_pieces: int = 1
+    largest_piece_voxels: int = 0
+
+    @property
+    def largest_piece_fraction(self) -> float:
+        """The share of the label's voxels in the piece analysed (1.0: one piece)."""
+        if self.n_pieces <= 1 or not self.n_voxels:
+            return 1.0
+        return (self.largest_piece_voxels or self.n_voxels) / self.n_voxels
 
     def full_mask(self, shape: Sequence[int]) -> np.ndarray:
         """The label's cell mask on the whole image grid ``shape``."""
@@ -623,7 +654,8 @@ class LabelResult(ImageAnalysis):
         row = {
             "label": self.label,
             "n_voxels": self.n_voxels,
-            "n_pieces": int(self.info["surface"].get("n_mask_components", 1)),
+            "n_pieces": int(self.n_pieces),
+            "largest_piece_fraction": float(self.largest_piece_fraction),
             "touches_border": bool(self.touches_border),
             **surface_row(
                 self.mesh, self.spectra, self.info["resolved_level"], self.info["surface"]
@@ -759,6 +791,8 @@ def _object_analysis(job: ObjectJob, solver_workers) -> LabelResult:
         offset=cut.offset,
         n_voxels=cut.n_voxels,
         touches_border=cut.touches_border,
+        n_pieces=cut.n_pieces,
+        largest_piece_voxels=cut.largest_piece_voxels,
     )
 
 
