@@ -640,6 +640,14 @@ def _add_batch(sub) -> None:
         " cluster, see --workers)",
     )
     p.add_argument(
+        "--scheduler-timeout",
+        type=_positive_seconds,
+        default=30.0,
+        metavar="SECONDS",
+        help="give up on a --scheduler address that does not answer as a Dask scheduler"
+        " within this time (default 30)",
+    )
+    p.add_argument(
         "--workers",
         type=_cluster_size,
         help="worker processes on this machine (default or 0: one per core; 1: one cell after"
@@ -655,6 +663,12 @@ def _add_batch(sub) -> None:
         "--overwrite",
         action="store_true",
         help="recompute finished cells (and cells computed with other parameters)",
+    )
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help="when another batch run writes the same results folder, wait for it to end"
+        " (default: refuse at once, naming that run)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_label_options(p)
@@ -913,6 +927,8 @@ def _cmd_batch(args) -> int:
             log=lambda m: print(cli_wording(m, "batch"), file=sys.stderr),
             cell_timeout=args.cell_timeout,
             basis_cache=args.cache,
+            wait=args.wait,
+            scheduler_timeout=args.scheduler_timeout,
             **label_options,
         )
     except ImportError as exc:  # Dask missing: say how to install it or run serially
@@ -1229,17 +1245,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _, run = COMMANDS[args.command]
+    from napari_usignal3d.processes import sigterm_as_interrupt
+
     with warnings.catch_warnings():
         # Warnings (e.g. unresolved levels) are one line each on the command line.
         warnings.simplefilter("default")
         warnings.showwarning = functools.partial(_show_warning, command=args.command)
         try:
-            _check_paths(args)
-            return int(run(args) or 0)
-        except KeyboardInterrupt:
-            msg = "usignal3d: interrupted; finished outputs are kept, re-run to resume"
-            print(msg, file=sys.stderr)
-            return 130
+            with sigterm_as_interrupt():  # Slurm, Kubernetes: stop as on Ctrl-C
+                _check_paths(args)
+                return int(run(args) or 0)
+        except KeyboardInterrupt as exc:
+            return _stopped(args.command, exc)
         except Exception as exc:
             if args.debug:
                 raise
@@ -1252,12 +1269,29 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
 
+def _stopped(command: str, exc: KeyboardInterrupt) -> int:
+    """One line for Ctrl-C or SIGTERM; the exit status a shell gives that signal."""
+    from napari_usignal3d.processes import Terminated
+
+    cause = getattr(exc, "signal", "SIGTERM" if isinstance(exc, Terminated) else "SIGINT")
+    if type(exc).__name__ == "BatchStopped":
+        msg = f"usignal3d {command}: {exc}"
+    else:
+        how = "stopped by SIGTERM" if cause == "SIGTERM" else "interrupted"
+        msg = f"usignal3d: {how}; finished outputs are kept, re-run to resume"
+    print(msg, file=sys.stderr)
+    return 143 if cause == "SIGTERM" else 130
+
+
 def _error_line(command: str, message: str) -> None:
     print(f"usignal3d {command}: error: {cli_wording(message, command)}", file=sys.stderr)
 
 
 def _is_user_error(exc: BaseException) -> bool:
-    return isinstance(exc, (CLIError, ValueError, FileNotFoundError, FileExistsError, OSError))
+    from napari_usignal3d.workflows.results_lock import FolderInUseError
+
+    user = (CLIError, ValueError, FileNotFoundError, FileExistsError, OSError, FolderInUseError)
+    return isinstance(exc, user)
 
 
 def _is_worker_failure(exc: BaseException) -> bool:
@@ -1285,6 +1319,9 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"\bworkers=1 / --workers 1\b", "--workers 1"),
     (r"\brerun with workers=1\b", "rerun with --workers 1"),
     (r"\bcell_timeout=", "--cell-timeout"),
+    (r"\(wait=True, --wait\)", "(--wait)"),
+    (r"the scheduler address \(client=\)", "the --scheduler address"),
+    (r"\bscheduler_timeout=", "--scheduler-timeout"),
     (r"\banother output_dir\b", "another results folder (-o)"),
     (r"\b(pick|choose) one with channel=(<index>)?", r"\1 one with --channel"),
     (r"\bpass channel=", "pass --channel"),

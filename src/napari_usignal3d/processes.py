@@ -73,6 +73,11 @@ __all__ = [
     "map_jobs",
     "run_tasks",
     "dask_client",
+    "Terminated",
+    "sigterm_as_interrupt",
+    "SchedulerConnectionError",
+    "check_scheduler",
+    "CONNECT_TIMEOUT_S",
 ]
 
 START_METHODS = settings.START_METHODS
@@ -243,11 +248,13 @@ def _die_with_parent(kernel: bool) -> None:  # pragma: no cover - runs in a work
 
 
 def _ignore_interrupts() -> None:  # pragma: no cover - runs in a worker process
-    """A terminal's Ctrl-C reaches the whole process group: the parent stops the workers."""
+    """A terminal's Ctrl-C, and the SIGTERM of Slurm or Kubernetes, reach the whole process
+    group: the parent stops the workers (and they end with it)."""
     try:
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     except (ImportError, AttributeError, ValueError, OSError):
         pass
 
@@ -355,6 +362,20 @@ class Worker:
             self.proc.kill()
             self.proc.join(timeout=1.0)
         self.conn.close()
+        if self.proc.exitcode is not None and self.proc.exitcode < 0:
+            remove_openmp_registration(self.proc.pid)
+
+
+def remove_openmp_registration(pid: int | None) -> None:
+    """Remove the ``/dev/shm/__KMP_REGISTERED_LIB_<pid>_*`` files of a process that was
+    killed (Intel's OpenMP runtime removes its registration only at a normal exit)."""
+    import glob
+
+    if pid is None or not sys.platform.startswith("linux"):
+        return
+    for path in glob.glob(f"/dev/shm/__KMP_REGISTERED_LIB_{int(pid)}_*"):
+        with contextlib.suppress(OSError):
+            os.unlink(path)
 
 
 class WorkerPool:
@@ -656,6 +677,43 @@ def map_jobs(
     return left
 
 
+# -- SIGTERM ------------------------------------------------------------------------------
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what Slurm, Kubernetes and ``kill`` send), raised in the main thread as Ctrl-C
+    is, so that the work stops the same way: workers stopped, finished outputs kept."""
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """While the block runs, SIGTERM raises :class:`Terminated` in the main thread (once:
+    another SIGTERM while stopping changes nothing; SIGKILL still ends the process).
+
+    Only from the main thread, and only over the default action (a handler the program set
+    stays); elsewhere the block runs as it is.
+    """
+    import signal
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous not in (signal.SIG_DFL, None):
+        yield
+        return
+    fired = threading.Event()
+
+    def handler(signum, frame) -> None:
+        if not fired.is_set():
+            fired.set()
+            raise Terminated("SIGTERM")
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_tasks(
     fn: Callable[..., Any],
     jobs: Sequence[_Job],
@@ -666,6 +724,7 @@ def run_tasks(
     key: Callable[[_Job], str] = str,
     cancel: Callable[[], bool] | None = None,
     serial_options: dict | None = None,
+    connect_timeout: float | None = None,
 ) -> list[_Job]:
     """Run ``fn(job)`` for every job: in this thread, on worker processes, or on Dask.
 
@@ -686,6 +745,8 @@ def run_tasks(
         stops: the pending and running jobs are cancelled.
     serial_options : dict, optional
         Extra keyword arguments of ``fn`` in serial runs (e.g. every core for the eigensolver).
+    connect_timeout : float, optional
+        Seconds to reach a scheduler address (default :data:`CONNECT_TIMEOUT_S`).
 
     Returns
     -------
@@ -698,10 +759,12 @@ def run_tasks(
         Re-raised after stopping the pending jobs.
     ImportError
         When a client is given and Dask is not installed.
+    SchedulerConnectionError
+        When a scheduler address cannot be reached (see :func:`dask_client`).
     """
     jobs = list(jobs)
     if client is not None:
-        with dask_client(client) as c:
+        with dask_client(client, timeout=connect_timeout) as c:
             return _run_dask(c, fn, jobs, on_done, key, cancel)
     n = idle_cores() if workers is None else int(workers)
     if n <= 1 or len(jobs) <= 1:
@@ -726,10 +789,78 @@ def _need_dask():
     return distributed
 
 
+#: seconds to reach a Dask scheduler before :func:`dask_client` gives up
+CONNECT_TIMEOUT_S = 30.0
+#: the most bytes a scheduler's first (handshake) message may announce
+_HANDSHAKE_MAX = 1 << 20
+
+
+class SchedulerConnectionError(ConnectionError):
+    """A Dask scheduler address that cannot be reached, or whose peer is no scheduler."""
+
+
+def _scheduler_failure(address: str, why: str, timeout: float) -> SchedulerConnectionError:
+    return SchedulerConnectionError(
+        f"cannot use the Dask scheduler at {address}: {why}; check the scheduler address"
+        f" (client=) and that a scheduler runs there, or raise scheduler_timeout= (now"
+        f" {timeout:g} s)"
+    )
+
+
+def check_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse a ``tcp://`` address that does not answer as a Dask scheduler does, within
+    ``timeout`` seconds (:class:`SchedulerConnectionError`, naming it): a scheduler sends its handshake as soon as it accepts, framed by its
+    length (8 bytes, little-endian).  A peer that accepts and stays silent, or answers
+    something else (``HTTP/1.1 400``, read as a length of 3 EiB), is not one."""
+    import socket
+    import struct
+
+    _need_dask()
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    if not (np.isfinite(timeout) and timeout > 0):
+        raise ValueError(f"scheduler_timeout must be a positive number of seconds, got {timeout}")
+
+    scheme, loc = parse_address(address, strict=False)
+    if scheme != "tcp":  # TLS and others speak first from the client: left to Dask
+        return
+    try:
+        host, port = parse_host_port(loc)
+    except ValueError as exc:
+        raise _scheduler_failure(address, f"not an address ({exc})", timeout) from None
+    deadline = time.monotonic() + timeout
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            head = b""
+            while len(head) < 8:
+                sock.settimeout(max(deadline - time.monotonic(), 0.001))
+                chunk = sock.recv(8 - len(head))
+                if not chunk:
+                    raise _scheduler_failure(
+                        address, "the peer closed the connection without a word", timeout
+                    )
+                head += chunk
+    except TimeoutError:
+        raise _scheduler_failure(
+            address, f"no answer within {timeout:g} s (is it a Dask scheduler?)", timeout
+        ) from None
+    except OSError as exc:
+        raise _scheduler_failure(address, exc.strerror or str(exc), timeout) from None
+    (n,) = struct.unpack("<Q", head)
+    if not 0 < n <= _HANDSHAKE_MAX:
+        shown = head.decode("ascii", "replace").strip()
+        raise _scheduler_failure(
+            address, f"the peer is not a Dask scheduler (it answered {shown!r})", timeout
+        )
+
+
 @contextlib.contextmanager
-def dask_client(client) -> Iterator[Any]:
+def dask_client(client, *, timeout: float | None = None) -> Iterator[Any]:
     """A connected ``distributed.Client`` for a client or a scheduler address; closes only
     what it opened.
+
+    ``timeout``: seconds to reach an address (default :data:`CONNECT_TIMEOUT_S`); a peer that
+    stays silent, or answers but is no Dask scheduler, is refused within it.
 
     Raises
     ------
@@ -737,6 +868,8 @@ def dask_client(client) -> Iterator[Any]:
         For anything else.
     ImportError
         When Dask is not installed.
+    SchedulerConnectionError
+        When the address cannot be reached within ``timeout`` or is no Dask scheduler.
     """
     distributed = _need_dask()
     if isinstance(client, distributed.Client):
@@ -744,7 +877,13 @@ def dask_client(client) -> Iterator[Any]:
         return
     if not isinstance(client, str):
         raise TypeError(f"client must be a dask Client or a scheduler address, got {client!r}")
-    c = distributed.Client(client)
+    timeout = CONNECT_TIMEOUT_S if timeout is None else float(timeout)
+    check_scheduler(client, timeout)
+    try:
+        c = distributed.Client(client, timeout=timeout)
+    except (OSError, TimeoutError, MemoryError) as exc:  # asyncio's TimeoutError is one
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise _scheduler_failure(client, why, timeout) from None
     try:
         yield c
     finally:

@@ -147,9 +147,7 @@ def label_objects(labels, *, pieces: bool = True) -> list[LabelObject]:
                 faces.append(f"{'zyx'[axis]}={n - 1}")
         label = int(ids[i]) if ids is not None else i
         n_pieces, largest = label_pieces(compact[box], i) if pieces else (1, int(counts[i]))
-        out.append(
-            LabelObject(label, int(counts[i]), tuple(box), tuple(faces), n_pieces, largest)
-        )
+        out.append(LabelObject(label, int(counts[i]), tuple(box), tuple(faces), n_pieces, largest))
     return out
 
 

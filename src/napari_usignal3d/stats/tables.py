@@ -241,7 +241,6 @@ def read_results(path: str | os.PathLike):
     ValueError
         If the folder holds no ``spectra`` table.
     """
-    import pandas as pd
 
     p = Path(path)
     if p.is_file():  # a spectra table given directly
@@ -301,9 +300,7 @@ def label_ids(values) -> pd.api.extensions.ExtensionArray:
     import pandas as pd
 
     series = pd.Series(values, copy=False)
-    if pd.api.types.is_integer_dtype(series.dtype) and not pd.api.types.is_bool_dtype(
-        series.dtype
-    ):
+    if pd.api.types.is_integer_dtype(series.dtype) and not pd.api.types.is_bool_dtype(series.dtype):
         low = series.min()  # NA for an empty or all-NA column
         if not pd.isna(low) and low < 0:
             raise ValueError(f"label {low} is outside 0 .. 2**64 - 1")

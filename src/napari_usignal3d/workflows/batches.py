@@ -45,7 +45,15 @@ import numpy as np
 
 from napari_usignal3d._version import __version__
 from napari_usignal3d.atomic_files import atomic_path, write_json
-from napari_usignal3d.processes import check_workers, run_tasks, usable_cores
+from napari_usignal3d.processes import (
+    CONNECT_TIMEOUT_S,
+    Terminated,
+    check_scheduler,
+    check_workers,
+    run_tasks,
+    sigterm_as_interrupt,
+    usable_cores,
+)
 from napari_usignal3d.workflows.batch_cells import (
     RUN_CODES,
     cell_state,
@@ -73,11 +81,14 @@ from napari_usignal3d.workflows.batch_tasks import (
 )
 from napari_usignal3d.workflows.cell_folders import MARKER, folder_name, marker_folders, read_marker
 from napari_usignal3d.workflows.pipeline import Progress
+from napari_usignal3d.workflows.results_lock import FolderInUseError, results_lock
 
 __all__ = [
     "batch",
     "BatchParams",
     "BatchResult",
+    "BatchStopped",
+    "FolderInUseError",
     "CellTask",
     "collect_inputs",
     "plan_tasks",
@@ -177,6 +188,8 @@ def batch(
     min_voxels: int = 64,
     exclude_border: bool = False,
     pieces: str = "largest",
+    wait: bool | float = False,
+    scheduler_timeout: float = CONNECT_TIMEOUT_S,
 ) -> BatchResult:
     """Analyse every cell of ``inputs`` and collect the spectra in tidy tables.
 
@@ -195,6 +208,9 @@ def batch(
     client : dask.distributed.Client, str or None
         An existing Dask client or a scheduler address (``"tcp://host:8786"``) to run the
         cells on a cluster; ``None`` (default) runs them on this machine's cores.
+    scheduler_timeout : float
+        Seconds to reach a scheduler address (default 30): an address where nothing
+        answers, or something that is no Dask scheduler, is refused within them.
     workers : int, optional
         Worker processes on this machine (default, or 0: one per core; forked on Linux,
         pooled spawned ones elsewhere, no ``__main__`` guard needed).  ``workers=1`` runs
@@ -203,6 +219,11 @@ def batch(
         Conditions and cell ids (see :func:`plan_tasks`); default: folder names.
     overwrite : bool
         Recompute cells that are already finished, and cells finished with other parameters.
+    wait : bool or float
+        One run at a time writes a results folder (a lock file, ``.usignal3d-batch.lock``,
+        names it): when another run holds ``output_dir``, False (default) refuses at once
+        (``FolderInUseError``, naming that run), True waits for it to end, a number waits
+        at most that many seconds.  The lock of a run that was killed is taken over.
     progress : bool or callable(done, total, stage)
         ``True`` shows a progress bar (tqdm, on stderr); a callable is called as the cells
         finish (stage ``"cells"``) and while the inputs are checked (``"inputs"``).
@@ -244,8 +265,15 @@ def batch(
         For unusable inputs or conditions, cell ids that would share a folder, or when the
         folder holds cells computed with other parameters (pass ``overwrite=True`` or
         choose another ``output_dir``).
-    KeyboardInterrupt
-        Re-raised after stopping the pending cells; finished cells stay on disk.
+    BatchStopped
+        On Ctrl-C or SIGTERM (a ``KeyboardInterrupt``): raised after stopping the cells and
+        writing ``errors.json``, ``batch.json`` and the tables of every finished cell
+        (``.result``); a re-run resumes.  SIGTERM (Slurm, Kubernetes) is handled so while
+        the batch runs in the main thread of a program that set no handler of its own.
+    FolderInUseError
+        When another batch run holds ``output_dir`` (see ``wait``).
+    OutputWriteError
+        When ``output_dir`` cannot be written (read-only, full disk), before any work.
     ImportError
         For a ``client`` when Dask is not installed.
     """
@@ -258,6 +286,8 @@ def batch(
     out = Path(output_dir)
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
+    if isinstance(client, str):  # refused now, not after the inputs are read and hashed
+        check_scheduler(client, scheduler_timeout)
     tasks = _planned_tasks(inputs, conditions, out, params.axes)
     _check_image_inputs(tasks, params)
     labels_skipped = None
@@ -273,56 +303,117 @@ def batch(
             exclude_border=exclude_border,
             pieces=pieces,
         )
-    plan = _plan_run(tasks, params, out, overwrite, log, progress)
-    if labels_skipped is not None:
-        from napari_usignal3d.workflows.label_batches import superseded_cells
+    run = _Run(tasks, params, out, log, progress, t0, labels_skipped)
+    with results_lock(out, wait=wait), sigterm_as_interrupt():
+        run.plan = _plan_run(tasks, params, out, overwrite, log, progress)
+        if labels_skipped is not None:
+            from napari_usignal3d.workflows.label_batches import superseded_cells
 
-        plan.earlier = superseded_cells(plan.earlier, tasks, labels_skipped, log)
-    out.mkdir(parents=True, exist_ok=True)
-    records: list[dict] = []
-    interrupted = False
-    try:
-        if plan.todo:
-            _run_cells(plan, params, out, records, progress, cell_options, client, workers)
-    except KeyboardInterrupt:
-        interrupted = True
-        raise
-    finally:
-        errors = [r for r in records if r["status"] != "ok"]
-        _write_errors(out, errors + plan.damaged_earlier, batch_provenance(params, labels_skipped))
-        _write_batch_json(out, params, tasks, plan, records, errors, interrupted, t0)
-    for e in errors + plan.damaged_earlier:
-        log(f"failed: {e['key']} ({e['file']}): {e['error_type']}: {e['error']}")
-    spectra, summary, left_out = collect_cells(tasks + plan.earlier, params, out, verified=True)
-    for t, why in left_out:
-        log(f"left out of the tables: {t.key}: {why}; re-run to recompute it")
-    written = write_tables(out, spectra, summary, batch_provenance(params, labels_skipped))
-    if labels_skipped is not None:
-        from napari_usignal3d.workflows.label_batches import write_skipped
+            run.plan.earlier = superseded_cells(run.plan.earlier, tasks, labels_skipped, log)
+        stopped, status = None, "finished"
+        try:
+            if run.plan.todo:
+                _run_cells(
+                    run.plan, params, out, run.records, progress, cell_options,
+                    {"client": client, "workers": workers, "timeout": scheduler_timeout},
+                )  # fmt: skip
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM (Terminated): keep what finished
+            stopped = exc
+            status = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        except BaseException:
+            status = "failed"
+            raise
+        finally:
+            run.write_records(status)
+        result = run.tables()
+    if stopped is not None:
+        raise BatchStopped(result, stopped) from None
+    return result
 
-        labels_skipped, written["skipped.csv"] = write_skipped(
-            out, labels_skipped, log, batch_provenance(params, labels_skipped)
+
+class BatchStopped(KeyboardInterrupt):
+    """A batch stopped by Ctrl-C or SIGTERM, after stopping its cells and writing the tables
+    of the cells that finished.
+
+    Attributes
+    ----------
+    result : BatchResult
+        What was written.
+    signal : str
+        ``"SIGINT"`` (Ctrl-C) or ``"SIGTERM"``.
+    """
+
+    def __init__(self, result: BatchResult, cause: BaseException):
+        self.result = result
+        self.signal = "SIGTERM" if isinstance(cause, Terminated) else "SIGINT"
+        super().__init__(
+            f"stopped by {self.signal}: the tables of {result.output_dir} hold the"
+            f" {len(result.summary[['condition', 'cell', 'time']].drop_duplicates())} finished"
+            " cells; run the same command again to resume"
         )
-    warning_cells = _warning_cells(summary, records)
-    for line in _warning_lines(warning_cells, summary):
-        log(line)
-    import pandas as pd
 
-    return BatchResult(
-        output_dir=out,
-        spectra=spectra,
-        summary=summary,
-        errors=pd.DataFrame(errors + plan.damaged_earlier, columns=_ERROR_COLUMNS),
-        n_total=len(tasks),
-        n_computed=sum(r["status"] == "ok" for r in records),
-        n_skipped=plan.n_skipped,
-        n_failed=len(errors),
-        seconds=time.perf_counter() - t0,
-        files=written,
-        n_earlier=len(plan.earlier),
-        warning_cells=warning_cells,
-        labels_skipped=labels_skipped,
-    )
+
+class _Run:
+    """One run's state after planning: its records, and the files it writes at the end."""
+
+    def __init__(self, tasks, params, out, log, progress, t0, labels_skipped) -> None:
+        self.tasks, self.params, self.out, self.log = tasks, params, out, log
+        self.progress, self.t0, self.labels_skipped = progress, t0, labels_skipped
+        self.plan: _RunPlan | None = None
+        self.records: list[dict] = []
+        self.errors: list[dict] = []
+
+    def write_records(self, status: str) -> None:
+        """errors.json/.csv and batch.json (also when stopped)."""
+        plan = self.plan
+        assert plan is not None
+        self.errors = [r for r in self.records if r["status"] != "ok"]
+        provenance = batch_provenance(self.params, self.labels_skipped)
+        _write_errors(self.out, self.errors + plan.damaged_earlier, provenance)
+        _write_batch_json(
+            self.out, self.params, self.tasks, plan, self.records, self.errors, status, self.t0
+        )
+        for e in self.errors + plan.damaged_earlier:
+            self.log(f"failed: {e['key']} ({e['file']}): {e['error_type']}: {e['error']}")
+
+    def tables(self) -> BatchResult:
+        """The tables of every verified finished cell of the folder, written."""
+        import pandas as pd
+
+        plan, out, params = self.plan, self.out, self.params
+        assert plan is not None
+        spectra, summary, left_out = collect_cells(
+            self.tasks + plan.earlier, params, out, verified=True
+        )
+        for t, why in left_out:
+            self.log(f"left out of the tables: {t.key}: {why}; re-run to recompute it")
+        provenance = batch_provenance(params, self.labels_skipped)
+        written = write_tables(out, spectra, summary, provenance)
+        labels_skipped = self.labels_skipped
+        if labels_skipped is not None:
+            from napari_usignal3d.workflows.label_batches import write_skipped
+
+            labels_skipped, written["skipped.csv"] = write_skipped(
+                out, labels_skipped, self.log, provenance
+            )
+        warning_cells = _warning_cells(summary, self.records)
+        for line in _warning_lines(warning_cells, summary):
+            self.log(line)
+        return BatchResult(
+            output_dir=out,
+            spectra=spectra,
+            summary=summary,
+            errors=pd.DataFrame(self.errors + plan.damaged_earlier, columns=_ERROR_COLUMNS),
+            n_total=len(self.tasks),
+            n_computed=sum(r["status"] == "ok" for r in self.records),
+            n_skipped=plan.n_skipped,
+            n_failed=len(self.errors),
+            seconds=time.perf_counter() - self.t0,
+            files=written,
+            n_earlier=len(plan.earlier),
+            warning_cells=warning_cells,
+            labels_skipped=labels_skipped,
+        )
 
 
 def _planned_tasks(inputs, conditions, out: Path, axes: str | None = None) -> list[CellTask]:
@@ -415,13 +506,23 @@ def _plan_run(tasks, params: BatchParams, out: Path, overwrite: bool, log, progr
 
 
 def _task_from_marker(rec: dict | None) -> CellTask | None:
+    """The task a marker records, or None when it records none this version can use."""
     names = {f.name for f in dataclasses.fields(CellTask)}
     if rec is None:
         return None
     try:
-        return CellTask(**{k: v for k, v in rec["task"].items() if k in names})
+        task = CellTask(**{k: v for k, v in rec["task"].items() if k in names})
     except (TypeError, KeyError, AttributeError):
         return None
+    whole = (int, type(None))
+    texts = (task.file, task.kind, task.cell, task.condition)
+    if not all(isinstance(x, str) for x in texts) or isinstance(task.time, bool):
+        return None
+    if not (isinstance(task.time, int) and task.time >= 0):
+        return None
+    if not all(isinstance(x, whole) and not isinstance(x, bool) for x in (task.frame, task.label)):
+        return None
+    return task
 
 
 def _earlier_cells(out: Path, tasks, params: BatchParams):
@@ -449,7 +550,7 @@ def _earlier_cells(out: Path, tasks, params: BatchParams):
     return ok, other, damaged, foreign
 
 
-def _write_batch_json(out, params, tasks, plan, records, errors, interrupted, t0) -> None:
+def _write_batch_json(out, params, tasks, plan, records, errors, status: str, t0) -> None:
     write_json(
         out / "batch.json",
         {
@@ -457,7 +558,7 @@ def _write_batch_json(out, params, tasks, plan, records, errors, interrupted, t0
             "version": __version__,
             "params": params.to_dict(),
             "params_key": params.key(),
-            "status": "interrupted" if interrupted else "finished",
+            "status": status,
             "n_tasks": len(tasks),
             "n_computed": sum(r["status"] == "ok" for r in records),
             "n_skipped": plan.n_skipped,
@@ -567,8 +668,9 @@ def _run_planned_cell(
     )
 
 
-def _run_cells(plan: _RunPlan, params, out, records, progress, cell_options, client, workers):
-    """Every cell task of the plan through :func:`run_cell`; one record each in ``records``."""
+def _run_cells(plan: _RunPlan, params, out, records, progress, cell_options, where: dict):
+    """Every cell task of the plan through :func:`run_cell`; one record each in ``records``.
+    ``where``: the ``client`` (and its connect ``timeout``) or the local ``workers``."""
     from napari_usignal3d.workflows.failures import describe_failure
 
     def done(job, rec, err) -> None:
@@ -578,19 +680,28 @@ def _run_cells(plan: _RunPlan, params, out, records, progress, cell_options, cli
         bar.update(1)
 
     jobs = [(t, task_fingerprint(t, plan.fingerprints)) for t in plan.todo]
+    if where["client"] is not None:  # a worker's working folder is not this one's
+        jobs = [(_absolute(t), fp) for t, fp in jobs]
     with _Bar(len(jobs), progress) as bar:
         run_tasks(
             functools.partial(
-                _run_planned_cell, params=params, output_dir=str(out), **cell_options
+                _run_planned_cell, params=params, output_dir=str(out.absolute()), **cell_options
             ),
             jobs,
-            client=client,
-            workers=usable_cores() if workers is None else workers,
+            client=where["client"],
+            workers=usable_cores() if where["workers"] is None else where["workers"],
+            connect_timeout=where["timeout"],
             on_done=done,
             key=lambda job: job[0].key,
             # one cell at a time: its eigensolver may use every core
             serial_options={"solver_workers": None},
         )
+
+
+def _absolute(t: CellTask) -> CellTask:
+    """``t`` with absolute input paths (for a worker in another working folder)."""
+    labels = None if t.labels is None else os.path.abspath(t.labels)
+    return dataclasses.replace(t, file=os.path.abspath(t.file), labels=labels)
 
 
 _ERROR_COLUMNS = ["key", "cell", "condition", "time", "file", "error_type", "error", "traceback"]

@@ -296,8 +296,10 @@ def superseded_cells(earlier, tasks, skipped: list[dict], log: Callable[[str], N
     exactly this run's tasks and ``skipped`` rows (a label removed from the label image, or
     now left out, must not stay in the tables from an earlier run).
     """
-    images = {t.file for t in tasks} | {row["file"] for row in skipped}
-    keep = [t for t in earlier if t.label is None or t.file not in images]
+    images = {os.path.abspath(t.file) for t in tasks} | {
+        os.path.abspath(row["file"]) for row in skipped
+    }
+    keep = [t for t in earlier if t.label is None or os.path.abspath(t.file) not in images]
     gone = len(earlier) - len(keep)
     if gone:
         log(

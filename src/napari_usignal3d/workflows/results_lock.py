@@ -200,8 +200,8 @@ def _acquire(folder: Path, wait: bool | float) -> _Held:
         if not wait or (deadline is not None and time.monotonic() > deadline):
             raise FolderInUseError(
                 f"{folder} is in use by {_describe(rec)}; wait for it to finish (wait=True,"
-                " --wait) or write to another results folder (another output_dir); if that run"
-                f" is gone (a machine that crashed), delete {path}",
+                " --wait) or choose another output_dir; if that run is gone (a machine that"
+                f" crashed), delete {path}",
                 rec,
             )
         time.sleep(POLL_S)
