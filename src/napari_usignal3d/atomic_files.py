@@ -152,7 +152,7 @@ def make_folder(path: str | os.PathLike) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        err = _write_error(exc, path / ".", None)
+        err = _write_error(exc, path, None)
         if err is None:
             raise
         raise err from exc

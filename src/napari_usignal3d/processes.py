@@ -808,10 +808,13 @@ def _scheduler_failure(address: str, why: str, timeout: float) -> SchedulerConne
 
 
 def check_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
-    """Refuse a ``tcp://`` address that does not answer as a Dask scheduler does, within
-    ``timeout`` seconds (:class:`SchedulerConnectionError`, naming it): a scheduler sends its handshake as soon as it accepts, framed by its
-    length (8 bytes, little-endian).  A peer that accepts and stays silent, or answers
-    something else (``HTTP/1.1 400``, read as a length of 3 EiB), is not one."""
+    """Refuse a ``tcp://`` address that does not answer as a Dask scheduler does within
+    ``timeout`` seconds (:class:`SchedulerConnectionError`, naming it).
+
+    A scheduler sends its handshake as soon as it accepts, framed by its length (8 bytes,
+    little-endian).  A peer that accepts and stays silent, or answers something else
+    (``HTTP/1.1 400``, read as a length of 3 EiB), is not one.
+    """
     import socket
     import struct
 

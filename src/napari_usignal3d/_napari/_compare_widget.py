@@ -238,10 +238,10 @@ class CompareSpectraWidget(PluginWidget):
     # -- files ------------------------------------------------------------------------------
     def load_table(self, path: str | os.PathLike) -> None:
         """Show a spectrum table read from a CSV file (columns ``level``, ``density``, ...)."""
-        from napari_usignal3d.stats.tables import with_signal_column
+        from napari_usignal3d.stats.tables import read_table
 
         try:
-            df = with_signal_column(pd.read_csv(path))  # earlier versions: "channel"
+            df = read_table(path)  # spreadsheet escapes undone; earlier versions: "channel"
         except (OSError, ValueError) as exc:
             raise ValueError(f"{path}: cannot read the table ({exc})") from exc
         if "name" not in df:
@@ -250,10 +250,9 @@ class CompareSpectraWidget(PluginWidget):
 
     def export_csv(self, path: str | os.PathLike, *, overwrite: bool = False) -> None:
         """Write the shown table as CSV (atomically; an existing file needs ``overwrite``)."""
-        from napari_usignal3d.atomic_files import atomic_path
+        from napari_usignal3d.atomic_files import write_csv
 
-        with atomic_path(path, overwrite=overwrite) as tmp:
-            self.table.to_csv(tmp, index=False)
+        write_csv(self.table, path, overwrite=overwrite)
 
     def export_figure(
         self, path: str | os.PathLike, *, overwrite: bool = False, theme: bool | None = None

@@ -424,12 +424,11 @@ class ResultsTableWidget(QWidget):
         OutputExistsError
             If ``path`` exists and ``overwrite`` is False.
         """
-        from napari_usignal3d.atomic_files import atomic_path
+        from napari_usignal3d.atomic_files import write_csv
 
         path = Path(path)
         frame = self.shown.drop(columns="_layer")
-        with atomic_path(path, overwrite=overwrite) as tmp:
-            frame.to_csv(tmp, index=False)
+        write_csv(frame, path, overwrite=overwrite)
         self.status.setText(f"{len(frame)} rows written to {path.name}")
         return path
 

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from napari_usignal3d._napari import _layers as L
-from napari_usignal3d.atomic_files import atomic_path
+from napari_usignal3d.atomic_files import write_csv
 from napari_usignal3d.mesh.container import Mesh
 from napari_usignal3d.mesh.io import save_mesh
 
@@ -95,8 +95,7 @@ def write_spectrum_csv(path: str, data, meta: dict) -> list[str]:
 
     table = spectra_table(meta)
     table.insert(0, "layer", meta.get("name", ""))
-    with atomic_path(path, overwrite=True) as tmp:
-        table.to_csv(tmp, index=False)
+    write_csv(table, path, overwrite=True)
     # how each signal was measured is the layer's (its metadata), not known here
     write_provenance(
         path, kind="napari layer spectra", mask=None, intensity_convention=None,

@@ -197,11 +197,10 @@ class Spectrum:
         caller knows of how the signal was measured (``mask``, ``intensity_convention``,
         ``sampling_radius_um``, ``voxel_size_um``: None when not given) and anything else.
         """
-        from napari_usignal3d.atomic_files import atomic_path
+        from napari_usignal3d.atomic_files import write_csv
         from napari_usignal3d.provenance import PROVENANCE_KEYS, write_provenance
 
-        with atomic_path(path, overwrite=overwrite) as tmp:
-            self.to_frame().to_csv(tmp, index=False)
+        write_csv(self.to_frame(), path, overwrite=overwrite)
         known = {k: provenance.pop(k, None) for k in PROVENANCE_KEYS if k != "max_level"}
         write_provenance(
             path,

@@ -113,15 +113,14 @@ def summary_frame(result):
 
 
 def _write_files(result, staging: Path, *, basis: bool) -> None:
-    from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.atomic_files import write_csv
     from napari_usignal3d.provenance import write_provenance
     from napari_usignal3d.stats.plots import plot_spectrum, save_figure
 
     result.save(staging)  # mesh.ply, spectrum.csv (+ .json), parameters.json
     if basis:
         result.basis.save(staging / "basis.npz")
-    with atomic_path(staging / "summary.csv") as tmp:
-        summary_frame(result).to_csv(tmp, index=False)
+    write_csv(summary_frame(result), staging / "summary.csv")
     write_provenance(
         staging / "summary.csv",
         kind="summary of one cell",

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d._version import __version__
-from napari_usignal3d.atomic_files import atomic_path, write_json
+from napari_usignal3d.atomic_files import write_csv, write_json
 from napari_usignal3d.processes import (
     CONNECT_TIMEOUT_S,
     Terminated,
@@ -714,6 +714,5 @@ def _write_errors(out: Path, errors: list[dict], provenance: dict) -> None:
 
     rows = [{k: e.get(k) for k in _ERROR_COLUMNS} for e in errors]
     write_json(out / "errors.json", {"errors": rows}, overwrite=True)
-    with atomic_path(out / "errors.csv", overwrite=True) as tmp:
-        pd.DataFrame(rows, columns=_ERROR_COLUMNS).to_csv(tmp, index=False)
+    write_csv(pd.DataFrame(rows, columns=_ERROR_COLUMNS), out / "errors.csv", overwrite=True)
     write_provenance(out / "errors.csv", kind="batch errors", **provenance)

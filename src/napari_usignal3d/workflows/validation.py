@@ -38,7 +38,7 @@ import numpy as np
 import numpy.typing as npt
 from threadpoolctl import threadpool_limits
 
-from napari_usignal3d.atomic_files import OutputExistsError, atomic_path
+from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_csv
 from napari_usignal3d.harmonics.basis import compute_basis, n_pairs
 from napari_usignal3d.harmonics.resolution import estimate_resolution
 from napari_usignal3d.harmonics.spectra import Spectrum, spectrum, spectrum_from_coefficients
@@ -359,9 +359,7 @@ class _Run:
     def save_frame(self, name: str, df) -> Path:
         from napari_usignal3d.provenance import write_provenance
 
-        path = self.out / name
-        with atomic_path(path, overwrite=self.overwrite) as tmp:
-            df.to_csv(tmp, index=False)
+        path = write_csv(df, self.out / name, overwrite=self.overwrite)
         self.files.append(path)
         # synthetic polka-dot patterns on synthetic cells: nothing was measured in an image
         self.files.append(
