@@ -1,11 +1,14 @@
 """Fault injection: a batch of 12 cells on a local Dask cluster survives damaged inputs, damaged
-outputs, damaged basis caches and ``kill -9`` at seeded random moments.
+outputs, damaged basis caches, ``kill -9`` and SIGTERM at seeded random moments, and a second
+batch started on the same results folder.  One cell's id holds control characters (a carriage
+return and a tab, from its file name) throughout.
 
 After every run that finishes, whatever came before it:
 
 - every input appears exactly once in the tables (or, while damaged, in ``errors.json``);
 - the tables and every cell's spectrum file are bit-identical to a clean run's;
-- nothing partial is trusted: every finished cell verifies against its checksums.
+- nothing partial is trusted: every finished cell verifies against its checksums;
+- no process of a stopped run is left behind, and no lock.
 
 The test runs a short campaign (one round of each fault kind).  A longer, randomised one::
 
@@ -15,6 +18,7 @@ The test runs a short campaign (one round of each fault kind).  A longer, random
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import subprocess
@@ -34,6 +38,7 @@ from napari_usignal3d.workflows.cell_folders import (
     marker_folders,
     verify_outputs,
 )
+from napari_usignal3d.workflows.results_lock import LOCK_NAME, read_lock
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _batch_helpers import write_cells  # noqa: E402
@@ -51,9 +56,9 @@ class Campaign:
         self.client = client
         self.rng = np.random.default_rng(seed)
         self.inputs = self.root / "in"
-        self.files = write_cells(
-            self.inputs, [f"{c}/cell{i}" for c in "AB" for i in range(N_CELLS // 2)], subdivisions=3
-        )
+        names = [f"{c}/cell{i}" for c in "AB" for i in range(N_CELLS // 2)]
+        names[-1] = "B/c\rell\t5"  # an id with control characters, from its file name
+        self.files = write_cells(self.inputs, names, subdivisions=3)
         self.originals = {f: f.read_bytes() for f in self.files}
         self.out = self.root / "res"
         self.cache = self.root / "cache"
@@ -77,15 +82,11 @@ class Campaign:
         return [*cmd, "--scheduler", self.client.scheduler.address]
 
     def start(self, own_cluster: bool = False) -> subprocess.Popen:
-        env = {
-            **os.environ,
-            "PYTHONPATH": os.pathsep.join([_SRC, os.environ.get("PYTHONPATH", "")]),
-        }
         return subprocess.Popen(
             self._command(own_cluster),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
-            env=env,
+            env=_env(),
             start_new_session=True,  # its own group: kill -9 takes its local cluster with it
         )
 
@@ -149,6 +150,74 @@ class Campaign:
         if self.rng.random() < 0.5:
             self.idle()  # else the next run races the killed run's last tasks
 
+    def terminate(self) -> None:
+        """SIGTERM (what Slurm and Kubernetes send) to the batch's process group once some of
+        the cells to do have finished: it stops with one line, exit 143, and the tables of
+        the cells that finished; its processes end with it."""
+        todo = self._some_cells(int(self.rng.integers(3, N_CELLS)))
+        for f in todo:  # give the run work to do
+            (f / MARKER).unlink()
+        k = int(self.rng.integers(1, len(todo)))
+        before = len(marker_folders(self.out))
+        proc = self.start()
+        try:
+            while proc.poll() is None and len(marker_folders(self.out)) - before < k:
+                time.sleep(0.01)
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                self._count("SIGTERM")
+            _, err = proc.communicate(timeout=240)
+        finally:
+            _end_group(proc)
+        err = err.decode()
+        if proc.returncode != 143:  # it had finished before the signal
+            assert proc.returncode in (0, 1), err
+            return
+        lines = [ln for ln in err.splitlines() if ln.startswith("usignal3d")]
+        assert lines and lines[-1].startswith("usignal3d batch: stopped by SIGTERM"), err
+        assert "Traceback" not in err and "leaked" not in err, err
+        assert json.loads((self.out / "batch.json").read_text())["status"] == "terminated"
+        summary = _summary(self.out)
+        keys = list(zip(summary["condition"], summary["cell"]))
+        assert len(keys) == len(set(keys)) and set(keys) <= self.expected
+        assert _group_gone(proc.pid), "a process of the stopped run is still alive"
+        assert not (self.out / LOCK_NAME).exists()
+        self.idle()  # the cancelled cells that were running end on the cluster
+
+    def second_batch(self) -> None:
+        """A second batch on the same results folder while the first holds it (frozen by
+        SIGSTOP, so that the race is always lost): it refuses at once, naming the first, and
+        touches nothing (``--wait``: tests/test_batch_faults.py)."""
+        for f in self._some_cells(int(self.rng.integers(2, 5))):
+            (f / MARKER).unlink()
+        lock = self.out / LOCK_NAME
+        first = self.start()
+        try:
+            while first.poll() is None and (read_lock(lock) or {}).get("pid") != first.pid:
+                time.sleep(0.005)
+            if first.poll() is not None:  # finished before it could be caught (never seen)
+                assert first.returncode in (0, 1)
+                return
+            os.killpg(first.pid, signal.SIGSTOP)
+            try:
+                errors = (self.out / "errors.json").read_bytes()
+                second = subprocess.run(
+                    self._command(False), capture_output=True, text=True, env=_env(), timeout=240
+                )
+                assert second.returncode == 2, second.stderr
+                assert f"is in use by the batch run of pid {first.pid}" in second.stderr
+                assert "Traceback" not in second.stderr, second.stderr
+                assert (self.out / "errors.json").read_bytes() == errors  # nothing touched
+                assert read_lock(lock)["pid"] == first.pid
+                self._count("a second batch on the folder")
+            finally:
+                os.killpg(first.pid, signal.SIGCONT)
+            first.communicate(timeout=240)
+            assert first.returncode in (0, 1)  # the resume then runs after it
+        finally:
+            _end_group(first)
+        self.idle()
+
     def kill_a_worker(self) -> None:
         """kill -9 a Dask worker process while the batch runs (its nanny restarts it)."""
         for f in self._some_cells(4):  # give the run work to do
@@ -211,9 +280,9 @@ class Campaign:
         self._count("damaged input (same size and time)")
         self._count("damaged input (cut)")
         self.finish()
-        errors = pd.read_csv(self.out / "errors.csv")
+        errors = pd.read_csv(self.out / "errors.csv", dtype={"cell": str})
         assert sorted(errors["cell"]) == sorted(f.stem for f in victims), errors
-        summary = pd.read_csv(self.out / "summary.csv")
+        summary = _summary(self.out)
         got = set(zip(summary["condition"], summary["cell"]))
         assert got == self.expected - {(f.parent.name, f.stem) for f in victims}
         for f in victims:
@@ -246,7 +315,7 @@ class Campaign:
 
     def check(self) -> None:
         """Every input once, bit-identical to the clean run, every finished cell verified."""
-        summary = pd.read_csv(self.out / "summary.csv")
+        summary = _summary(self.out)
         keys = list(zip(summary["condition"], summary["cell"]))
         errors = (self.out / "errors.csv").read_text()
         assert len(keys) == len(set(keys)) == N_CELLS, (keys, errors, self.last_err)
@@ -263,6 +332,7 @@ class Campaign:
             assert rec is not None, (folder, why)
             assert verify_outputs(folder, rec) == "", folder
             assert not [n for n in rec["files"] if ".part" in n], folder
+        assert not (self.out / LOCK_NAME).exists()
         self.checks += 1
         self.survived = sum(self.injected.values())
 
@@ -271,6 +341,38 @@ class Campaign:
         total = sum(self.injected.values())
         lines.append(f"{total} faults injected, {self.survived} survived ({self.checks} checks)")
         return "\n".join(lines)
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([_SRC, os.environ.get("PYTHONPATH", "")])}
+
+
+def _summary(out: Path) -> pd.DataFrame:
+    """summary.csv as written (ids with control characters are quoted there)."""
+    return pd.read_csv(out / "summary.csv", dtype={"cell": str, "condition": str})
+
+
+def _end_group(proc: subprocess.Popen) -> None:
+    """Nothing of a started run is left behind."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    try:
+        proc.communicate(timeout=30)
+    except (subprocess.TimeoutExpired, ValueError):
+        pass
+
+
+def _group_gone(pgid: int, timeout: float = 30) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def _flip(path: Path, rng, printable: bool = False) -> None:
@@ -290,6 +392,8 @@ ROUNDS = {
     "kill-after-cells": lambda c: [c.kill_after_cells() for _ in range(2)],
     "kill-own-cluster": lambda c: c.kill_after_cells(own_cluster=True),
     "kill-worker": lambda c: c.kill_a_worker(),
+    "sigterm": lambda c: c.terminate(),
+    "second-batch": lambda c: c.second_batch(),
     "outputs": lambda c: c.damage_outputs(),
     "inputs": lambda c: c.damage_inputs(),
     "cache": lambda c: c.damage_cache(),
@@ -333,6 +437,8 @@ def test_batch_survives_faults(tmp_path):
     assert c.checks == len(ROUNDS) + 1
     for kind in ("kill -9", "damaged output", "damaged input", "damaged cache"):
         assert sum(n for k, n in c.injected.items() if k.startswith(kind)) >= 2, c.report()
+    for kind in ("SIGTERM", "a second batch"):
+        assert sum(n for k, n in c.injected.items() if k.startswith(kind)) >= 1, c.report()
     assert c.survived == sum(c.injected.values()) >= 15
 
 

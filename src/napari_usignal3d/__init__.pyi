@@ -4,7 +4,7 @@
 
 from . import stats as analysis
 from ._version import __version__
-from .atomic_files import OutputExistsError
+from .atomic_files import OutputExistsError, OutputWriteError
 from .harmonics.basis import Basis, compute_basis, default_cache_dir, level_of_index, n_pairs
 from .harmonics.laplacian import laplacian_matrices, lumped_mass, robust_matrices
 from .harmonics.memory import MemoryLimitError, estimate_basis_memory
@@ -43,6 +43,7 @@ from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
+from .processes import SchedulerConnectionError
 from .shape.blebs import BlebClassifier, BlebResult, detect_blebs, train_bleb_classifier
 from .shape.curvature import gaussian_curvature, mean_curvature
 from .shape.regions import enrichment
@@ -74,10 +75,11 @@ from .warning_types import (
     USignal3DWarning,
     VertexCountWarning,
 )
-from .workflows.batches import BatchParams, BatchResult, batch
+from .workflows.batches import BatchParams, BatchResult, BatchStopped, batch
 from .workflows.image_analysis import analyze_image
 from .workflows.label_analysis import LabelsAnalysis, analyze_labels
 from .workflows.pipeline import ImageAnalysis, LabelResult
+from .workflows.results_lock import FolderInUseError
 
 __all__ = [
     "__version__",
@@ -124,6 +126,9 @@ __all__ = [
     "batch",
     "BatchParams",
     "BatchResult",
+    "BatchStopped",
+    "FolderInUseError",
+    "SchedulerConnectionError",
     "read_results",
     "Basis",
     "Mesh",
@@ -132,6 +137,7 @@ __all__ = [
     "MeshReadError",
     "MeshReport",
     "OutputExistsError",
+    "OutputWriteError",
     "RepairReport",
     "ResolutionReport",
     "Spectrum",
