@@ -55,7 +55,12 @@ class ShapeSignalsWidget(PluginWidget):
     """Curvature and blebs of a Surface layer as per-vertex signals, outlines and table rows."""
 
     title = "Shape signals"
+    tab_title = "Shape"
     run_text = "Compute"
+    run_tip = (
+        "Compute the chosen shape signals (curvature, blebs) of 'surface' as new signals; with"
+        " blebs, their rows in the Results table."
+    )
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
@@ -133,7 +138,7 @@ class ShapeSignalsWidget(PluginWidget):
         return names, curv, blebs
 
     def run(self) -> None:
-        surf = self._require(self.surface.value, "a Surface layer")
+        surf = self._require(self.surface.value, "a Surface layer in 'surface'")
         names, curv, bleb_opts = self.options()
         fr = L.layer_frame(surf, L.layer_time(self.viewer, surf), validate="none")
 
@@ -144,7 +149,7 @@ class ShapeSignalsWidget(PluginWidget):
         self.task.start(work, lambda out: self._store(surf, fr, *out), desc="shape", total=1)
 
     def _store(self, surf, fr: L.Frame, signals: dict, blebs) -> str:
-        rows = None if fr.t is None else fr.vertex_slice
+        rows = None if fr.t is None and fr.label is None else fr.vertex_slice
         for k, (name, values) in enumerate(signals.items()):
             L.set_signal(surf, name, np.asarray(values, float), rows=rows, show=k == 0)
         text = f"{', '.join(signals)} on {surf.name!r}"
@@ -166,9 +171,10 @@ class ShapeSignalsWidget(PluginWidget):
                 "bleb_area_fraction": float(table["area_um2"].sum()) / area if area else 0.0,
             },
             fr.t,
+            fr.label,
         )
         rows = table.rename(columns={f"centre_{a}_um": f"centroid_{a}_um" for a in "zyx"})
-        L.set_bleb_rows(surf, rows.to_dict("records"), fr.t)
+        L.set_bleb_rows(surf, rows.to_dict("records"), fr.t, fr.label)
         results_changed(self.viewer)
         if self.outline.value:
             L.state(surf).setdefault("bleb_outline", {})[-1 if fr.t is None else fr.t] = _lifted(

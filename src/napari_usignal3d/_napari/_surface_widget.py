@@ -14,6 +14,7 @@ from napari_usignal3d._napari._base import (
     LAPLACIAN_CHOICES,
     LAPLACIAN_TIP,
     PluginWidget,
+    VoxelSize,
     ask,
     world_offset,
 )
@@ -108,10 +109,11 @@ def start_refine(
     from napari_usignal3d.harmonics.resolution import estimate_resolution
     from napari_usignal3d.mesh.container import Mesh
 
-    if L.is_timelapse(layer):
+    if L.is_timelapse(layer) or L.is_multi(layer):
+        what = "a time-lapse surface" if L.is_timelapse(layer) else "a layer of many objects"
         raise ValueError(
-            f"{layer.name!r} is a time-lapse surface: 'Refine mesh' works on a 3D surface;"
-            " make the surface again with a larger 'decimate to (vertices)'"
+            f"{layer.name!r} is {what}: 'Refine mesh' works on one 3D surface;"
+            " make the surfaces again with a larger 'decimate to (vertices)'"
         )
     fr = L.layer_frame(layer, validate="none")
     target = int(target_vertices)
@@ -138,9 +140,8 @@ def start_refine(
 
     def add(new: Mesh):
         shown = L.state(layer).get("signal")
-        md = {
-            k: v for k, v in L.state(layer).items() if k in ("source_image", "parameters", "group")
-        }
+        keep = ("source_image", "parameters", "group", "condition", "mask_layer", "label")
+        md = {k: v for k, v in L.state(layer).items() if k in (*keep, "voxel_size_um")}
         md["refined_from"] = layer.name
         data, kw, _ = L.surface_layer_data(
             new,
@@ -164,12 +165,18 @@ class SurfaceFromImageWidget(PluginWidget):
     """Image layer (+ optional Labels mask) -> closed cell surface in micrometres."""
 
     title = "Cell surface from image"
+    tab_title = "1 Surface"
     run_text = "Make surface"
+    run_tip = (
+        "Segment 'image' and mesh the cell (or, in mask mode, the chosen label or all labels)"
+        " as a closed surface in micrometres: a new Surface layer."
+    )
     mask: ComboBox  # type: ignore[assignment]  # the form's field, not QWidget.mask()
 
     def __init__(self, napari_viewer: napari.Viewer) -> None:
         super().__init__(napari_viewer)
         self.image = self._layer_combo(Image, "image")
+        self.voxel = VoxelSize()
         self.mask = self._layer_combo(Labels, "mask (Labels)", nullable=True)
         self._label_fields()
         self.mode = ComboBox(label="segmentation", choices=list(MODES), value="otsu")
@@ -201,6 +208,7 @@ class SurfaceFromImageWidget(PluginWidget):
         self.form.extend(
             [
                 self.image,
+                *self.voxel.widgets,
                 self.mode,
                 self.threshold,
                 self.threshold_hint,
@@ -286,16 +294,25 @@ class SurfaceFromImageWidget(PluginWidget):
             "A 3D (Z, Y, X) or time-lapse (T, Z, Y, X) single-channel image;"
             " its layer scale is the voxel size in micrometres.",
         )
+        self.tip(
+            self.voxel.field,
+            "The image's voxel size in micrometres (z, y, x), from its layer scale; areas,"
+            " volumes and radii follow it. A typed size becomes the layer's scale.",
+        )
+        self.tip(self.voxel.warning, "Shown when the voxel size is 1: no calibration.")
         self.tip(self.mode, MODE_TIP)
         self.mode_options.tooltips(self.tip)
         self.tip(
             self.threshold,
-            "(image units; range and Otsu value below)",
-            source=seg,
-            param="threshold",
+            "Voxels brighter than this are the cell, in the image's own units (its range and"
+            " Otsu's value are shown below).",
         )
         self.tip(self.threshold_hint, "Range and Otsu threshold of the chosen image.")
-        self.tip(self.mask, "The cell as a Labels layer.", source=seg, param="mode")
+        self.tip(
+            self.mask,
+            "The Labels layer that holds the cell (or the cells: then choose a label, or all)"
+            " in mask mode.",
+        )
         self.tip(
             self.label,
             "The object of the Labels layer to mesh, or 'all labels': one surface per object"
@@ -311,8 +328,15 @@ class SurfaceFromImageWidget(PluginWidget):
         src = analyze_labels
         self.tip(self.max_level, "(dimensionless)", source=src, param="max_level")
         self.tip(self.laplacian, LAPLACIAN_TIP, source=src, param="laplacian")
-        self.tip(self.min_voxels, "(voxels)", source=src, param="min_voxels")
-        self.tip(self.exclude_border, "", source=src, param="exclude_border")
+        self.tip(
+            self.min_voxels,
+            "Labels with fewer voxels are left out (listed as too_small in the Results table).",
+        )
+        self.tip(
+            self.exclude_border,
+            "On: the labels that touch the image border are left out (listed in the Results"
+            " table); off: they are analysed and marked in its touches_border column.",
+        )
         self.tip(self.label_workers, "(processes)", source=src, param="workers")
         self.tip(self.time_points, "current: the time point the viewer shows; all: every one.")
         self.tip(self.deconvolution, "Deconvolve with a measured PSF before segmenting.")
@@ -325,13 +349,16 @@ class SurfaceFromImageWidget(PluginWidget):
         self.tip(self.mesh_smoothing, "(count)", source=mesh, param="smoothing_iterations")
         self.tip(
             self.target_vertices,
-            "0 keeps every marching-cubes vertex.",
-            source=mesh,
-            param="target_vertices",
+            "Simplify the surface to about this many vertices; 0 keeps every marching-cubes"
+            " vertex (a finer surface resolves more frequency levels).",
         )
         self.tip(self.add_mask, "Add the segmented cell as a (hidden) Labels layer.")
         self.tip(self.refine_surface, "The Surface layer to refine (a new layer is made).")
-        self.tip(self.refine_target, "(vertices)", source=refine_mesh, param="target_vertices")
+        self.tip(
+            self.refine_target,
+            "Vertices of the refined surface (more than the surface has; a finer mesh resolves"
+            " more frequency levels).",
+        )
         self.tip(self.refine_method, "", source=refine_mesh, param="method")
         self.tip(self.refine_button, "Subdivide the surface; its signals are interpolated.")
 
@@ -340,11 +367,35 @@ class SurfaceFromImageWidget(PluginWidget):
             "smoothing_sigma_px=1": "'smoothing sigma (px)' = 1",
             "smoothing_sigma_px": "'smoothing sigma (px)'",
             "mask_sigma_px=1": "a smoother mask",
+            "us.refine_mesh": "'Refine mesh' (below)",
             "refine_mesh": "'Refine mesh' (below)",
             "target_vertices": "'decimate to (vertices)'",
             "threshold_scale": "the threshold ('threshold' mode)",
-            "voxel_size_um": "the image layer's scale",
+            "voxel_size_um": "'voxel size (um, z y x)'",
+            "exclude_border=True": "'leave out objects on the border' on",
+            "exclude_border=False": "'leave out objects on the border' off",
+            "exclude_border": "'leave out objects on the border'",
+            "min_voxels": "'smallest object (voxels)'",
+            "max_level": "'max level L'",
+            "workers": "'worker processes'",
+            "mesh_smoothing_iterations": "'mesh smoothing iterations'",
+            "smoothing_iterations": "'mesh smoothing iterations'",
+            "wiener_w": "'Wiener w'",
+            "rl_iterations": "'Richardson-Lucy iterations'",
+            "psf_voxel_size_um": "the PSF layer's scale",
+            "surface_from_image": "a finer surface (a larger 'decimate to (vertices)')",
+            "(each result's info['warnings'] holds its own)": "",
         }
+
+    def confirm_uncalibrated(self, image) -> bool:
+        """Ask whether to analyse an image whose voxel size is 1 x 1 x 1 um (True: go on)."""
+        return ask(
+            self,
+            self.title,
+            f"The image {image.name!r} has voxel size 1 x 1 x 1 um: it carries no calibration,"
+            " and areas, volumes and radii would be in voxels, not micrometres.\n\nAnalyse it"
+            " anyway? (No: type its voxel size in 'voxel size (um, z y x)' first.)",
+        )
 
     # -- form logic -------------------------------------------------------------------------
     def _update_visibility(self, *_) -> None:
@@ -372,6 +423,7 @@ class SurfaceFromImageWidget(PluginWidget):
         if self.image.value is not self._hint_for:
             self._hint = None
             self._threshold_set = False
+        self.voxel.follow(self.image.value)
         self._update_visibility()
 
     # -- the label chooser ------------------------------------------------------------------
@@ -413,7 +465,7 @@ class SurfaceFromImageWidget(PluginWidget):
             self._stop_picking("stopped picking")
             return
         try:
-            lay = self._require(self.mask.value, "a Labels layer as mask")
+            lay = self._require(self.mask.value, "a Labels layer in 'mask (Labels)'")
         except ValueError as exc:
             self.task._report_error(exc)
             return
@@ -470,6 +522,9 @@ class SurfaceFromImageWidget(PluginWidget):
         }
         if "target_vertices" in kw:
             options["target_vertices"] = kw["target_vertices"]
+        # the bases go to the basis cache, as the Harmonics dock's do: a saved analysis
+        # reopens with them
+        options["cache"] = True
         return options
 
     def _on_threshold(self, *_) -> None:
@@ -490,8 +545,6 @@ class SurfaceFromImageWidget(PluginWidget):
         self.threshold_hint.value = f"range {lo:.6g} .. {hi:.6g}, Otsu {otsu:.6g}"
         self._setting_threshold = True
         try:
-            self.threshold.min = min(lo, 0.0)
-            self.threshold.max = max(hi, 1.0)
             self.threshold.step = float(max((hi - lo) / 200, 1e-6))
             if not self._threshold_set:
                 self.threshold.value = otsu
@@ -528,21 +581,25 @@ class SurfaceFromImageWidget(PluginWidget):
 
     # -- running ----------------------------------------------------------------------------
     def run(self) -> None:
-        image = self._require(self.image.value, "an Image layer")
+        image = self._require(self.image.value, "an Image layer in 'image'")
         if image.rgb:
             raise ValueError(f"image {image.name!r} is RGB; use a single-channel 3D image")
-        voxel = tuple(float(s) for s in image.scale[-3:])
         ts = _time_points(
             image,
             self.time_points.value,
             _current_index(self.viewer, image) if image.ndim == 4 else None,
         )
+        self.voxel.follow(image)
+        if self.voxel.uncalibrated() and not self.confirm_uncalibrated(image):
+            self._set_status("not run: type the voxel size in 'voxel size (um, z y x)'")
+            return
+        voxel = self.voxel.checked(image)
         kw = self.parameters()
         if kw["mode"] == "threshold":
             self._check_threshold(image, kw["threshold"])
         self._params = dict(kw)
         if "deconvolution" in kw:
-            psf = self._require(self.psf.value, "a PSF image layer for deconvolution")
+            psf = self._require(self.psf.value, "a PSF image layer in 'PSF' for deconvolution")
             kw["psf"] = np.asarray(psf.data)
             kw["psf_voxel_size_um"] = tuple(float(x) for x in psf.scale[-3:])
         mask_layer = self.mask.value
@@ -552,7 +609,9 @@ class SurfaceFromImageWidget(PluginWidget):
             return
         if kw["mode"] == "mask":
             if mask_layer is None:
-                raise ValueError("segmentation 'mask' needs a Labels layer as mask")
+                raise ValueError(
+                    "segmentation 'mask' needs a Labels layer: choose one in 'mask (Labels)'"
+                )
             choice = self._which_labels(mask_layer)
             if choice is None:
                 return
@@ -698,9 +757,13 @@ class SurfaceFromImageWidget(PluginWidget):
                 },
             )
             msg = f"{len(meshes)} time points, {len(v)} vertices in all"
-        layer.metadata[L.META]["source_image"] = image.name
+        st = layer.metadata[L.META]
+        st["source_image"] = image.name
+        st["voxel_size_um"] = [float(x) for x in image.scale[-3:]]
         if "label" in params:
-            layer.metadata[L.META]["label"] = params["label"]
+            st["label"] = params["label"]
+        if params.get("mode") == "mask" and self.mask.value is not None:
+            st["mask_layer"] = self.mask.value.name  # the mask it was made from
         layer.metadata[L.META]["surface_info"] = {
             (-1 if t is None else t): {k: v for k, v in inf.items() if k != "segmentation"}
             for t, inf in infos.items()
@@ -732,13 +795,18 @@ class SurfaceFromImageWidget(PluginWidget):
         )
         index = self.viewer.layers.index(surface) if surface in self.viewer.layers else None
         self.viewer.layers.insert(len(self.viewer.layers) if index is None else index, lab)
+        st = L.state(surface)
+        if "mask_layer" not in st:  # the segmented cell: Measure intensity's cell mask
+            st["mask_layer"] = lab.name
         if surface in self.viewer.layers:  # the surface stays the selected layer
             self.viewer.layers.selection.active = surface
         self.reset_choices()
 
     def _refine_clicked(self, *_) -> None:
         try:
-            layer = self._require(self.refine_surface.value, "a Surface layer to refine")
+            layer = self._require(
+                self.refine_surface.value, "a Surface layer to refine in 'surface'"
+            )
             start_refine(
                 self,
                 layer,

@@ -137,13 +137,14 @@ def _filters() -> list:
     return warnings.filters  # type: ignore[return-value]
 
 
-def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> None:
+def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> list[str]:
     """Show the collected warnings as one napari warning notification (each text once).
 
     ``translate(w)`` may return a GUI wording (``str``), a ``(message, actions)`` pair for a
     notification with buttons, or None to keep the core's message.  One notification for all
     of a task's warnings: each toast animates over napari's canvas, and every frame of a 3D
-    scene costs ~0.3 s.
+    scene costs ~0.3 s.  The first warning's text follows the title on the first line (a
+    notification shows one line until expanded); returns the texts shown.
     """
     texts: list[str] = []
     actions: list = []
@@ -157,13 +158,34 @@ def notify_warnings(title: str, caught: list[CaughtWarning], translate=None) -> 
         if text not in texts:
             texts.append(text)
     if not texts:
-        return
-    body = texts[0] if len(texts) == 1 else "\n".join(f"- {t}" for t in texts)
-    sep = " " if len(texts) == 1 else "\n"
+        return texts
+    body = texts[0] if len(texts) == 1 else "\n".join(f"({i}) {t}" for i, t in enumerate(texts, 1))
+    message = f"{title}: {body}"
     if actions:
-        notify(f"{title}:{sep}{body}", "warning", actions=actions)
+        notify(message, "warning", actions=actions)
     else:
-        show_warning(f"{title}:{sep}{body}")
+        show_warning(message)
+    _expand_toast(message)
+    return texts
+
+
+def _expand_toast(message: str) -> None:
+    """Open napari's toast of ``message`` to its whole text (it shows one line until asked).
+
+    The toast is napari's own widget: if its interface changes, it stays folded (the dock's
+    message box has the whole text anyway).
+    """
+    try:
+        from napari._qt.dialogs.qt_notification import NapariQtNotification
+    except ImportError:  # pragma: no cover - napari without Qt
+        return
+    for toast in reversed(list(getattr(NapariQtNotification, "_instances", []))):
+        try:
+            if toast.message.text() == message and not toast.property("expanded"):
+                toast.expand()
+                return
+        except (AttributeError, RuntimeError):
+            return
 
 
 class _PluginNotification(Notification):
@@ -289,8 +311,13 @@ class TaskRunner:
         self.last_seconds: float | None = None
         self.last_result_seconds: float | None = None  # GUI-thread time of on_result
         self.last_done_at: float | None = None  # perf_counter() when the result arrived
+        self.last_done_cpu: float | None = None  # thread_time() of the GUI thread then
         self.last_warnings: list[CaughtWarning] = []
         self.last_thread: threading.Thread | None = None
+        # the dock's GUI wording of an error message, and its box of messages in full
+        self.translate_error: Callable[[str], str] | None = None
+        self.show_messages: Callable[[list[str], str], None] | None = None
+        self.last_error_text: str | None = None
 
     @property
     def running(self) -> bool:
@@ -367,6 +394,7 @@ class TaskRunner:
 
     def _done(self, job: _Job) -> None:
         self.last_done_at = time.perf_counter()
+        self.last_done_cpu = time.thread_time()  # the GUI thread's own clock
         box = job.box
         self._finish()
         self.last_seconds = box.get("seconds")
@@ -397,21 +425,29 @@ class TaskRunner:
 
         if caught:
             warned = list(caught)
-            QTimer.singleShot(
-                0, lambda: notify_warnings(self.title, warned, self.translate_warning)
-            )
+
+            def show() -> None:
+                texts = notify_warnings(self.title, warned, self.translate_warning)
+                if texts and self.show_messages is not None:
+                    self.show_messages(texts, "warning")
+
+            QTimer.singleShot(0, show)
 
     def cancel(self) -> None:
         """Drop the running task's result; the core stops at its next progress report."""
         job = self._job
         if job is None:
             return
+        from qtpy.QtCore import QTimer
+
         job.cancel.set()
         job.kill()
         self._finish()
         self._set_progress(0, 1, "cancelled")
         self._set_status("cancelled")
-        show_info(f"{self.title}: cancelled")
+        # the toast a turn later: Cancel itself returns at once (a toast over a 3D canvas
+        # costs frames)
+        QTimer.singleShot(0, lambda: show_info(f"{self.title}: cancelled"))
 
     def _finish(self) -> None:
         job = self._job
@@ -423,10 +459,17 @@ class TaskRunner:
     def _report_error(self, exc: BaseException) -> None:
         if isinstance(exc, SolveCancelled):  # ours, or the core's after our cancel hook
             return
+        # the message is what is kept: a traceback would hold the dock (and the viewer) alive
+        exc.__traceback__ = None
         self.last_error = exc
         msg = str(exc) or type(exc).__name__
+        if self.translate_error is not None:
+            msg = self.translate_error(msg)
+        self.last_error_text = msg
         self._set_status(f"error: {msg.splitlines()[0]}")
         self._set_progress(0, 1, "error")
+        if self.show_messages is not None:
+            self.show_messages([msg], "error")
         show_error(f"{self.title}: {msg}")
 
 

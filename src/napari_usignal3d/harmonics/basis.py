@@ -15,6 +15,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -52,6 +53,7 @@ __all__ = [
     "n_pairs",
     "level_of_index",
     "default_cache_dir",
+    "load_cached_basis",
     "LAPLACIANS",
     "check_max_level",
     "MemoryLimitError",
@@ -576,6 +578,42 @@ def compute_basis(
                 f"could not write the basis cache in {cache_dir}: {exc}", CacheWarning, stacklevel=2
             )
     return basis
+
+
+def load_cached_basis(
+    mesh_hash: str,
+    max_level: int,
+    laplacian: str = "cotan",
+    *,
+    cache: Literal[True] | str | os.PathLike = True,
+    dtype=np.float64,
+) -> Basis | None:
+    """The cached basis of the mesh whose :func:`~napari_usignal3d.mesh.container.mesh_hash`
+    is ``mesh_hash``, truncated to ``max_level``, or None; never computes one.
+
+    Parameters
+    ----------
+    mesh_hash : str
+        The cache key of the mesh (``Basis.mesh_hash`` of the basis once computed).
+    max_level : int
+        Levels wanted; an entry with fewer levels gives None.
+    laplacian : {"cotan", "robust"}
+        The Laplacian the basis was computed with.
+    cache : True or path
+        ``True``: :func:`default_cache_dir`; a path: that folder.
+    dtype : numpy dtype
+        Of the cached eigenvectors.
+
+    Returns
+    -------
+    Basis or None
+        A verified entry (its checksum and mesh hash checked), or None if there is none.
+    """
+    folder = default_cache_dir() if cache is True else Path(os.fspath(cache))
+    b = _cached_basis(_cache_file(folder, mesh_hash, laplacian, dtype), mesh_hash)
+    if b is None or b.max_level < int(max_level):
+        return None
+    return b if b.max_level == int(max_level) else b.truncated(int(max_level))
 
 
 #: the source of a prior basis passed as ``reuse=`` (cache entries are named by their path)

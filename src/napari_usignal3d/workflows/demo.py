@@ -12,6 +12,10 @@ from pathlib import Path
 __all__ = ["run_demo"]
 
 
+#: the name of the demo's cell in its outputs
+DEMO_CELL = "synthetic blebby cell (sample data)"
+
+
 def run_demo(
     output_dir: str | os.PathLike = "usignal3d-demo",
     *,
@@ -82,7 +86,13 @@ def run_demo(
     staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, suffix=".part", dir=out))
     try:
         result.save(staging)
-        fig = plot_spectrum([spec], labels=[name], error_ratio=err)
+        cell = DEMO_CELL if image is None else _cell_name(image)
+        fig = plot_spectrum(
+            [spec],
+            labels=[name],
+            error_ratio=err,
+            title=f"{cell}: {name}, peak level {spec.peak_level}",
+        )
         save_figure(fig, staging / "spectrum.png")
         _refuse_existing(out, overwrite)  # the user may have made one meanwhile
         paths = []
@@ -149,6 +159,13 @@ def _own_image(path, axes, voxel_size_um, surface_channel: int, channels, say) -
 #: The files of a demo, in the order they are moved into place.
 OUTPUTS = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json", "spectrum.png")
 _STAGING_PREFIX = ".usignal3d-demo-"
+
+
+def _cell_name(image) -> str:
+    """The name of the demo's cell in its figure: the file's name, or "the image given"."""
+    if isinstance(image, (str, os.PathLike)):
+        return Path(image).name
+    return "the image given"
 
 
 def _refuse_existing(out: Path, overwrite: bool) -> None:
