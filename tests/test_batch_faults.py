@@ -629,6 +629,28 @@ def test_a_cell_folder_that_cannot_be_made_names_it(tmp_path, monkeypatch):
     assert "Errno" not in err["error"]
 
 
+def test_a_full_disk_while_the_tables_are_written_names_the_table(tmp_path, monkeypatch, capsys):
+    files = write_cells(tmp_path / "in", ["a"])
+    out = tmp_path / "res"
+    real = pd.DataFrame.to_csv
+
+    def full(self, path=None, *args, **kwargs):  # a full disk raises without a file name
+        if ".summary." in str(path):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, path, *args, **kwargs)
+
+    monkeypatch.setattr(pd.DataFrame, "to_csv", full)
+    args = ["batch", str(files[0]), "-o", str(out), "--workers", "1", "--no-progress",
+            "--max-level", str(L)]  # fmt: skip
+    assert main(args) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert f"{out / 'summary.csv'}: the disk is full" in line and "Errno" not in line
+    assert not list(out.glob(".summary.*"))  # nothing half-written left
+    assert not (out / LOCK_NAME).exists()
+    monkeypatch.setattr(pd.DataFrame, "to_csv", real)  # space again: the cell is reused
+    assert _run(files, out).n_skipped == 1
+
+
 # -- 15: SIGTERM ----------------------------------------------------------------------------------
 @pytest.mark.skipif(os.name != "posix", reason="process groups, SIGTERM")
 @pytest.mark.timeout(400)

@@ -151,16 +151,28 @@ class Campaign:
             self.idle()  # else the next run races the killed run's last tasks
 
     def terminate(self) -> None:
-        """SIGTERM (what Slurm and Kubernetes send) to the batch's process group once some of
-        the cells to do have finished: it stops with one line, exit 143, and the tables of
-        the cells that finished; its processes end with it."""
-        todo = self._some_cells(int(self.rng.integers(3, N_CELLS)))
+        """A second batch on the results folder while the first holds it, then SIGTERM (what
+        Slurm and Kubernetes send) to the first's process group once some of its cells have
+        finished.
+
+        The second is started while the first is frozen (SIGSTOP), so that the race is always
+        lost: it refuses at once, naming the first, and touches nothing (``--wait``:
+        tests/test_batch_faults.py).  The first, stopped by SIGTERM, ends with one line, exit
+        143, ``batch.json`` saying so and the tables of the cells that finished; its
+        processes end with it, and its lock is gone.
+        """
+        todo = self._some_cells(int(self.rng.integers(3, 7)))
         for f in todo:  # give the run work to do
             (f / MARKER).unlink()
         k = int(self.rng.integers(1, len(todo)))
         before = len(marker_folders(self.out))
+        lock = self.out / LOCK_NAME
         proc = self.start()
         try:
+            while proc.poll() is None and (read_lock(lock) or {}).get("pid") != proc.pid:
+                time.sleep(0.005)
+            if proc.poll() is None:
+                self._second_batch(proc.pid)
             while proc.poll() is None and len(marker_folders(self.out)) - before < k:
                 time.sleep(0.01)
             if proc.poll() is None:
@@ -181,42 +193,25 @@ class Campaign:
         keys = list(zip(summary["condition"], summary["cell"]))
         assert len(keys) == len(set(keys)) and set(keys) <= self.expected
         assert _group_gone(proc.pid), "a process of the stopped run is still alive"
-        assert not (self.out / LOCK_NAME).exists()
+        assert not lock.exists()
         self.idle()  # the cancelled cells that were running end on the cluster
 
-    def second_batch(self) -> None:
-        """A second batch on the same results folder while the first holds it (frozen by
-        SIGSTOP, so that the race is always lost): it refuses at once, naming the first, and
-        touches nothing (``--wait``: tests/test_batch_faults.py)."""
-        for f in self._some_cells(int(self.rng.integers(2, 5))):
-            (f / MARKER).unlink()
-        lock = self.out / LOCK_NAME
-        first = self.start()
+    def _second_batch(self, first: int) -> None:
+        """The second batch, on the folder that the run of pid ``first`` holds (frozen)."""
+        os.killpg(first, signal.SIGSTOP)
         try:
-            while first.poll() is None and (read_lock(lock) or {}).get("pid") != first.pid:
-                time.sleep(0.005)
-            if first.poll() is not None:  # finished before it could be caught (never seen)
-                assert first.returncode in (0, 1)
-                return
-            os.killpg(first.pid, signal.SIGSTOP)
-            try:
-                errors = (self.out / "errors.json").read_bytes()
-                second = subprocess.run(
-                    self._command(False), capture_output=True, text=True, env=_env(), timeout=240
-                )
-                assert second.returncode == 2, second.stderr
-                assert f"is in use by the batch run of pid {first.pid}" in second.stderr
-                assert "Traceback" not in second.stderr, second.stderr
-                assert (self.out / "errors.json").read_bytes() == errors  # nothing touched
-                assert read_lock(lock)["pid"] == first.pid
-                self._count("a second batch on the folder")
-            finally:
-                os.killpg(first.pid, signal.SIGCONT)
-            first.communicate(timeout=240)
-            assert first.returncode in (0, 1)  # the resume then runs after it
+            errors = (self.out / "errors.json").read_bytes()
+            second = subprocess.run(
+                self._command(False), capture_output=True, text=True, env=_env(), timeout=240
+            )
+            assert second.returncode == 2, second.stderr
+            assert f"is in use by the batch run of pid {first}" in second.stderr
+            assert "Traceback" not in second.stderr, second.stderr
+            assert (self.out / "errors.json").read_bytes() == errors  # nothing touched
+            assert read_lock(self.out / LOCK_NAME)["pid"] == first
+            self._count("a second batch on the folder")
         finally:
-            _end_group(first)
-        self.idle()
+            os.killpg(first, signal.SIGCONT)
 
     def kill_a_worker(self) -> None:
         """kill -9 a Dask worker process while the batch runs (its nanny restarts it)."""
@@ -392,8 +387,7 @@ ROUNDS = {
     "kill-after-cells": lambda c: [c.kill_after_cells() for _ in range(2)],
     "kill-own-cluster": lambda c: c.kill_after_cells(own_cluster=True),
     "kill-worker": lambda c: c.kill_a_worker(),
-    "sigterm": lambda c: c.terminate(),
-    "second-batch": lambda c: c.second_batch(),
+    "second-batch-and-sigterm": lambda c: c.terminate(),
     "outputs": lambda c: c.damage_outputs(),
     "inputs": lambda c: c.damage_inputs(),
     "cache": lambda c: c.damage_cache(),
