@@ -40,6 +40,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -346,9 +347,10 @@ class BatchStopped(KeyboardInterrupt):
     def __init__(self, result: BatchResult, cause: BaseException):
         self.result = result
         self.signal = "SIGTERM" if isinstance(cause, Terminated) else "SIGINT"
+        summary: Any = result.summary  # a DataFrame
+        n = len(summary[["condition", "cell", "time"]].drop_duplicates())
         super().__init__(
-            f"stopped by {self.signal}: the tables of {result.output_dir} hold the"
-            f" {len(result.summary[['condition', 'cell', 'time']].drop_duplicates())} finished"
+            f"stopped by {self.signal}: the tables of {result.output_dir} hold the {n} finished"
             " cells; run the same command again to resume"
         )
 
