@@ -1,7 +1,12 @@
-"""Small closed cells with a per-vertex signal, written as mesh files for batch tests."""
+"""Small closed cells with a per-vertex signal, written as mesh files for batch tests, and
+the process-group handling of tests that run the command line."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,3 +40,36 @@ def write_cells(root: Path, names, *, subdivisions: int = 2, field: str = "signa
         us.save_mesh(p, m, {field: u})
         files.append(p)
     return files
+
+
+# -- command-line runs in their own process group -------------------------------------------------
+_SRC = str(Path(us.__file__).resolve().parents[1])
+
+
+def package_env() -> dict:
+    """The environment of a child ``python -m napari_usignal3d.cli``: this package first."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([_SRC, os.environ.get("PYTHONPATH", "")])}
+
+
+def end_group(proc: subprocess.Popen) -> None:
+    """Kill what is left of a child's process group (a test leaves nothing behind)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    try:
+        proc.communicate(timeout=30)
+    except (subprocess.TimeoutExpired, ValueError):
+        pass
+
+
+def group_gone(pgid: int, timeout: float = 30) -> bool:
+    """True once no process of the group ``pgid`` is left (False after ``timeout`` s)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False

@@ -24,7 +24,7 @@ import pytest
 import tifffile
 
 import napari_usignal3d as us
-from _batch_helpers import write_cells
+from _batch_helpers import end_group, group_gone, package_env, write_cells
 from napari_usignal3d.atomic_files import (
     OutputWriteError,
     plain_text,
@@ -43,7 +43,6 @@ from napari_usignal3d.workflows.cell_folders import (
 from napari_usignal3d.workflows.results_lock import LOCK_NAME
 
 L = 3
-_SRC = str(Path(us.__file__).resolve().parents[1])
 
 
 def _run(inputs, out, **kw):
@@ -60,35 +59,8 @@ def _one_line(err: str) -> str:
     return lines[0]
 
 
-def _env() -> dict:
-    return {**os.environ, "PYTHONPATH": os.pathsep.join([_SRC, os.environ.get("PYTHONPATH", "")])}
-
-
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "napari_usignal3d.cli", *args]
-
-
-def _end_group(proc: subprocess.Popen) -> None:
-    """Kill what is left of a child's process group (a test leaves nothing behind)."""
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
-    try:
-        proc.communicate(timeout=30)
-    except (subprocess.TimeoutExpired, ValueError):
-        pass
-
-
-def _group_gone(pgid: int, timeout: float = 30) -> bool:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        try:
-            os.killpg(pgid, 0)
-        except ProcessLookupError:
-            return True
-        time.sleep(0.1)
-    return False
 
 
 # -- 1: ids no table could hold -----------------------------------------------------------------
@@ -529,25 +501,29 @@ def test_two_concurrent_command_lines_on_one_folder_never_corrupt(tmp_path):
     out = tmp_path / "res"
     args = _cli("batch", str(tmp_path / "in"), "-o", str(out), "--workers", "1",
                 "--no-progress", "--max-level", "10")  # fmt: skip
-    first = subprocess.Popen(args, stderr=subprocess.PIPE, env=_env(), start_new_session=True)
+    first = subprocess.Popen(
+        args, stderr=subprocess.PIPE, env=package_env(), start_new_session=True
+    )
     second = None
     try:
         t0 = time.monotonic()
         while not (out / LOCK_NAME).exists() and time.monotonic() - t0 < 60:
             assert first.poll() is None, first.communicate()
             time.sleep(0.02)
-        second = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=120)
+        second = subprocess.run(
+            args, capture_output=True, text=True, env=package_env(), timeout=120
+        )
         if second.returncode != 0:  # the usual case: refused while the first runs
             assert second.returncode == 2, second.stderr
             assert "is in use by the batch run of pid" in _one_line(second.stderr)
         else:  # the first had finished already: the second reused its cells
             assert "6 already done" in second.stdout, second.stdout
         waiting = subprocess.run([*args, "--wait"], capture_output=True, text=True,
-                                 env=_env(), timeout=240)  # fmt: skip
+                                 env=package_env(), timeout=240)  # fmt: skip
         assert waiting.returncode == 0, waiting.stderr
         assert first.wait(timeout=240) == 0
     finally:
-        _end_group(first)
+        end_group(first)
     summary = us.read_results(out)[1]
     assert sorted(summary["cell"]) == [f"c{i}" for i in range(6)]
     assert json.loads((out / "errors.json").read_text())["errors"] == []
@@ -659,7 +635,7 @@ def test_sigterm_stops_the_cells_writes_the_tables_and_resumes(tmp_path):
     out = tmp_path / "res"
     args = _cli("batch", str(tmp_path / "in"), "-o", str(out), "--workers", "2",
                 "--no-progress", "--max-level", "10")  # fmt: skip
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=package_env(),
                             start_new_session=True)  # fmt: skip
     try:
         t0 = time.monotonic()
@@ -672,12 +648,12 @@ def test_sigterm_stops_the_cells_writes_the_tables_and_resumes(tmp_path):
         _, err = proc.communicate(timeout=120)
         err = err.decode()
     finally:
-        _end_group(proc)
+        end_group(proc)
     assert proc.returncode == 143, err
     line = _one_line(err)
     assert line.startswith("usignal3d batch: stopped by SIGTERM: the tables of")
     assert "leaked" not in err and "Traceback" not in err
-    assert _group_gone(proc.pid)  # no worker left behind
+    assert group_gone(proc.pid)  # no worker left behind
     status = json.loads((out / "batch.json").read_text())
     assert status["status"] == "terminated"
     done = {f.parent.name for f in marker_folders(out)}
@@ -733,7 +709,7 @@ def test_ctrl_c_in_dask_mode_is_one_line_and_the_tables_are_written(tmp_path):
         args = _cli("batch", str(tmp_path / "in"), "-o", str(out), "--no-progress",
                     "--max-level", "10", "--scheduler", cluster.scheduler_address)  # fmt: skip
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                env=_env(), start_new_session=True)  # fmt: skip
+                                env=package_env(), start_new_session=True)  # fmt: skip
         t0 = time.monotonic()
         while len(marker_folders(out)) < 1 and time.monotonic() - t0 < 240:
             assert proc.poll() is None, proc.communicate()
@@ -753,7 +729,7 @@ def test_ctrl_c_in_dask_mode_is_one_line_and_the_tables_are_written(tmp_path):
         assert not (out / LOCK_NAME).exists()
     finally:
         if proc is not None:
-            _end_group(proc)
+            end_group(proc)
         t0 = time.monotonic()  # the cancelled cells that were running end on the cluster
         while time.monotonic() - t0 < 60 and any(
             client.run(lambda dask_worker: len(dask_worker.active_threads)).values()

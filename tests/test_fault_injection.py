@@ -41,11 +41,10 @@ from napari_usignal3d.workflows.cell_folders import (
 from napari_usignal3d.workflows.results_lock import LOCK_NAME, read_lock
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _batch_helpers import write_cells  # noqa: E402
+from _batch_helpers import end_group, group_gone, package_env, write_cells  # noqa: E402
 
 L = 6
 N_CELLS = 12
-_SRC = str(Path(us.__file__).resolve().parents[1])
 
 
 class Campaign:
@@ -86,7 +85,7 @@ class Campaign:
             self._command(own_cluster),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
-            env=_env(),
+            env=package_env(),
             start_new_session=True,  # its own group: kill -9 takes its local cluster with it
         )
 
@@ -180,7 +179,7 @@ class Campaign:
                 self._count("SIGTERM")
             _, err = proc.communicate(timeout=240)
         finally:
-            _end_group(proc)
+            end_group(proc)
         err = err.decode()
         if proc.returncode != 143:  # it had finished before the signal
             assert proc.returncode in (0, 1), err
@@ -192,7 +191,7 @@ class Campaign:
         summary = _summary(self.out)
         keys = list(zip(summary["condition"], summary["cell"]))
         assert len(keys) == len(set(keys)) and set(keys) <= self.expected
-        assert _group_gone(proc.pid), "a process of the stopped run is still alive"
+        assert group_gone(proc.pid), "a process of the stopped run is still alive"
         assert not lock.exists()
         self.idle()  # the cancelled cells that were running end on the cluster
 
@@ -202,7 +201,7 @@ class Campaign:
         try:
             errors = (self.out / "errors.json").read_bytes()
             second = subprocess.run(
-                self._command(False), capture_output=True, text=True, env=_env(), timeout=240
+                self._command(False), capture_output=True, text=True, env=package_env(), timeout=240
             )
             assert second.returncode == 2, second.stderr
             assert f"is in use by the batch run of pid {first}" in second.stderr
@@ -338,36 +337,9 @@ class Campaign:
         return "\n".join(lines)
 
 
-def _env() -> dict:
-    return {**os.environ, "PYTHONPATH": os.pathsep.join([_SRC, os.environ.get("PYTHONPATH", "")])}
-
-
 def _summary(out: Path) -> pd.DataFrame:
     """summary.csv as written (ids with control characters are quoted there)."""
     return pd.read_csv(out / "summary.csv", dtype={"cell": str, "condition": str})
-
-
-def _end_group(proc: subprocess.Popen) -> None:
-    """Nothing of a started run is left behind."""
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
-    try:
-        proc.communicate(timeout=30)
-    except (subprocess.TimeoutExpired, ValueError):
-        pass
-
-
-def _group_gone(pgid: int, timeout: float = 30) -> bool:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        try:
-            os.killpg(pgid, 0)
-        except ProcessLookupError:
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def _flip(path: Path, rng, printable: bool = False) -> None:
