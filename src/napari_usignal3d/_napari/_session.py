@@ -196,7 +196,7 @@ def save_analysis(viewer, folder: str | os.PathLike, *, overwrite: bool = False)
     """
     from napari_usignal3d._napari._results_widget import HIDDEN, table_rows
     from napari_usignal3d._version import __version__
-    from napari_usignal3d.atomic_files import OutputExistsError, atomic_path
+    from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_csv
 
     folder = Path(folder)
     layers = analysed_layers(viewer)
@@ -221,11 +221,9 @@ def save_analysis(viewer, folder: str | os.PathLike, *, overwrite: bool = False)
         records.append(_layer_record(lay, file))
         spectra += spectra_rows(lay)
     table = table_rows(viewer).drop(columns=list(HIDDEN), errors="ignore")
-    with atomic_path(folder / "table.csv", overwrite=True) as tmp:
-        table.to_csv(tmp, index=False)
+    write_csv(table, folder / "table.csv", overwrite=True)
     if spectra:
-        with atomic_path(folder / "spectra.csv", overwrite=True) as tmp:
-            pd.concat(spectra, ignore_index=True).to_csv(tmp, index=False)
+        write_csv(pd.concat(spectra, ignore_index=True), folder / "spectra.csv", overwrite=True)
     from napari_usignal3d._napari._stats_widget import statistics_parameters
 
     manifest = {

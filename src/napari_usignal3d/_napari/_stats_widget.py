@@ -336,7 +336,7 @@ class StatisticsWidget(PluginWidget):
     def export_tables(self, folder, *, overwrite: bool = False) -> list[Path]:
         """``spectra.csv`` (the tidy spectra compared), ``per_level_tests.csv`` and
         ``tests.csv`` (the per-cell tests of the summary numbers) into ``folder``."""
-        from napari_usignal3d.atomic_files import atomic_path
+        from napari_usignal3d.atomic_files import write_csv
 
         comp = self.comparison
         if comp is None:
@@ -356,10 +356,7 @@ class StatisticsWidget(PluginWidget):
             ("per_level_tests.csv", self.per_level),
             ("tests.csv", pd.concat([curves, comp.metrics], ignore_index=True)),
         ):
-            path = folder / name
-            with atomic_path(path, overwrite=overwrite) as tmp:
-                frame.to_csv(tmp, index=False)
-            out.append(path)
+            out.append(write_csv(frame, folder / name, overwrite=overwrite))
         return out
 
     def _fig_dialog(self) -> None:
