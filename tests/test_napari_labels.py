@@ -278,6 +278,11 @@ def test_twenty_nuclei_to_a_filled_results_table_in_one_click(
     assert list(csv["layer"]) == list(table.shown["layer"]) and "_layer" not in csv
     assert len(csv) == table.n_rows and not csv["touches_border"].any()
     np.testing.assert_allclose(csv["area_um2"], table.shown["area_um2"], rtol=1e-12)
+    from napari_usignal3d.provenance import read_provenance
+
+    side = read_provenance(out)  # the sidecar the command line writes beside its tables
+    assert side["kind"] == "napari results table" and len(side["surfaces"]) == len(csv)
+    assert side["mask"].startswith("each label of") and side["intensity_convention"]
     with pytest.raises(OutputExistsError):
         table.export_csv(out)
     # a renamed layer is listed under its new name; a removed one leaves the table

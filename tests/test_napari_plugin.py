@@ -353,6 +353,11 @@ def test_spectrum_csv_writer_and_reader(make_napari_viewer, wait_task, tmp_path)
     assert list(df["level"]) == list(range(6))
     np.testing.assert_allclose(df["density"].sum(), 1.0)
     assert df["signal"].iloc[0] == "polar" and df["layer"].iloc[0] == "cell"
+    from napari_usignal3d.provenance import read_provenance
+
+    side = read_provenance(csv)
+    assert side["max_level"] == 5 and side["signals"] == ["polar"] and side["layer"] == "cell"
+    assert side["surfaces"][0]["measured"] is None  # came with the mesh: not measured here
     # the reader opens it in the Compare spectra dock
     out = v.open(str(csv), plugin=PLUGIN)
     assert out == []

@@ -262,6 +262,15 @@ def test_compare_spectra_groups_and_export(make_napari_viewer, wait_task, tmp_pa
     w2 = CompareSpectraWidget(v)
     w2.load_table(csv)
     assert len(w2.table) == len(t)
+    # each export has the CLI's provenance sidecar; a re-export keeps its source's
+    from napari_usignal3d.provenance import read_provenance
+
+    side = read_provenance(csv)
+    assert side["max_level"] == 5 and side["signals"] == ["polar"]
+    assert {x["layer"] for x in side["surfaces"]} == {"ctrl_1", "ctrl_2", "drug_1"}
+    w2.export_csv(tmp_path / "again.csv")
+    again = read_provenance(tmp_path / "again.csv")
+    assert again["source_provenance"]["surfaces"] == side["surfaces"]
 
 
 # -- time-lapse ----------------------------------------------------------------------------

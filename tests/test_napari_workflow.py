@@ -270,6 +270,14 @@ def test_conditions_and_statistics_in_the_gui(make_napari_viewer, qtbot, field, 
     assert {f.name for f in files} == {"spectra.csv", "per_level_tests.csv", "tests.csv"}
     back = pd.read_csv(tmp_path / "tables" / "per_level_tests.csv")
     np.testing.assert_allclose(back["p_ks"], per["p_ks"])
+    from napari_usignal3d.provenance import read_provenance
+
+    for f in files:  # each table with the sidecar the command line writes
+        side = read_provenance(f)
+        assert side["max_level"] == 4 and side["voxel_size_um"] == list(vox)
+        assert side["mask"] == "each label of 'nuclei'" and side["signals"] == ["envelope"]
+        assert side["intensity_convention"] == "paper" and side["sampling_radius_um"] == 1.0
+        assert len(side["surfaces"]) == 6 and side["comparison"]["condition_a"] == "control"
     # fewer than 3 cells in a condition: a warning, and the figure draws no p-value
     table.assign_condition("treated", [table.row_of(layer, objs[2])])
     table.assign_condition(None, [table.row_of(layer, k) for k in objs[4:]])
@@ -295,6 +303,13 @@ def test_save_and_reopen_an_analysis(make_napari_viewer, qtbot, field, tmp_path)
     table.assign_condition("control", [table.row_of(layer, k) for k in objs[:3]])
     table.assign_condition("treated", [table.row_of(layer, k) for k in objs[3:]])
     folder = save_analysis(v, tmp_path / "analysis")
+    from napari_usignal3d.provenance import read_provenance
+
+    side = read_provenance(folder / "table.csv")
+    assert side["kind"] == "napari analysis table" and len(side["surfaces"]) == len(objs)
+    assert side["mask"] == "each label of 'nuclei'" and side["voxel_size_um"] == list(vox)
+    if (folder / "spectra.csv").exists():
+        assert read_provenance(folder / "spectra.csv")["max_level"] == 4
     with pytest.raises(FileExistsError):
         save_analysis(v, folder)
     before = table.shown.drop(columns=["_layer", "_object"]).reset_index(drop=True)
@@ -449,7 +464,7 @@ def test_compare_names_the_signal_and_refuses_to_average_two(make_napari_viewer,
 
 # -- the napari part of issue 24: the right mask, known units ---------------------------------
 def test_measure_intensity_defaults_to_the_surfaces_own_mask(
-    make_napari_viewer, qtbot, field, notes
+    make_napari_viewer, qtbot, field, notes, tmp_path
 ):
     image, labels, vox, truth = field
     v = make_napari_viewer()
@@ -483,6 +498,19 @@ def test_measure_intensity_defaults_to_the_surfaces_own_mask(
     how = st["intensity"]["chromatin"][-1]
     assert how["mask"] == f"label {k} of 'nuclei'" and how["convention"] == "paper"
     assert how["sampling_radius_um"] == 1.0 and how["image"] == "chromatin"
+    # the saved surface carries the CLI's provenance sidecar, from the measurement record
+    from napari_usignal3d._napari import _writer
+    from napari_usignal3d.provenance import PROVENANCE_KEYS, read_provenance
+
+    surf.metadata[L.META]["signal"] = "chromatin"
+    (ply,) = _writer.write_surface(str(tmp_path / "cell.ply"), surf.data, surf._get_state())
+    side = read_provenance(ply)
+    assert set(PROVENANCE_KEYS) <= set(side) and side["package"] == "napari-usignal3d"
+    assert side["kind"] == "napari surface" and side["voxel_size_um"] == list(vox)
+    (rec,) = [x for x in side["surfaces"] if x["signal"] == "chromatin"]
+    assert rec["measured"]["mask"] == f"label {k} of 'nuclei'"
+    assert rec["measured"]["image"] == "chromatin" and rec["source_image"] == "envelope"
+    assert rec["measured"]["sampling_radius_um"] == 1.0
     # no mask: measured, with the warning that outside voxels count
     mi.mask.value = None
     mi.signal_name.value = "chromatin unmasked"

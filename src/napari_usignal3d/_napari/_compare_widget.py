@@ -120,6 +120,8 @@ class CompareSpectraWidget(PluginWidget):
         self.add_plot("Compare", self.canvas, "the spectra of the compared surfaces")
         self.objects.visible = False
         self.table = pd.DataFrame(columns=["group", "name", "signal", "level", "density"])
+        self.sources: list = []
+        self.source_table: str | None = None
 
     # -- form -------------------------------------------------------------------------------
     def _shared_signals(self, widget=None) -> list[str]:
@@ -256,7 +258,8 @@ class CompareSpectraWidget(PluginWidget):
                 ],
                 self.translate_warning,
             )
-            self.set_table(pd.concat(rows, ignore_index=True))
+            sources = [(lay, fr.label, signal) for lay, fr, _, _, _, signal in jobs]
+            self.set_table(pd.concat(rows, ignore_index=True), sources=sources)
             self.show_plot(self.canvas)
             n_groups = self.table["group"].nunique()
             how = "" if used == "layer" else f", grouped by {used} ({n_groups} groups)"
@@ -264,8 +267,18 @@ class CompareSpectraWidget(PluginWidget):
 
         self.task.start(work, done, desc="spectra", total=len(jobs))
 
-    def set_table(self, df: pd.DataFrame) -> None:
-        """Show a tidy table of spectra (columns group, name, level, density; signal)."""
+    def set_table(
+        self,
+        df: pd.DataFrame,
+        *,
+        sources: list | None = None,
+        source_table: str | os.PathLike | None = None,
+    ) -> None:
+        """Show a tidy table of spectra (columns group, name, level, density; signal).
+
+        ``sources`` are the ``(layer, object label, signal)`` the spectra were computed from,
+        ``source_table`` the file they were read from: the export's sidecar records them.
+        """
         df = df.copy()
         if "density" not in df or "level" not in df:
             raise ValueError("a spectrum table needs the columns 'level' and 'density'")
@@ -274,6 +287,8 @@ class CompareSpectraWidget(PluginWidget):
         if "group" not in df:
             df["group"] = df["name"]
         self.table = df
+        self.sources = list(sources or [])
+        self.source_table = None if source_table is None else str(source_table)
         self.plot()
 
     def signal_title(self) -> str | None:
@@ -328,14 +343,27 @@ class CompareSpectraWidget(PluginWidget):
             raise ValueError(f"{path}: cannot read the table ({exc})") from exc
         if "name" not in df:
             df["name"] = df["signal"] if "signal" in df else str(path)
-        self.set_table(df)
+        self.set_table(df, source_table=path)
 
     def export_csv(self, path: str | os.PathLike, *, overwrite: bool = False) -> None:
-        """Write the shown table as CSV (atomically; an existing file needs ``overwrite``)."""
+        """Write the shown table as CSV (atomically; an existing file needs ``overwrite``),
+        with its provenance sidecar ``<path>.json`` (the surfaces' measurements, or the
+        sidecar of the table it was read from)."""
+        from napari_usignal3d._napari._provenance import max_level_of, write_layers_provenance
         from napari_usignal3d.atomic_files import atomic_path
+        from napari_usignal3d.provenance import read_provenance
 
         with atomic_path(path, overwrite=overwrite) as tmp:
             self.table.to_csv(tmp, index=False)
+        more = {}
+        if self.source_table is not None:
+            more = {"source_table": self.source_table, "source_provenance": None}
+            if os.path.exists(self.source_table):
+                more["source_provenance"] = read_provenance(self.source_table)
+        write_layers_provenance(
+            path, "napari compared spectra", self.sources,
+            max_level=max_level_of(self.table), **more,
+        )  # fmt: skip
 
     def export_figure(
         self, path: str | os.PathLike, *, overwrite: bool = False, theme: bool | None = None

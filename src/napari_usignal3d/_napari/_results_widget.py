@@ -113,6 +113,17 @@ def store_skipped(layer, skipped: pd.DataFrame, source: str) -> None:
     L.state(layer)["skipped_labels"] = rows
 
 
+def row_sources(rows: pd.DataFrame) -> list[tuple]:
+    """``(layer, object label or None, None)`` of each surface row (for the sidecars)."""
+    if not len(rows) or "_layer" not in rows:
+        return []
+    out = []
+    for lay, obj in zip(rows["_layer"], rows["_object"]):
+        if lay is not None:
+            out.append((lay, None if obj is None or pd.isna(obj) else int(obj), None))
+    return out
+
+
 def table_rows(viewer) -> pd.DataFrame:
     """Every result row of the viewer's layers (``_layer``: the layer object, ``_object``: the
     object's label in a many-object layer), unfiltered.
@@ -672,19 +683,22 @@ class ResultsTableWidget(QWidget):
 
     # -- export -----------------------------------------------------------------------------
     def export_csv(self, path, *, overwrite: bool = False) -> Path:
-        """Write the rows shown (filters and order as in the dock) to ``path``, atomically.
+        """Write the rows shown (filters and order as in the dock) to ``path``, atomically,
+        with its provenance sidecar ``<path>.json`` (how each surface's signal was measured).
 
         Raises
         ------
         OutputExistsError
             If ``path`` exists and ``overwrite`` is False.
         """
+        from napari_usignal3d._napari._provenance import write_layers_provenance
         from napari_usignal3d.atomic_files import atomic_path
 
         path = Path(path)
         frame = self.shown.drop(columns=list(HIDDEN))
         with atomic_path(path, overwrite=overwrite) as tmp:
             frame.to_csv(tmp, index=False)
+        write_layers_provenance(path, "napari results table", row_sources(self.shown))
         self.status.setText(f"{len(frame)} rows written to {path.name}")
         return path
 

@@ -12,7 +12,9 @@ The folder holds:
 - ``table.csv``: the Results table (every row, filters off), with the ``condition`` column;
 - ``spectra.csv``: the tidy spectra table (``cell, condition, time, signal, level, energy,
   density``, one row per level), which ``usignal3d plot FOLDER``
-  reads as it reads a batch results folder.
+  reads as it reads a batch results folder;
+- ``table.csv.json``, ``spectra.csv.json``: their provenance sidecars, as the command line
+  writes them (:func:`napari_usignal3d.provenance.write_provenance`).
 
 Reopening (the Results table's "Open analysis...", or ``File > IO Utilities > Open a
 cellular-harmonics analysis folder...``) adds the
@@ -195,7 +197,8 @@ def save_analysis(viewer, folder: str | os.PathLike, *, overwrite: bool = False)
         If no layer holds a result yet.
     """
     from napari_usignal3d import __version__
-    from napari_usignal3d._napari._results_widget import HIDDEN, table_rows
+    from napari_usignal3d._napari._provenance import max_level_of, write_layers_provenance
+    from napari_usignal3d._napari._results_widget import HIDDEN, row_sources, table_rows
     from napari_usignal3d.atomic_files import OutputExistsError, atomic_path
 
     folder = Path(folder)
@@ -208,7 +211,7 @@ def save_analysis(viewer, folder: str | os.PathLike, *, overwrite: bool = False)
     if (folder / MANIFEST).exists() and not overwrite:
         raise OutputExistsError(f"{folder / MANIFEST} exists; choose another folder")
     (folder / "surfaces").mkdir(parents=True, exist_ok=True)
-    records, spectra = [], []
+    records, spectra, spectra_sources = [], [], []
     for i, lay in enumerate(layers):
         file = f"surfaces/{i:02d}_{_safe(lay.name)}.npz"
         arrays = {"vertices": np.asarray(lay.data[0], float), "faces": np.asarray(lay.data[1])}
@@ -219,13 +222,25 @@ def save_analysis(viewer, folder: str | os.PathLike, *, overwrite: bool = False)
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays)
         records.append(_layer_record(lay, file))
-        spectra += spectra_rows(lay)
-    table = table_rows(viewer).drop(columns=list(HIDDEN), errors="ignore")
+        rows = spectra_rows(lay)
+        spectra += rows
+        for df in rows:
+            label = int(df["label"].iloc[0])
+            spectra_sources.append((lay, None if label < 0 else label, str(df["signal"].iloc[0])))
+    rows = table_rows(viewer)
+    table = rows.drop(columns=list(HIDDEN), errors="ignore")
     with atomic_path(folder / "table.csv", overwrite=True) as tmp:
         table.to_csv(tmp, index=False)
+    # the sidecars the command line's tables have (mask, convention, radius, voxel size)
+    write_layers_provenance(folder / "table.csv", "napari analysis table", row_sources(rows))
     if spectra:
+        frame = pd.concat(spectra, ignore_index=True)
         with atomic_path(folder / "spectra.csv", overwrite=True) as tmp:
-            pd.concat(spectra, ignore_index=True).to_csv(tmp, index=False)
+            frame.to_csv(tmp, index=False)
+        write_layers_provenance(
+            folder / "spectra.csv", "napari analysis spectra", spectra_sources,
+            max_level=max_level_of(frame),
+        )  # fmt: skip
     from napari_usignal3d._napari._stats_widget import statistics_parameters
 
     manifest = {

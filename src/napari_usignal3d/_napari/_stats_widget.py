@@ -190,6 +190,7 @@ class StatisticsWidget(PluginWidget):
         self.spectra = pd.DataFrame()
         self.comparison: GroupComparison | None = None
         self.per_level = pd.DataFrame()
+        self.sources: list = []
         _DOCKS.add(self)
         self.reset_choices()
 
@@ -297,10 +298,14 @@ class StatisticsWidget(PluginWidget):
             )
             return table, comp, bases
 
-        self.task.start(work, self._show, desc="statistics", total=len(jobs))
+        sources = [(lay, fr.label, signal) for _, _, lay, fr, _, _ in jobs]
+        self.task.start(
+            work, lambda res: self._show(res, sources), desc="statistics", total=len(jobs)
+        )
 
-    def _show(self, res) -> str:
+    def _show(self, res, sources: list | None = None) -> str:
         table, comp, bases = res
+        self.sources = sources or []  # the surfaces of the tables, for their sidecars
         for lay, fr, b in bases:
             L.store_basis(lay, fr, b)
         self.spectra, self.comparison = table, comp
@@ -335,7 +340,9 @@ class StatisticsWidget(PluginWidget):
 
     def export_tables(self, folder, *, overwrite: bool = False) -> list[Path]:
         """``spectra.csv`` (the tidy spectra compared), ``per_level_tests.csv`` and
-        ``tests.csv`` (the per-cell tests of the summary numbers) into ``folder``."""
+        ``tests.csv`` (the per-cell tests of the summary numbers) into ``folder``, each with
+        its provenance sidecar (``<table>.json``)."""
+        from napari_usignal3d._napari._provenance import max_level_of, write_layers_provenance
         from napari_usignal3d.atomic_files import atomic_path
 
         comp = self.comparison
@@ -359,6 +366,10 @@ class StatisticsWidget(PluginWidget):
             path = folder / name
             with atomic_path(path, overwrite=overwrite) as tmp:
                 frame.to_csv(tmp, index=False)
+            write_layers_provenance(
+                path, f"napari statistics {path.stem}", self.sources,
+                max_level=max_level_of(self.spectra), comparison=self.parameters(),
+            )  # fmt: skip
             out.append(path)
         return out
 

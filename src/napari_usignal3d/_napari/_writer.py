@@ -1,5 +1,9 @@
 """napari writers: Surface layer -> PLY/VTK/VTU with its signals; its spectra -> CSV.
 
+Every file gets the provenance sidecar ``<file>.json`` the command line and the API write
+(:func:`napari_usignal3d.provenance.write_provenance`), from the layer's metadata: how each
+signal was measured (image, mask, convention, radius), the voxel size, the source image.
+
 Layers hold (z, y, x); the files get (x, y, z) columns and say so (see
 :func:`napari_usignal3d.save_mesh`), as every other tool reads them.
 
@@ -48,14 +52,24 @@ def _signals(data, meta) -> dict[str, np.ndarray]:
     return out
 
 
+def _sidecar(path, kind: str, data, meta: dict, signals, max_level=None, **more) -> None:
+    from napari_usignal3d._napari._provenance import write_layers_provenance
+
+    lay = _LayerView(data, meta)
+    items = [(lay, None, s) for s in signals] or [(lay, None, None)]
+    write_layers_provenance(path, kind, items, max_level=max_level, layer=lay.name, **more)
+
+
 def write_surface(path: str, data, meta: dict) -> list[str]:
-    """Write a Surface layer as a mesh file; a time-lapse gives one file per time point."""
+    """Write a Surface layer as a mesh file (and its provenance sidecar ``<file>.json``);
+    a time-lapse gives one file per time point."""
     path = Path(path)
     vertices = np.asarray(data[0], float)
     faces = np.asarray(data[1], np.int64)
     signals = _signals(data, meta)
     if vertices.shape[1] == 3:
         save_mesh(path, Mesh(vertices, faces, signals, validate="none"), overwrite=True)
+        _sidecar(path, "napari surface", data, meta, signals)
         return [str(path)]
     lay = _LayerView(data, meta)
     written = []
@@ -65,6 +79,7 @@ def write_surface(path: str, data, meta: dict) -> list[str]:
         save_mesh(
             p, Mesh(vertices[v0:v1, 1:], faces[f0:f1] - v0, vals, validate="none"), overwrite=True
         )
+        _sidecar(p, "napari surface", data, meta, signals, time_point=t)
         written.append(str(p))
     return written
 
@@ -90,17 +105,12 @@ def spectra_table(meta: dict) -> pd.DataFrame:
 
 
 def write_spectrum_csv(path: str, data, meta: dict) -> list[str]:
-    """Write the layer's spectra (see :func:`spectra_table`) as CSV."""
-    from napari_usignal3d.provenance import write_provenance
-
+    """Write the layer's spectra (see :func:`spectra_table`) as CSV, with its provenance
+    sidecar ``<path>.json``."""
     table = spectra_table(meta)
     table.insert(0, "layer", meta.get("name", ""))
     with atomic_path(path, overwrite=True) as tmp:
         table.to_csv(tmp, index=False)
-    # how each signal was measured is the layer's (its metadata), not known here
-    write_provenance(
-        path, kind="napari layer spectra", mask=None, intensity_convention=None,
-        sampling_radius_um=None, max_level=int(table["level"].max()), voxel_size_um=None,
-        layer=meta.get("name", ""), signals=sorted(table["signal"].astype(str).unique()),
-    )  # fmt: skip
+    signals = sorted(table["signal"].astype(str).unique())
+    _sidecar(path, "napari layer spectra", data, meta, signals, int(table["level"].max()))
     return [str(path)]
