@@ -48,6 +48,8 @@ def test_level_axes_have_integer_ticks(basis):
     fig.canvas.draw()
     ax = fig.axes[0]
     assert ax.get_ylabel() == "frequency level" and _integer_ticks(ax.yaxis, ax.get_ylim())
+    for ax in fig.axes[:2]:  # time points are indices: no 0.5 between two frames
+        assert ax.get_xlabel() == "time point" and _integer_ticks(ax.xaxis, ax.get_xlim())
 
 
 def test_distinct_colours_and_name_pattern():

@@ -1076,7 +1076,7 @@ def plot_time(
     fig.colorbar(im, ax=ax1, label=_label(sg.value))
     ax1.set_xlabel("time point")
     ax1.set_ylabel("frequency level")
-    integer_ticks(ax1.yaxis)
+    integer_ticks(ax1.xaxis, ax1.yaxis)  # time points are indices: no 2.5
     ax1.set_title(f"spectrogram: {sg.condition}/{sg.cell} ({len(t)} time points)", fontsize=9)
     for (cond, c), g in tc.groupby(["condition", "cell"]):
         if (cond, c) != (sg.condition, sg.cell):
@@ -1086,7 +1086,7 @@ def plot_time(
     ax2.plot(me["time"], me["median_level"], "s-", color="C0", ms=3, label="median level")
     ax2.set_xlabel("time point")
     ax2.set_ylabel("level")
-    integer_ticks(ax2.yaxis)
+    integer_ticks(ax2.xaxis, ax2.yaxis)
     ax2.legend(frameon=False, fontsize=8)
     return fig
 
