@@ -196,14 +196,50 @@ def test_table_checks(basis):
     with pytest.raises(ValueError, match="lacks the columns"):
         an.compare_groups(df.drop(columns="density"))
     two = pd.concat([df, df.assign(signal="1")])
-    with pytest.raises(ValueError, match="several channels"):
+    with pytest.raises(ValueError, match=r"several signals .*pick one with signal="):
         an.compare_groups(two)
-    assert an.compare_groups(two, channel="1").curves["A"].n == 3
+    assert an.compare_groups(two, signal="1").curves["A"].n == 3
     # tables of earlier versions name the signal column "channel"
     old = two.rename(columns={"signal": "channel"})
-    assert an.compare_groups(old, channel="1").curves["A"].n == 3
+    assert an.compare_groups(old, signal="1").curves["A"].n == 3
     with pytest.raises(ValueError, match="name the two"):
         an.compare_groups(pd.concat([df, df.assign(condition="C")]))
+
+
+def test_channel_keyword_is_the_older_name_of_signal(basis):
+    """``channel=`` (the statistics' keyword before the column became ``signal``) still picks
+    the same rows, with a RenamedKeywordWarning; disagreeing with ``signal=`` is refused."""
+    df = _population(basis, 3, 3)
+    two = pd.concat([df, df.assign(signal="1", density=df["density"][::-1].to_numpy())])
+    new = an.compare_groups(two, signal="1", n_permutations=99)
+    with pytest.warns(us.RenamedKeywordWarning, match=r"compare_groups\(signal=\.\.\.\)"):
+        old = an.compare_groups(two, channel="1", n_permutations=99)
+    np.testing.assert_array_equal(old.curves["A"].mean, new.curves["A"].mean)
+    assert issubclass(us.RenamedKeywordWarning, FutureWarning)
+    calls = {
+        an.group_curves: {},
+        an.per_level_tests: {"n_permutations": 99},
+        an.spectra_matrix: {},
+        an.cluster_spectra: {},
+        an.time_course: {},
+    }
+    for fn, kw in calls.items():
+        a = fn(two, signal="0", **kw)
+        with pytest.warns(us.RenamedKeywordWarning):
+            b = fn(two, channel="0", **kw)
+        if isinstance(a, pd.DataFrame):
+            pd.testing.assert_frame_equal(a, b)
+        elif isinstance(a, tuple):
+            np.testing.assert_array_equal(a[2], b[2])
+    with pytest.raises(TypeError, match="pass signal= only"):
+        an.group_curves(two, signal="0", channel="1")
+    sg = two.assign(time=two.cell.str[1:].astype(int) % 3, cell="c1", condition="A")
+    assert an.spectrogram(sg, "c1", signal="1").signal == "1"
+    with pytest.warns(us.RenamedKeywordWarning):
+        assert an.spectrogram(sg, "c1", channel="1").channel == "1"
+    with pytest.warns(us.RenamedKeywordWarning):
+        plots.plot_time(sg, "c1", channel="1")
+    plots.plot_groups(two, signal="1", seed=0)
 
 
 def test_plots_render(basis, tmp_path):

@@ -212,6 +212,10 @@ def test_messages_name_the_command_line_flags(tmp_path, capsys):
             "the table holds several channels ['0', '1']; pick one with --channel",
         ),
         (
+            "the table holds several signals (channels) ['0', '1']; pick one with signal=",
+            "the table holds several signals (channels) ['0', '1']; pick one with --channel",
+        ),
+        (
             "cell 'c' occurs in conditions ['a', 'b']; pick one with condition=",
             "cell 'c' occurs in conditions ['a', 'b']; pick one with --condition",
         ),

@@ -104,13 +104,13 @@ def test_fig4b_on_synthetic_cells(tmp_path):
     assert len(table) == marker["shape"]["n_blebs"]
     assert {"blebs", "curvature"} <= set(us.load_mesh(folder / "mesh.ply").values)
     # the groups plot draws both curves: the molecule, and the blebs dashed beside it
-    fig = us.plots.plot_groups(spectra, channel="on_blebs", beside="blebs")
+    fig = us.plots.plot_groups(spectra, signal="on_blebs", beside="blebs")
     labels = [ln.get_label() for ln in fig.axes[0].get_lines()]
     assert "mv3: on_blebs (n=5)" in labels and "mv3: blebs (n=5)" in labels
     dashed = [ln for ln in fig.axes[0].get_lines() if ln.get_label() == "mv3: blebs (n=5)"]
     assert dashed[0].get_linestyle() == "--"
     np.testing.assert_allclose(dashed[0].get_ydata(), blebs.to_numpy())
-    with pytest.raises(ValueError, match="pick it with channel="):
+    with pytest.raises(ValueError, match="pick it with signal="):
         us.plots.plot_groups(spectra, beside="blebs")
     # a re-run resumes: the bleb tables are verified like every other output
     again = run()

@@ -91,12 +91,12 @@ print(
 # `plot_time` draws the energy density of every level at every time point, and the peak
 # and median level in time.
 fig = plt.figure(figsize=(9, 3.5), layout="constrained")
-us.plots.plot_time(spectra, channel="curvature", fig=fig)
+us.plots.plot_time(spectra, signal="curvature", fig=fig)
 
 # %%
 # The droplet's curvature lives at levels 2 to 5 throughout; around time point 10 its
 # energy moves from level 4 towards levels 3 and 5. The numbers behind the figure:
 # `us.analysis.spectrogram` gives the (levels x time points) matrix.
-sg = us.analysis.spectrogram(spectra, channel="curvature")
+sg = us.analysis.spectrogram(spectra, signal="curvature")
 print(f"{sg.values.shape[0]} levels x {sg.values.shape[1]} time points")
 print("level 4 in time:", sg.values[4].round(2))

@@ -1049,7 +1049,7 @@ def _cmd_plot(args) -> int:
         raise CLIError(f"{out}: use a figure file ending in {', '.join(FIGURE_FORMATS)}")
     if out.exists() and not args.overwrite:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
-    kw = {"value": args.value, "channel": args.channel}
+    kw = {"value": args.value, "signal": args.channel}
     if args.kind == "groups":
         kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed, beside=args.beside)
     elif args.kind == "paired":
@@ -1276,7 +1276,8 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"\brerun with workers=1\b", "rerun with --workers 1"),
     (r"\bcell_timeout=", "--cell-timeout"),
     (r"\banother output_dir\b", "another results folder (-o)"),
-    (r"\b(pick|choose) one with channel=(<index>)?", r"\1 one with --channel"),
+    (r"\b(pick|choose) one with (channel|signal)=(<index>)?", r"\1 one with --channel"),
+    (r"\bpick it with signal=", "pick it with --channel"),
     (r"\bpass channel=", "pass --channel"),
     (r"\bpick one with condition=", "pick one with --condition"),
     (r"\bbackground='none'", "--background none"),

@@ -153,6 +153,13 @@ class SmallSampleWarning(USignal3DWarning):
     code = "small_sample"
 
 
+class RenamedKeywordWarning(USignal3DWarning, FutureWarning):
+    """A keyword was called by its older name (``channel=`` of the statistics, now
+    ``signal=``); it still works, and will be removed in a later version."""
+
+    code = "renamed_keyword"
+
+
 WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     USignal3DWarning,
     ResolutionWarning,
@@ -173,6 +180,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     CacheWarning,
     MissingDependencyWarning,
     SmallSampleWarning,
+    RenamedKeywordWarning,
 )
 
 

@@ -195,7 +195,7 @@ class StatisticsWidget(PluginWidget):
         self.reset_choices()
 
     def gui_names(self) -> dict[str, str]:
-        return {"max_level": "'max level L'", "channel": "'signal'"}
+        return {"max_level": "'max level L'", "signal": "'signal'", "channel": "'signal'"}
 
     # -- form -------------------------------------------------------------------------------
     def _signals(self, widget=None) -> list[str]:
@@ -294,7 +294,7 @@ class StatisticsWidget(PluginWidget):
             table = pd.concat(frames, ignore_index=True)
             report(len(jobs), len(jobs), "tests")
             comp = compare_groups(
-                table, a, b, value=value, n_permutations=perms, seed=seed, channel=signal
+                table, a, b, value=value, n_permutations=perms, seed=seed, signal=signal
             )
             return table, comp, bases
 

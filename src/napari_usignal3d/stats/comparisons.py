@@ -16,6 +16,7 @@ from napari_usignal3d.stats.tables import (
     SUMMARY_METRICS,
     curve_summaries,
     scipy_stats,
+    signal_keyword,
     spectra_matrix,
 )
 
@@ -61,7 +62,7 @@ class GroupCurves:
 def _cell_matrix(
     spectra: pd.DataFrame,
     value: str,
-    channel: str | int | None,
+    signal: str | int | None,
     time: int | None,
     conditions: Sequence[str] | None,
 ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
@@ -69,7 +70,7 @@ def _cell_matrix(
     return spectra_matrix(
         spectra,
         value=value,
-        channel=channel,
+        signal=signal,
         time=time,
         conditions=conditions,
         average_time=time is None,
@@ -80,13 +81,16 @@ def group_curves(
     spectra: pd.DataFrame,
     *,
     value: str = "density",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     conditions: Sequence[str] | None = None,
 ) -> dict[str, GroupCurves]:
     """Per-condition mean, SD (ddof 1) and min-max of the curves; cells averaged over time
-    unless ``time`` picks one time point."""
-    index, levels, X = _cell_matrix(spectra, value, channel, time, conditions)
+    unless ``time`` picks one time point.  ``signal`` picks a value of the table's ``signal``
+    column (required when it holds several); ``channel`` is its older name."""
+    signal = signal_keyword(signal, channel, "group_curves")
+    index, levels, X = _cell_matrix(spectra, value, signal, time, conditions)
     out = {}
     for cond in sorted(index["condition"].unique(), key=str):
         m = (index["condition"] == cond).to_numpy()
@@ -276,6 +280,7 @@ def compare_groups(
     b: str | None = None,
     *,
     value: str = "density",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     metrics: Sequence[str] = SUMMARY_METRICS,
@@ -292,8 +297,10 @@ def compare_groups(
         Conditions (default: the two conditions of the table, sorted).
     value : {"density", "energy"}
         Curve shown and tested (the summary numbers always use ``energy``).
-    channel, time : optional
+    signal, time : optional
         See :func:`spectra_matrix`; without ``time`` each cell's time points are averaged.
+    channel : optional
+        The older name of ``signal`` (a :class:`~napari_usignal3d.RenamedKeywordWarning`).
     metrics : sequence of str
         Summary numbers tested per cell.
     n_permutations : int
@@ -310,11 +317,12 @@ def compare_groups(
     """
     import pandas as pd
 
-    a, b = _two_conditions(spectra, a, b, channel)
+    signal = signal_keyword(signal, channel, "compare_groups")
+    a, b = _two_conditions(spectra, a, b)
     pair = (a, b)
-    curves = group_curves(spectra, value=value, channel=channel, time=time, conditions=pair)
+    curves = group_curves(spectra, value=value, signal=signal, time=time, conditions=pair)
     _warn_small({c: g.n for c, g in curves.items()})
-    index, levels, E = _cell_matrix(spectra, "energy", channel, time, pair)
+    index, levels, E = _cell_matrix(spectra, "energy", signal, time, pair)
     summ = curve_summaries(levels, E)
     per_cell = index.copy()
     for k in metrics:
@@ -443,6 +451,7 @@ def per_level_tests(
     b: str | None = None,
     *,
     value: str = "density",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     n_permutations: int = 9999,
@@ -461,8 +470,10 @@ def per_level_tests(
     a, b : str, optional
         Conditions (default: the two conditions of the table, sorted).
     value : {"density", "energy"}
-    channel, time : optional
+    signal, time : optional
         See :func:`spectra_matrix`.
+    channel : optional
+        The older name of ``signal`` (a :class:`~napari_usignal3d.RenamedKeywordWarning`).
     n_permutations : int
     seed : int
 
@@ -477,13 +488,14 @@ def per_level_tests(
     SmallSampleWarning
         When a condition holds fewer than 3 cells.
     """
-    a, b = _two_conditions(spectra, a, b, channel)
-    curves = group_curves(spectra, value=value, channel=channel, time=time, conditions=(a, b))
+    signal = signal_keyword(signal, channel, "per_level_tests")
+    a, b = _two_conditions(spectra, a, b)
+    curves = group_curves(spectra, value=value, signal=signal, time=time, conditions=(a, b))
     _warn_small({c: g.n for c, g in curves.items()})
     return _per_level(curves[a], curves[b], n_permutations, seed)
 
 
-def _two_conditions(spectra, a, b, channel):
+def _two_conditions(spectra, a, b):
     have = sorted(spectra["condition"].astype(str).unique())
     if a is None and b is None:
         if len(have) != 2:
@@ -579,6 +591,7 @@ def paired_comparison(
     after: str,
     *,
     value: str = "energy",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     n_boot: int = 2000,
@@ -599,8 +612,10 @@ def paired_comparison(
     value : {"energy", "density"}
         Curves of the difference curve (the paper's Fig. 5F uses the energy); median levels
         always come from the density.
-    channel, time : optional
+    signal, time : optional
         See :func:`spectra_matrix`; without ``time`` each cell's time points are averaged.
+    channel : optional
+        The older name of ``signal`` (a :class:`~napari_usignal3d.RenamedKeywordWarning`).
     n_boot : int
         Bootstrap resamples of the cells for the band of the mean difference curve.
     ci : float
@@ -616,9 +631,10 @@ def paired_comparison(
     """
     if not 0 < ci < 1:
         raise ValueError(f"ci must be in (0, 1), got {ci}")
+    signal = signal_keyword(signal, channel, "paired_comparison")
     before, after = str(before), str(after)
-    index, levels, E = _cell_matrix(spectra, "energy", channel, time, (before, after))
-    _, _, V = _cell_matrix(spectra, value, channel, time, (before, after))
+    index, levels, E = _cell_matrix(spectra, "energy", signal, time, (before, after))
+    _, _, V = _cell_matrix(spectra, value, signal, time, (before, after))
     cb = index["condition"] == before
     ca = index["condition"] == after
     pos_b = {c: i for i, c in zip(np.flatnonzero(cb), index.loc[cb, "cell"])}

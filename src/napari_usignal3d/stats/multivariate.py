@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from napari_usignal3d.stats.tables import spectra_matrix
+from napari_usignal3d.stats.tables import signal_keyword, spectra_matrix
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -177,6 +177,7 @@ def cluster_spectra(
     spectra: pd.DataFrame,
     *,
     value: str = "density",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     n_components: int = 3,
@@ -186,8 +187,10 @@ def cluster_spectra(
 ) -> ClusterResult:
     """PCA of the spectra (one row per cell and time point) and k-means in the first
     ``n_components`` PCs, k chosen by the largest mean silhouette over ``k_range`` (inclusive,
-    capped at n - 1), as in the paper's Fig. 3F."""
-    index, levels, X = spectra_matrix(spectra, value=value, channel=channel, time=time)
+    capped at n - 1), as in the paper's Fig. 3F.  ``signal`` picks a value of the table's
+    ``signal`` column (``channel``: its older name)."""
+    signal = signal_keyword(signal, channel, "cluster_spectra")
+    index, levels, X = spectra_matrix(spectra, value=value, signal=signal, time=time)
     if len(X) < 3:
         raise ValueError(f"clustering needs at least 3 spectra, got {len(X)}")
     p = pca(X, n_components)

@@ -744,6 +744,7 @@ def plot_groups(
     b: str | None = None,
     *,
     value: str = "density",
+    signal: str | None = None,
     channel: str | None = None,
     time: int | None = None,
     fig: Figure | None = None,
@@ -772,8 +773,10 @@ def plot_groups(
     a, b : str, optional
         The two conditions to compare.
     value : {"density", "energy"}
-    channel, time : optional
-        Restrict the table to one channel / time point.
+    signal, time : optional
+        Restrict the table to one signal (a value of its ``signal`` column) / time point.
+    channel : optional
+        The older name of ``signal`` (a :class:`~napari_usignal3d.RenamedKeywordWarning`).
     fig : Figure, optional
         Draw into this figure (cleared first).
     seed : int
@@ -781,8 +784,8 @@ def plot_groups(
     ax : Axes, optional
         Draw into these axes instead.
     beside : str or sequence of str, optional
-        Channels drawn beside ``channel`` (a spectra DataFrame only; the tests compare the
-        conditions of ``channel`` alone).
+        Signals drawn beside ``signal`` (a spectra DataFrame only; the tests compare the
+        conditions of ``signal`` alone).
 
     Returns
     -------
@@ -792,28 +795,31 @@ def plot_groups(
 
     from napari_usignal3d.warning_types import SmallSampleWarning
 
+    from napari_usignal3d.stats.tables import signal_keyword
+
+    signal = signal_keyword(signal, channel, "plot_groups")
     others = [beside] if isinstance(beside, str) else list(beside or [])
     if others and isinstance(data, an.GroupComparison):
         raise ValueError("beside= needs the spectra table, not a GroupComparison")
-    if others and channel is None:
-        raise ValueError("beside= draws other channels beside one: pick it with channel=")
+    if others and signal is None:
+        raise ValueError("beside= draws other signals beside one: pick it with signal=")
     if isinstance(data, an.GroupComparison):
         comp, curves = data, data.curves
     else:
         n_cond = data["condition"].astype(str).nunique()
         if a is None and b is None and n_cond != 2:
             comp = None
-            curves = an.group_curves(data, value=value, channel=channel, time=time)
+            curves = an.group_curves(data, value=value, signal=signal, time=time)
         else:
             with warnings.catch_warnings():  # said on the figure instead
                 warnings.simplefilter("ignore", SmallSampleWarning)
                 comp = an.compare_groups(
-                    data, a, b, value=value, channel=channel, time=time, seed=seed
+                    data, a, b, value=value, signal=signal, time=time, seed=seed
                 )
             curves = comp.curves
     value = comp.value if comp is not None else value
     fig, ax = _single_axes(fig, ax, (6.4, 4.6))
-    handles = _group_curves(ax, curves, channel if others else None)
+    handles = _group_curves(ax, curves, signal if others else None)
     handles += _beside_curves(ax, data, others, list(curves), value, time)
     ax.set_xlabel("frequency level")
     ax.set_ylabel(_label(value))
@@ -840,8 +846,8 @@ def plot_groups(
     return fig
 
 
-def _group_curves(ax: Axes, curves: dict, channel: str | None = None) -> list[Line2D]:
-    """Each condition's mean (labelled with n, and ``channel`` if given) and its spread: a
+def _group_curves(ax: Axes, curves: dict, signal: str | None = None) -> list[Line2D]:
+    """Each condition's mean (labelled with n, and ``signal`` if given) and its spread: a
     band, or its cells' curves."""
     handles: list[Line2D] = []
     for i, (cond, g) in enumerate(curves.items()):
@@ -856,7 +862,7 @@ def _group_curves(ax: Axes, curves: dict, channel: str | None = None) -> list[Li
         else:
             for c in g.curves:
                 ax.plot(g.levels, c, color=col, lw=0.8, alpha=0.7, label="_cell")
-        lab = f"{cond}: {channel}" if channel else str(cond)
+        lab = f"{cond}: {signal}" if signal else str(cond)
         handles += ax.plot(g.levels, g.mean, color=col, lw=2, label=f"{lab} (n={g.n})")
     return handles
 
@@ -883,12 +889,12 @@ def _test_lines(comp: an.GroupComparison, few: str | None) -> str:
     return "\n".join(lines)
 
 
-def _beside_curves(ax: Axes, data, channels: list[str], conditions: list, value, time):
-    """The dashed mean curves (and min-max bands) of ``channels`` per condition."""
+def _beside_curves(ax: Axes, data, signals: list[str], conditions: list, value, time):
+    """The dashed mean curves (and min-max bands) of ``signals`` per condition."""
     styles = ("--", "-.", (0, (5, 1, 1, 1)))  # dotted is the min-max of the main curves
     handles: list[Line2D] = []
-    for j, ch in enumerate(channels):
-        curves = an.group_curves(data, value=value, channel=ch, time=time)
+    for j, ch in enumerate(signals):
+        curves = an.group_curves(data, value=value, signal=ch, time=time)
         for i, cond in enumerate(conditions):
             g = curves.get(cond)
             if g is None:
@@ -912,6 +918,7 @@ def plot_paired(
     after: str | None = None,
     *,
     value: str = "energy",
+    signal: str | None = None,
     channel: str | None = None,
     time: int | None = None,
     fig: Figure | None = None,
@@ -925,7 +932,12 @@ def plot_paired(
     ----------
     data : PairedComparison or spectra DataFrame
         A DataFrame needs ``before`` and ``after`` (or exactly two conditions, taken sorted).
+    signal : str, optional
+        One value of the table's ``signal`` column (``channel``: its older name).
     """
+    from napari_usignal3d.stats.tables import signal_keyword
+
+    signal = signal_keyword(signal, channel, "plot_paired")
     if isinstance(data, an.PairedComparison):
         pc = data
     else:
@@ -935,7 +947,7 @@ def plot_paired(
                 raise ValueError(f"name the before and after conditions among {conds}")
             before, after = conds
         pc = an.paired_comparison(
-            data, before, after, value=value, channel=channel, time=time, seed=seed
+            data, before, after, value=value, signal=signal, time=time, seed=seed
         )
     fig = _figure(fig, (12, 3.8))
     ax1, ax2, ax3 = fig.subplots(1, 3, width_ratios=(1.2, 0.8, 1.2))
@@ -988,17 +1000,22 @@ def plot_pca(
     data: an.ClusterResult | pd.DataFrame,
     *,
     value: str = "density",
+    signal: str | None = None,
     channel: str | None = None,
     time: int | None = None,
     fig: Figure | None = None,
     seed: int = 0,
 ) -> Figure:
     """PC1 vs PC2 of the spectra coloured by k-means cluster (markers by condition), and the
-    mean silhouette against k (paper Fig. 3F)."""
+    mean silhouette against k (paper Fig. 3F); ``signal`` picks a value of the table's
+    ``signal`` column (``channel``: its older name)."""
+    from napari_usignal3d.stats.tables import signal_keyword
+
+    signal = signal_keyword(signal, channel, "plot_pca")
     res = (
         data
         if isinstance(data, an.ClusterResult)
-        else an.cluster_spectra(data, value=value, channel=channel, time=time, seed=seed)
+        else an.cluster_spectra(data, value=value, signal=signal, time=time, seed=seed)
     )
     ks = sorted(res.silhouette)
     fig = _figure(fig, (10, 4.2) if len(ks) > 1 else (6.4, 4.2))
@@ -1045,12 +1062,17 @@ def plot_time(
     *,
     condition: str | None = None,
     value: str = "density",
+    signal: str | None = None,
     channel: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:
     """Spectrogram (level x time) of one cell and the time course of its peak and median
-    level; the other cells' median levels are drawn thin for context."""
-    sg = an.spectrogram(data, cell, condition=condition, channel=channel, value=value)
+    level; the other cells' median levels are drawn thin for context.  ``signal`` picks a
+    value of the table's ``signal`` column (``channel``: its older name)."""
+    from napari_usignal3d.stats.tables import signal_keyword
+
+    signal = signal_keyword(signal, channel, "plot_time")
+    sg = an.spectrogram(data, cell, condition=condition, signal=signal, value=value)
     if len(sg.times) < 2:
         raise ValueError(
             f"cell {sg.cell!r} has one time point ({int(sg.times[0])}) and so has every cell"
@@ -1059,7 +1081,7 @@ def plot_time(
             else f"cell {sg.cell!r} has one time point ({int(sg.times[0])}): a time plot"
             " needs a time-lapse; name another cell, or draw 'groups' or 'pca' instead"
         )
-    tc = an.time_course(data, channel=sg.channel)
+    tc = an.time_course(data, signal=sg.signal)
     fig = _figure(fig, (11, 4.0))
     ax1, ax2 = fig.subplots(1, 2, width_ratios=(1.3, 1))
     t = sg.times
@@ -1108,7 +1130,7 @@ def plot_results(results: str | os.PathLike | pd.DataFrame, kind: str, **kwargs)
     """Figure of a batch results folder (or spectra table file): ``kind`` in :data:`PLOT_KINDS`.
 
     Keyword arguments go to the matching ``plot_*`` function (``a``/``b`` for groups,
-    ``before``/``after`` for paired, ``cell`` for time, and ``value``, ``channel``, ``time``).
+    ``before``/``after`` for paired, ``cell`` for time, and ``value``, ``signal``, ``time``).
     """
     import pandas as pd
 

@@ -107,22 +107,44 @@ def check_table(spectra, value: str) -> None:
         raise ValueError("the spectra table is empty")
 
 
-def select_rows(spectra, *, channel=None, time=None, conditions=None):
-    """Rows of one signal (``channel``: a value of the ``signal`` column), time, conditions."""
+def signal_keyword(signal, channel, func: str):
+    """The ``signal=`` of a statistics function: ``channel=``, its older name, still works
+    (with a :class:`~napari_usignal3d.RenamedKeywordWarning`); both, disagreeing, are refused."""
+    if channel is None:
+        return signal
+    if signal is not None and str(signal) != str(channel):
+        raise TypeError(
+            f"{func}: signal={signal!r} and channel={channel!r} disagree; pass signal= only"
+        )
+    import warnings
+
+    from napari_usignal3d.warning_types import RenamedKeywordWarning
+
+    warnings.warn(
+        f"{func}(channel=...) is now {func}(signal=...) (the 'signal' column of the spectra"
+        " tables); channel= will be removed in a later version",
+        RenamedKeywordWarning,
+        stacklevel=3,
+    )
+    return channel
+
+
+def select_rows(spectra, *, signal=None, time=None, conditions=None):
+    """Rows of one signal (a value of the ``signal`` column), time point and conditions."""
     df = with_signal_column(spectra).copy()
     for c in ("cell", "condition", "signal"):
         df[c] = df[c].astype(str)
     chans = sorted(df["signal"].unique())
-    if channel is None:
+    if signal is None:
         if len(chans) > 1:
             raise ValueError(
-                f"the table holds several channels (signals) {chans}; pick one with channel="
+                f"the table holds several signals (channels) {chans}; pick one with signal="
             )
     else:
-        channel = str(channel)
-        if channel not in chans:
-            raise ValueError(f"no channel (signal) {channel!r} in the table; it has {chans}")
-        df = df[df["signal"] == channel]
+        signal = str(signal)
+        if signal not in chans:
+            raise ValueError(f"no signal (channel) {signal!r} in the table; it has {chans}")
+        df = df[df["signal"] == signal]
     if time is not None and time != "mean":
         times = sorted(df["time"].unique())
         if int(time) not in times:
@@ -141,6 +163,7 @@ def spectra_matrix(
     spectra: pd.DataFrame,
     *,
     value: str = "density",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     conditions: Sequence[str] | None = None,
@@ -154,9 +177,11 @@ def spectra_matrix(
         Tidy table (``cell, condition, time, signal, level, <value>``).
     value : str
         Column to use (``"density"`` or ``"energy"``).
-    channel, time : optional
+    signal, time : optional
         Keep one signal (a value of the ``signal`` column: the channel or field analysed) /
-        one time point.  With several signals ``channel`` is required.
+        one time point.  With several signals ``signal`` is required.
+    channel : optional
+        The older name of ``signal`` (a :class:`~napari_usignal3d.RenamedKeywordWarning`).
     conditions : sequence of str, optional
         Keep these conditions.
     average_time : bool
@@ -170,9 +195,10 @@ def spectra_matrix(
     """
     spectra = with_signal_column(spectra)
     check_table(spectra, value)
-    df = select_rows(spectra, channel=channel, time=time, conditions=conditions)
+    signal = signal_keyword(signal, channel, "spectra_matrix")
+    df = select_rows(spectra, signal=signal, time=time, conditions=conditions)
     if len(df) == 0:
-        raise ValueError("no spectra left after selecting channel/time/conditions")
+        raise ValueError("no spectra left after selecting signal/time/conditions")
     wide = df.pivot_table(index=KEY, columns="level", values=value, aggfunc="mean")
     if wide.isna().any().any():
         lmax = df.groupby(KEY)["level"].max()

@@ -8,7 +8,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from napari_usignal3d.stats.tables import check_table, curve_summaries, select_rows, spectra_matrix
+from napari_usignal3d.stats.tables import (
+    check_table,
+    curve_summaries,
+    select_rows,
+    signal_keyword,
+    spectra_matrix,
+)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -27,11 +33,16 @@ class Spectrogram:
 
     cell: str
     condition: str
-    channel: str
+    signal: str
     times: np.ndarray
     levels: np.ndarray
     values: np.ndarray
     value: str = "density"
+
+    @property
+    def channel(self) -> str:
+        """The older name of :attr:`signal`."""
+        return self.signal
 
 
 def spectrogram(
@@ -39,12 +50,15 @@ def spectrogram(
     cell: str | None = None,
     *,
     condition: str | None = None,
-    channel: str | int | None = None,
+    signal: str | int | None = None,
     value: str = "density",
+    channel: str | int | None = None,
 ) -> Spectrogram:
-    """Level x time map of one cell (default: the cell with the most time points)."""
+    """Level x time map of one cell (default: the cell with the most time points) of one
+    ``signal`` (a value of the table's ``signal`` column; ``channel``: its older name)."""
+    signal = signal_keyword(signal, channel, "spectrogram")
     check_table(spectra, value)
-    df = select_rows(spectra, channel=channel)
+    df = select_rows(spectra, signal=signal)
     if condition is not None:
         df = df[df["condition"] == str(condition)]
     if cell is None:
@@ -73,9 +87,16 @@ def spectrogram(
     )
 
 
-def time_course(spectra: pd.DataFrame, *, channel: str | int | None = None) -> pd.DataFrame:
-    """Peak and median level (of the density) per cell and time point, sorted by time."""
-    index, levels, E = spectra_matrix(spectra, value="energy", channel=channel)
+def time_course(
+    spectra: pd.DataFrame,
+    *,
+    signal: str | int | None = None,
+    channel: str | int | None = None,
+) -> pd.DataFrame:
+    """Peak and median level (of the density) per cell and time point, sorted by time, of
+    one ``signal`` (``channel``: its older name)."""
+    signal = signal_keyword(signal, channel, "time_course")
+    index, levels, E = spectra_matrix(spectra, value="energy", signal=signal)
     s = curve_summaries(levels, E)
     out = index.copy()
     out["peak_level"] = s["peak_level"].astype(int)
