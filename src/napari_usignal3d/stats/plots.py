@@ -793,9 +793,8 @@ def plot_groups(
     """
     import warnings
 
-    from napari_usignal3d.warning_types import SmallSampleWarning
-
     from napari_usignal3d.stats.tables import signal_keyword
+    from napari_usignal3d.warning_types import SmallSampleWarning
 
     signal = signal_keyword(signal, channel, "plot_groups")
     others = [beside] if isinstance(beside, str) else list(beside or [])
