@@ -140,3 +140,29 @@ def test_mesh_commands_name_analyze_for_an_image(cell, tmp_path, capsys, command
     err = capsys.readouterr().err
     assert f"usignal3d analyze {path} -o FOLDER" in err
     assert "unsupported" not in err and "Traceback" not in err
+
+
+def test_analyze_takes_the_intensity_and_topology_flags_of_batch(cell, tmp_path, capsys):
+    """One definition of each flag serves both commands: the same flags give ``analyze`` and
+    ``batch`` the same spectrum, and they change it."""
+    path, image, voxel = cell
+    common = ["--surface-channel", 0, "--channel", 1, "--max-level", 4, "--target-vertices", 800]
+    flags = ["--background", "none", "--normalize", "none", "--topology", "keep"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", us.USignal3DWarning)
+        assert _run(path, *common, "-o", tmp_path / "plain") == 0
+        assert _run(path, *common, *flags, "-o", tmp_path / "flags") == 0
+        out = tmp_path / "batch"
+        batch = ["batch", path, "-o", out, *common, *flags, "--workers", 1, "--no-progress"]
+        assert main([str(a) for a in batch]) == 0
+    capsys.readouterr()
+    plain = pd.read_csv(tmp_path / "plain" / "spectrum.csv")
+    flagged = pd.read_csv(tmp_path / "flags" / "spectrum.csv")
+    assert np.abs(plain["density"] - flagged["density"]).max() > 1e-3  # the flags matter
+    spectra = pd.read_csv(out / "spectra.csv")
+    np.testing.assert_allclose(spectra["density"], flagged["density"], atol=1e-9)
+    params = json.loads((tmp_path / "flags" / "parameters.json").read_text())["parameters"]
+    assert params["background"] == "none" and params["normalize"] == "none"
+    assert json.dumps(params).count('"keep"') >= 1  # the topology the surface was made with
+    values = us.load_mesh(tmp_path / "flags" / "mesh.ply").values
+    assert abs(float(np.mean(next(iter(values.values())))) - 1.0) > 1e-3  # not divided by mean

@@ -93,24 +93,107 @@ _AXES_HELP = (
 
 
 def _add_topology(p) -> None:
-    """The topology options of surfaces from images (``MeshingParams``)."""
-    p.add_argument(
+    """The topology options of surfaces from images (``MeshingParams``): one definition for
+    ``analyze`` and ``batch``."""
+    g = p.add_argument_group(
+        "surface topology (image inputs)",
+        "a segmented cell is meshed as a closed surface of the object's topology (genus 0 for"
+        " a solid blob)",
+    )
+    g.add_argument(
         "--topology",
         choices=["close", "keep"],
-        help="image inputs: 'close' (default) removes handles of the segmented surface by the"
-        " smallest closing up to --max-closing; 'keep' keeps the mask's own tunnels",
+        help="'close' (default) removes handles of the segmented surface by the smallest"
+        " closing up to --max-closing; 'keep' keeps the mask's own tunnels",
     )
-    p.add_argument(
+    g.add_argument(
         "--max-closing",
         type=float,
         metavar="UM",
-        help="image inputs: largest closing radius in um (default 1)",
+        help="largest closing radius in um (default 1)",
     )
-    p.add_argument(
+    g.add_argument(
         "--keep-cavities",
         action="store_true",
-        help="image inputs: leave enclosed cavities out of the cell mask (default: filled)",
+        help="leave enclosed cavities out of the cell mask (default: filled)",
     )
+
+
+def _add_intensity(p) -> None:
+    """How the intensities are measured at the vertices (``measure_intensity``) and the
+    bleach correction of time-lapses: one definition for ``analyze`` and ``batch``."""
+    g = p.add_argument_group(
+        "intensity (image inputs)",
+        "each vertex gets the mean of the voxels within the sampling radius; see"
+        " docs/intensity-modes.md",
+    )
+    g.add_argument(
+        "--sampling-radius",
+        type=float,
+        default=1.0,
+        metavar="UM",
+        help="intensity of a vertex: mean of the cell's voxels within this radius, in um",
+    )
+    g.add_argument(
+        "--intensity-convention",
+        choices=["paper", "u-signal3d"],
+        default="paper",
+        help="'paper' (default) subtracts the median inside the cell and averages the cell's"
+        " voxels in a ball of the sampling radius; 'u-signal3d' measures as the original code"
+        " (isotropic grid, median outside subtracted, mean of the voxels above 0 within the"
+        " radius in whole pixels)",
+    )
+    g.add_argument(
+        "--background",
+        help="background subtracted before measuring: median_inside (default), none, or a number",
+    )
+    g.add_argument(
+        "--normalize",
+        choices=list(NORMALIZE_MODES),
+        help="divide the intensities by their mean over the vertices (mean, default), by the"
+        " cell's mean (inside_mean) or not (none)",
+    )
+    g.add_argument(
+        "--region",
+        choices=list(REGIONS),
+        help="voxels averaged: inside the cell (default), outside it (a second channel around"
+        " the cell) or all",
+    )
+    g.add_argument(
+        "--depth-normalize",
+        action="store_true",
+        help="divide every voxel by the mean at its distance from the cell surface first"
+        " (u-signal3D's intensityInsideDepthNormal)",
+    )
+    g.add_argument(
+        "--bleach-correction",
+        choices=list(BLEACH_METHODS),
+        help="time-lapses: correct the measured channels for photobleaching (simple ratio,"
+        " exponential fit or histogram matching) before measuring (default: none)",
+    )
+
+
+def _intensity_options(args) -> dict:
+    """The keywords of :func:`~napari_usignal3d.analyze_image` of the intensity flags
+    (``sampling_radius_um`` and ``intensity_convention`` always; the others when given)."""
+    out: dict = {
+        "sampling_radius_um": args.sampling_radius,
+        "intensity_convention": args.intensity_convention,
+    }
+    if args.background is not None:
+        try:
+            out["background"] = float(args.background)
+        except ValueError:
+            out["background"] = args.background
+    if args.normalize is not None:
+        out["normalize"] = args.normalize
+    if args.region is not None:
+        out["region"] = args.region
+    if args.depth_normalize:
+        out["depth_normalize"] = True
+    if args.bleach_correction is not None:
+        out["bleach_correction"] = args.bleach_correction
+    return out
 
 
 def _topology_options(args) -> dict:
@@ -348,20 +431,6 @@ def _add_analyze(sub) -> None:
         help="refine the mesh until it resolves --max-level (default: warn only)",
     )
     p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
-    p.add_argument(
-        "--sampling-radius",
-        type=float,
-        default=1.0,
-        metavar="UM",
-        help="intensity of a vertex: mean of the cell's voxels within this radius (um)",
-    )
-    p.add_argument(
-        "--intensity-convention",
-        choices=["paper", "u-signal3d"],
-        default="paper",
-        help="'paper' subtracts the median inside the cell; 'u-signal3d' measures as the"
-        " original code (isotropic grid, median outside subtracted)",
-    )
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument("--cache", help="folder for cached bases (default: no cache)")
     p.add_argument(
@@ -369,6 +438,8 @@ def _add_analyze(sub) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_intensity(p)
+    _add_topology(p)
     _add_segmentation_options(p)
 
 
@@ -376,7 +447,7 @@ def _analyze_options(args) -> dict:
     """The keywords of analyze_image from the flags, checked before any work."""
     if args.channel_name and len(args.channel_name) != len(args.channel or []):
         raise CLIError("give one --channel-name per --channel, in the same order")
-    surface = _segmentation_options(args)
+    surface = {**_topology_options(args), **_segmentation_options(args)}
     if args.target_vertices is not None:
         surface["target_vertices"] = args.target_vertices
     return {
@@ -386,8 +457,7 @@ def _analyze_options(args) -> dict:
         "time_point": args.time_point,
         "max_level": args.max_level,
         "laplacian": args.laplacian,
-        "sampling_radius_um": args.sampling_radius,
-        "intensity_convention": args.intensity_convention,
+        **_intensity_options(args),
         "refine_for_max_level": args.refine,
         "cache": args.cache,
         **surface,
@@ -569,45 +639,7 @@ def _add_batch(sub) -> None:
         " xyz; zyx for dumps of napari Surface data)",
     )
     p.add_argument("--axes", type=_axes, help="image inputs: " + _AXES_HELP)
-    p.add_argument("--sampling-radius", type=float, default=1.0, help="um (default 1)")
-    p.add_argument(
-        "--intensity-convention",
-        choices=["paper", "u-signal3d"],
-        default="paper",
-        help="image inputs: 'paper' (default) subtracts the median inside the cell and"
-        " averages the cell's voxels in a ball of the sampling radius; 'u-signal3d' measures"
-        " as the original code (isotropic grid, median outside subtracted, mean of the voxels"
-        " above 0 within the radius in whole pixels)",
-    )
-    p.add_argument(
-        "--background",
-        help="image inputs: background subtracted before measuring: median_inside (default),"
-        " none, or a number",
-    )
-    p.add_argument(
-        "--normalize",
-        choices=list(NORMALIZE_MODES),
-        help="image inputs: divide the intensities by their mean over the vertices (mean,"
-        " default), by the cell's mean (inside_mean) or not (none)",
-    )
-    p.add_argument(
-        "--region",
-        choices=list(REGIONS),
-        help="image inputs: voxels averaged: inside the cell (default), outside it (a second"
-        " channel around the cell) or all",
-    )
-    p.add_argument(
-        "--depth-normalize",
-        action="store_true",
-        help="image inputs: divide every voxel by the mean at its distance from the cell"
-        " surface first (u-signal3D's intensityInsideDepthNormal)",
-    )
-    p.add_argument(
-        "--bleach-correction",
-        choices=list(BLEACH_METHODS),
-        help="image time-lapses: correct the measured channels for photobleaching (simple"
-        " ratio, exponential fit or histogram matching) before measuring (default: none)",
-    )
+    _add_intensity(p)
     p.add_argument(
         "--target-vertices",
         type=_positive_int,
@@ -842,12 +874,14 @@ def _label_options(args) -> dict:
 
 
 def _batch_params(args) -> dict:
+    intensity = _intensity_options(args)
     params: dict = {
         "max_level": args.max_level,
         "laplacian": args.laplacian,
-        "sampling_radius_um": args.sampling_radius,
-        "intensity_convention": args.intensity_convention,
+        "sampling_radius_um": intensity.pop("sampling_radius_um"),
+        "intensity_convention": intensity.pop("intensity_convention"),
     }
+    bleach = intensity.pop("bleach_correction", None)
     for key, val in (
         ("channel", args.channel),
         ("signal", args.signal),
@@ -860,22 +894,10 @@ def _batch_params(args) -> dict:
     ):
         if val is not None:
             params[key] = val
-    intensity = {}
-    if args.background is not None:
-        try:
-            intensity["background"] = float(args.background)
-        except ValueError:
-            intensity["background"] = args.background
-    if args.normalize is not None:
-        intensity["normalize"] = args.normalize
-    if args.region is not None:
-        intensity["region"] = args.region
-    if args.depth_normalize:
-        intensity["depth_normalize"] = True
     if intensity:
         params["intensity_options"] = intensity
-    if args.bleach_correction is not None:
-        params["bleach_correction"] = args.bleach_correction
+    if bleach is not None:
+        params["bleach_correction"] = bleach
     surface = {**_topology_options(args), **_segmentation_options(args)}
     if args.target_vertices is not None:
         surface["target_vertices"] = args.target_vertices
