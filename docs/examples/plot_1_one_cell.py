@@ -68,16 +68,18 @@ cbar = fig.colorbar(coll, ax=[ax_front, ax_back], label="reporter (mean 1)")
 # %%
 # ## Save everything
 #
-# `save` writes the mesh with its per-vertex values (`mesh.ply`, opens in napari, ParaView
-# and MeshLab), the spectrum table (`spectrum.csv`) and every parameter of the run
-# (`parameters.json`). Existing files are never replaced unless you pass `overwrite=True`.
+# `us.write_analysis` writes the folder `usignal3d analyze` writes: the mesh with its
+# per-vertex values (`mesh.ply`, opens in napari, ParaView and MeshLab), the basis
+# (`basis.npz`), the spectrum and summary tables (`spectrum.csv`, `summary.csv`, each with
+# its provenance sidecar `.json`), every parameter of the run (`parameters.json`) and the
+# figure (`spectrum.png`). Existing files are never replaced unless you pass `overwrite=True`.
 import tempfile
 from pathlib import Path
 
 folder = Path(tempfile.mkdtemp()) / "cell01"
-paths = result.save(folder)
-for kind, path in paths.items():
-    print(kind, path.name, path.stat().st_size, "bytes")
+paths = us.write_analysis(result, folder)
+for path in paths:
+    print(path.name, path.stat().st_size, "bytes")
 
 # %%
 # ## Step by step

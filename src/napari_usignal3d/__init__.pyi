@@ -82,6 +82,7 @@ from .warning_types import (
     USignal3DWarning,
     VertexCountWarning,
 )
+from .workflows.analysis_folder import write_analysis
 from .workflows.batches import BatchParams, BatchResult, batch
 from .workflows.image_analysis import analyze_image
 from .workflows.label_analysis import LabelsAnalysis, analyze_labels
@@ -101,6 +102,7 @@ __all__ = [
     "IntensityInfo",
     "IntensityResult",
     "analyze_image",
+    "write_analysis",
     "analyze_labels",
     "LabelsAnalysis",
     "LabelResult",

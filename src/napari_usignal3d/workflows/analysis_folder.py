@@ -55,9 +55,15 @@ def refuse_existing(folder: str | os.PathLike, *, basis: bool = True) -> None:
 
 
 def write_analysis(
-    result, folder: str | os.PathLike, *, overwrite: bool = False, basis: bool = True
+    result,
+    folder: str | os.PathLike,
+    *,
+    overwrite: bool = False,
+    basis: bool = True,
+    figure=None,
 ) -> list[Path]:
-    """Write an :class:`~napari_usignal3d.ImageAnalysis` as a folder of files.
+    """Write an :class:`~napari_usignal3d.ImageAnalysis` as a folder of files, as
+    ``usignal3d analyze`` does.
 
     ``mesh.ply`` (the surface with every measured channel as a per-vertex field, (x, y, z)
     um), ``basis.npz`` (eigenvalues and eigenvectors, checksummed; left out when ``basis`` is
@@ -65,7 +71,10 @@ def write_analysis(
     row per signal: peak level, median level, FWHM, AUC, total energy, resolved level, and the
     mesh's size and quality), each CSV with its provenance sidecar (``<table>.json``),
     ``parameters.json`` and ``spectrum.png`` (the energy density of every signal, unresolved
-    levels shaded).
+    levels shaded; or ``figure``, a matplotlib Figure of your own).
+
+    The files are written into a hidden staging folder inside ``folder`` and moved into place
+    at the end, the figure last, so a killed run never leaves a set that looks complete.
 
     Returns
     -------
@@ -89,7 +98,7 @@ def write_analysis(
     out.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, suffix=".part", dir=out))
     try:
-        _write_files(result, staging, basis=basis)
+        _write_files(result, staging, basis=basis, figure=figure)
         if not overwrite:
             refuse_existing(out, basis=basis)  # the user may have made one meanwhile
         paths = []
@@ -112,7 +121,7 @@ def summary_frame(result):
     return pd.DataFrame(rows)
 
 
-def _write_files(result, staging: Path, *, basis: bool) -> None:
+def _write_files(result, staging: Path, *, basis: bool, figure=None) -> None:
     from napari_usignal3d.atomic_files import atomic_path
     from napari_usignal3d.provenance import write_provenance
     from napari_usignal3d.stats.plots import plot_spectrum, save_figure
@@ -128,6 +137,7 @@ def _write_files(result, staging: Path, *, basis: bool) -> None:
         parameters_file="parameters.json",
         **result.provenance(),
     )
-    names = list(result.spectra)
-    fig = plot_spectrum([result.spectra[n] for n in names], labels=names)
-    save_figure(fig, staging / "spectrum.png")
+    if figure is None:
+        names = list(result.spectra)
+        figure = plot_spectrum([result.spectra[n] for n in names], labels=names)
+    save_figure(figure, staging / "spectrum.png")

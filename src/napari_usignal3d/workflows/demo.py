@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from napari_usignal3d.workflows.analysis_folder import ANALYSIS_FILES
 
 __all__ = ["run_demo"]
 
@@ -31,12 +32,13 @@ def run_demo(
 ) -> list[Path]:
     """Image -> surface -> intensities -> basis -> spectrum on :func:`data.blebby_cell`.
 
-    Writes ``mesh.ply`` (surface with the reporter values), ``spectrum.csv``,
-    ``parameters.json`` and ``spectrum.png`` (energy density with the unresolved levels
-    shaded, and the reconstruction error ratio) into ``output_dir``.  Existing outputs are
-    refused before anything is computed (unless ``overwrite``).  The files are written into a
-    hidden staging folder first and moved into place at the end, so a killed run leaves no
-    incomplete set; the next run removes what it left behind.
+    Writes the analysis folder of :func:`napari_usignal3d.write_analysis` (as
+    ``usignal3d analyze``; without ``basis.npz``) into ``output_dir``: ``mesh.ply`` (surface
+    with the reporter values), ``spectrum.csv``, ``summary.csv`` (with their provenance
+    sidecars), ``parameters.json`` and ``spectrum.png`` (energy density with the unresolved
+    levels shaded, and the reconstruction error ratio).  Existing outputs are refused before
+    anything is computed (unless ``overwrite``); a killed run leaves no incomplete set, and the
+    next run removes what it left behind.
 
     ``image`` runs the same on a TIFF of one cell instead (its first time point): ``axes``,
     ``voxel_size_um`` as :func:`napari_usignal3d.read_image` (an image without a voxel size
@@ -57,12 +59,14 @@ def run_demo(
         with unknown axes.
     """
     from napari_usignal3d.harmonics.spectra import reconstruction_error
-    from napari_usignal3d.stats.plots import plot_spectrum, save_figure
+    from napari_usignal3d.stats.plots import plot_spectrum
+    from napari_usignal3d.workflows.analysis_folder import refuse_existing, write_analysis
     from napari_usignal3d.workflows.image_analysis import analyze_image
 
     out = Path(output_dir)
     _remove_leftovers(out)
-    _refuse_existing(out, overwrite)
+    if not overwrite:
+        refuse_existing(out, basis=False)
     say = log or (lambda s: None)
     t0 = time.perf_counter()
     if image is None:
@@ -82,25 +86,14 @@ def run_demo(
     spec = result.spectrum
     name = next(iter(result.intensities))
     err = reconstruction_error(result.basis, result.intensities[name])
-    out.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, suffix=".part", dir=out))
-    try:
-        result.save(staging)
-        cell = DEMO_CELL if image is None else _cell_name(image)
-        fig = plot_spectrum(
-            [spec],
-            labels=[name],
-            error_ratio=err,
-            title=f"{cell}: {name}, peak level {spec.peak_level}",
-        )
-        save_figure(fig, staging / "spectrum.png")
-        _refuse_existing(out, overwrite)  # the user may have made one meanwhile
-        paths = []
-        for name in OUTPUTS:  # spectrum.png last: a set with it is complete
-            os.replace(staging / name, out / name)
-            paths.append(out / name)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+    cell = DEMO_CELL if image is None else _cell_name(image)
+    fig = plot_spectrum(
+        [spec],
+        labels=[name],
+        error_ratio=err,
+        title=f"{cell}: {name}, peak level {spec.peak_level}",
+    )
+    paths = write_analysis(result, out, overwrite=overwrite, basis=False, figure=fig)
     s = spec.summary()
     say(
         f"mesh: {result.mesh.n_vertices} vertices, area {result.mesh.area:.1f} um^2,"
@@ -156,9 +149,10 @@ def _own_image(path, axes, voxel_size_um, surface_channel: int, channels, say) -
     }
 
 
-#: The files of a demo, in the order they are moved into place.
-OUTPUTS = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json", "spectrum.png")
-_STAGING_PREFIX = ".usignal3d-demo-"
+#: The files of a demo, in the order they are moved into place (an analysis folder without
+#: the basis).
+OUTPUTS = tuple(n for n in ANALYSIS_FILES if n != "basis.npz")
+_STAGING_PREFIX = ".usignal3d-demo-"  # of earlier versions: removed when found
 
 
 def _cell_name(image) -> str:
@@ -166,17 +160,6 @@ def _cell_name(image) -> str:
     if isinstance(image, (str, os.PathLike)):
         return Path(image).name
     return "the image given"
-
-
-def _refuse_existing(out: Path, overwrite: bool) -> None:
-    from napari_usignal3d.atomic_files import OutputExistsError
-
-    existing = [str(out / n) for n in OUTPUTS if (out / n).exists()]
-    if existing and not overwrite:
-        raise OutputExistsError(
-            f"{', '.join(existing)} already exist; pass overwrite=True (--overwrite) to replace"
-            " the demo, or choose another output folder"
-        )
 
 
 def _remove_leftovers(out: Path) -> None:
