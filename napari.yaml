@@ -1,5 +1,5 @@
 name: napari-usignal3d
-display_name: Cellular harmonics u-signal3D
+display_name: napari-usignal3d
 visibility: public
 categories: ["Measurement", "Visualization"]
 contributions:

@@ -413,3 +413,21 @@ def test_reader_loads_no_widgets(tmp_path):
     assert res.returncode == 0, res.stderr
     want = "False ['napari_usignal3d._napari._layers', 'napari_usignal3d._napari._reader']"
     assert res.stdout.strip() == want
+
+
+def test_the_plugins_menu_names_the_plugin_as_it_is_installed(make_napari_viewer):
+    """Plugins menu, File > Open Sample, the command palette and the docks' titles all say
+    napari-usignal3d (the name users install), never a second name."""
+    import npe2
+
+    mf = npe2.PluginManifest.from_distribution(PLUGIN)
+    assert mf.display_name == mf.name == PLUGIN
+    v = make_napari_viewer()
+    menu = v.window.plugins_menu
+    subs = {a.text().replace("&", ""): a.menu() for a in menu.actions() if a.menu()}
+    assert PLUGIN in subs, sorted(subs)
+    names = {a.text().replace("&&", "&") for a in subs[PLUGIN].actions()}
+    # napari titles them in full (the plugin also adds File menu items): one name either way
+    assert {f"{w.display_name} ({PLUGIN})" for w in mf.contributions.widgets} <= names
+    _, w = v.window.add_plugin_dock_widget(PLUGIN, "Compare spectra")
+    assert "Compare spectra (napari-usignal3d)" in v.window.dock_widgets
