@@ -76,6 +76,7 @@ from .warning_types import (
     MeshDefectWarning,
     MeshRepairWarning,
     MissingDependencyWarning,
+    RenamedKeywordWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
     SignalRangeWarning,
@@ -85,6 +86,7 @@ from .warning_types import (
     USignal3DWarning,
     VertexCountWarning,
 )
+from .workflows.analysis_folder import write_analysis
 from .workflows.batches import BatchParams, BatchResult, BatchStopped, batch
 from .workflows.image_analysis import analyze_image
 from .workflows.label_analysis import LabelsAnalysis, analyze_labels
@@ -105,6 +107,7 @@ __all__ = [
     "IntensityInfo",
     "IntensityResult",
     "analyze_image",
+    "write_analysis",
     "analyze_labels",
     "LabelsAnalysis",
     "LabelResult",
@@ -183,6 +186,7 @@ __all__ = [
     "spectrum_from_coefficients",
     "USignal3DWarning",
     "SmallSampleWarning",
+    "RenamedKeywordWarning",
     "BorderContactWarning",
     "LabelPiecesWarning",
     "CacheWarning",

@@ -190,11 +190,12 @@ class StatisticsWidget(PluginWidget):
         self.spectra = pd.DataFrame()
         self.comparison: GroupComparison | None = None
         self.per_level = pd.DataFrame()
+        self.sources: list = []
         _DOCKS.add(self)
         self.reset_choices()
 
     def gui_names(self) -> dict[str, str]:
-        return {"max_level": "'max level L'", "channel": "'signal'"}
+        return {"max_level": "'max level L'", "signal": "'signal'", "channel": "'signal'"}
 
     # -- form -------------------------------------------------------------------------------
     def _signals(self, widget=None) -> list[str]:
@@ -293,14 +294,18 @@ class StatisticsWidget(PluginWidget):
             table = pd.concat(frames, ignore_index=True)
             report(len(jobs), len(jobs), "tests")
             comp = compare_groups(
-                table, a, b, value=value, n_permutations=perms, seed=seed, channel=signal
+                table, a, b, value=value, n_permutations=perms, seed=seed, signal=signal
             )
             return table, comp, bases
 
-        self.task.start(work, self._show, desc="statistics", total=len(jobs))
+        sources = [(lay, fr.label, signal) for _, _, lay, fr, _, _ in jobs]
+        self.task.start(
+            work, lambda res: self._show(res, sources), desc="statistics", total=len(jobs)
+        )
 
-    def _show(self, res) -> str:
+    def _show(self, res, sources: list | None = None) -> str:
         table, comp, bases = res
+        self.sources = sources or []  # the surfaces of the tables, for their sidecars
         for lay, fr, b in bases:
             L.store_basis(lay, fr, b)
         self.spectra, self.comparison = table, comp
@@ -335,7 +340,9 @@ class StatisticsWidget(PluginWidget):
 
     def export_tables(self, folder, *, overwrite: bool = False) -> list[Path]:
         """``spectra.csv`` (the tidy spectra compared), ``per_level_tests.csv`` and
-        ``tests.csv`` (the per-cell tests of the summary numbers) into ``folder``."""
+        ``tests.csv`` (the per-cell tests of the summary numbers) into ``folder``, each with
+        its provenance sidecar (``<table>.json``)."""
+        from napari_usignal3d._napari._provenance import max_level_of, write_layers_provenance
         from napari_usignal3d.atomic_files import write_csv
 
         comp = self.comparison
@@ -356,7 +363,13 @@ class StatisticsWidget(PluginWidget):
             ("per_level_tests.csv", self.per_level),
             ("tests.csv", pd.concat([curves, comp.metrics], ignore_index=True)),
         ):
-            out.append(write_csv(frame, folder / name, overwrite=overwrite))
+            path = folder / name
+            write_csv(frame, path, overwrite=overwrite)
+            write_layers_provenance(
+                path, f"napari statistics {path.stem}", self.sources,
+                max_level=max_level_of(self.spectra), comparison=self.parameters(),
+            )  # fmt: skip
+            out.append(path)
         return out
 
     def _fig_dialog(self) -> None:
