@@ -144,10 +144,8 @@ def _image_signals(task: CellTask, params: BatchParams):
     stack = channel_stack(img, params.voxel_size_um, time_point=task.frame)
     vox = stack.voxel_size_um
     chans = selected_channels(stack.n_channels, params.channel)
-    if params.surface_channel is None:
-        seg_c = chans[0]
-    else:
-        seg_c = selected_channels(stack.n_channels, params.surface_channel)[0]
+    # channel 0 unless told, as analyze_image: measuring a reporter never segments it
+    seg_c = selected_channels(stack.n_channels, params.surface_channel or 0)[0]
     surf = surface_from_image(stack.data[seg_c], voxel_size_um=vox, **params.surface_options)
     data, bleach = stack.data, dict[int, dict]()
     if params.bleach_correction is not None:

@@ -68,8 +68,8 @@ class BatchParams:
     channel : int or sequence of int, optional
         Image inputs: the channel(s) whose intensity is measured (default: every channel).
     surface_channel : int, optional
-        Image inputs: the channel segmented into the cell surface (default: the first of
-        ``channel``).
+        Image inputs: the channel segmented into the cell surface (default: channel 0, as
+        :func:`napari_usignal3d.analyze_image`).
     voxel_size_um : (dz, dy, dx), optional
         Image inputs: voxel size in micrometres when the file's metadata lacks it.
         u-shape3D ``surface_<c>_<t>.mat`` inputs (pixel coordinates): the pixel size of their
