@@ -98,3 +98,36 @@ def test_a_surface_that_does_not_belong_to_the_image_is_refused(tmp_path):
         us.analyze_image(image, vox, channels=[1], max_level=4, surface=mesh, mode="otsu")
     with pytest.raises(ValueError, match="surface_units"):
         us.analyze_image(image, vox, channels=[1], max_level=4, surface=mesh, surface_units="nm")
+
+
+def test_the_command_line_measures_a_dae_on_its_image(tmp_path, capsys):
+    pytest.importorskip("collada")
+    trimesh = pytest.importorskip("trimesh")
+    import tifffile
+
+    from napari_usignal3d.cli import main
+
+    image, vox, ref = _segmented()
+    tif = tmp_path / "cell.tif"
+    tifffile.imwrite(
+        tif, np.moveaxis(image, 0, 1), imagej=True, resolution=(1 / vox[2], 1 / vox[1]),
+        metadata={"spacing": vox[0], "unit": "um", "axes": "ZCYX"},
+    )  # fmt: skip
+    dae = tmp_path / "cell.dae"
+    px = ref.mesh.vertices / np.asarray(vox)
+    trimesh.Trimesh(px[:, ::-1], ref.mesh.faces, process=False).export(dae)
+    argv = [
+        "analyze", str(tif), "--surface", str(dae), "--channel", "1", "--max-level", "8",
+        "-o", str(tmp_path / "out"), "--no-progress",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert f"{ref.mesh.n_vertices} vertices" in out
+    saved = us.load_mesh(tmp_path / "out" / "mesh.ply")
+    np.testing.assert_allclose(saved.vertices, ref.mesh.vertices, rtol=1e-5, atol=1e-5)
+    # segmentation flags with --surface: one line naming them, before any work
+    bad = [*argv[:-3], "-o", str(tmp_path / "out2"), "--mode", "otsu"]
+    assert main(bad) == 2
+    err = capsys.readouterr().err
+    assert "--surface replaces the segmentation" in err and "--mode" in err
+    assert not (tmp_path / "out2").exists()

@@ -438,6 +438,20 @@ def _add_analyze(sub) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument(
+        "--surface",
+        metavar="MESH",
+        help="a surface made elsewhere for this image (Collada .dae as u-signal3D and Imaris"
+        " write, u-shape3D .mat, .ply, ...): measured as it is, the image is not segmented"
+        " (default: segment --surface-channel)",
+    )
+    p.add_argument(
+        "--surface-units",
+        choices=("auto", "um", "px"),
+        default="auto",
+        help="--surface coordinates: px (pixels of this image), um, or auto (px for .dae and"
+        " .mat, um otherwise)",
+    )
     _add_intensity(p)
     _add_topology(p)
     _add_segmentation_options(p)
@@ -450,6 +464,16 @@ def _analyze_options(args) -> dict:
     surface = {**_topology_options(args), **_segmentation_options(args)}
     if args.target_vertices is not None:
         surface["target_vertices"] = args.target_vertices
+    if args.surface is not None:
+        if surface:
+            named = {"max_closing_um": "max-closing", "fill_cavities": "keep-cavities"}
+            flags = ", ".join(f"--{named.get(k, k.replace('_', '-'))}" for k in sorted(surface))
+            raise CLIError(
+                f"--surface replaces the segmentation: drop the segmentation options ({flags})"
+            )
+        if not Path(args.surface).is_file():
+            raise CLIError(f"--surface {args.surface}: no such file")
+        surface = {"surface": args.surface, "surface_units": args.surface_units}
     return {
         "segmentation_channel": args.surface_channel,
         "channels": args.channel,
