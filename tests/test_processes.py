@@ -215,3 +215,36 @@ def test_a_cancelled_child_ends_at_once():
         run_in_child(jobs.child_sleeps, 60, method=CHILD_METHODS[0], cancel=stop.is_set)
     assert time.perf_counter() - t0 < 5
     assert os.getpid()  # this process is fine
+
+
+def test_a_script_with_pooled_spawned_workers_exits_at_once(tmp_path):
+    """Workers ignore SIGTERM (the parent stops them); multiprocessing's exit handler sends
+    SIGTERM to daemonic children and joins them, so idle pooled workers must be killed first
+    or the script never exits."""
+    import signal
+    import subprocess
+
+    script = tmp_path / "basis.py"
+    script.write_text(
+        "import napari_usignal3d as us\n"
+        "from napari_usignal3d import processes\n"
+        "m = us.icosphere(5, radius_um=5.0)\n"
+        "b = us.compute_basis(m, 20, cache=False, workers=2, start_method='spawn',\n"
+        "                     warn_resolution=False)\n"
+        "assert processes.worker_pool('spawn').idle, 'no pooled worker left to test the exit'\n"
+        "print('basis', b.n_eigenpairs)\n"
+    )
+    src = str(Path(processes.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen(
+        [sys.executable, "-W", "ignore", str(script)], env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    assert "basis 441" in out

@@ -32,6 +32,7 @@ gives (:func:`dask_client`): clusters, ``usignal3d batch --scheduler``.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import hashlib
 import multiprocessing
@@ -42,6 +43,7 @@ import threading
 import time
 import traceback
 import types
+import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -316,6 +318,32 @@ def _worker_main(conn: Connection, first: tuple | None, tie: bool) -> None:  # p
     os._exit(0)  # no interpreter teardown: the parent owns every shared resource
 
 
+_LIVE_WORKERS: weakref.WeakSet = weakref.WeakSet()
+_AT_EXIT = threading.Lock()
+_AT_EXIT_REGISTERED = [False]
+
+
+def _kill_at_exit(worker: Worker) -> None:
+    """Workers ignore SIGTERM (the parent stops them), so multiprocessing's own exit handler,
+    which sends SIGTERM to daemonic children and then joins them, would wait forever for an
+    idle pooled worker: at exit they are killed first (atexit runs handlers last-in, first-out,
+    and multiprocessing registered its own when it was imported)."""
+    with _AT_EXIT:
+        if not _AT_EXIT_REGISTERED[0]:
+            atexit.register(_kill_live_workers)
+            _AT_EXIT_REGISTERED[0] = True
+        _LIVE_WORKERS.add(worker)
+
+
+def _kill_live_workers() -> None:
+    for w in list(_LIVE_WORKERS):
+        try:
+            if w.proc.pid is not None and w.proc.is_alive():
+                w.proc.kill()
+        except (OSError, ValueError, AssertionError):  # pragma: no cover - already reaped
+            pass
+
+
 class Worker:
     """One worker process and this process's end of its pipe.
 
@@ -338,6 +366,7 @@ class Worker:
         tie = tie or method == "forkserver"
         self.proc = ctx.Process(target=_worker_main, args=(child, first, tie), daemon=True)
         self.proc.name = name
+        _kill_at_exit(self)
         if method == "fork":
             self.proc.start()
         else:
