@@ -595,7 +595,8 @@ def test_batch_killed_mid_write_resumes_without_trusting_partial_cells(tmp_path)
         f"""
         import contextlib, importlib, os, signal
         import napari_usignal3d as us
-        B = importlib.import_module("napari_usignal3d.workflows.batch_cells")
+        # every table goes through write_csv, which takes atomic_path from its module
+        B = importlib.import_module("napari_usignal3d.atomic_files")
         real = B.atomic_path
         count = []
 
