@@ -32,6 +32,9 @@ __all__ = [
     "ChannelStack",
     "channel_stack",
     "CANONICAL_AXES",
+    "axis_positions",
+    "length_um",
+    "read_image_metadata",
 ]
 
 CANONICAL_AXES = "TCZYX"
@@ -187,6 +190,31 @@ def _imagej_voxel_size(tif) -> tuple[float | None, ...]:
             if unit and px_per_unit > 0 and not (px_per_unit == 1 and unit in ("pixel", None)):
                 out[i] = _to_um(1.0 / px_per_unit, unit)
     return tuple(out)
+
+
+def length_um(value: float, unit: str | None) -> float | None:
+    """A length in a file's unit (``"nm"``, ``"micrometer"``, ...) in micrometres; None for
+    pixels (no calibration).  An unknown unit is taken as micrometres, with a warning."""
+    return _to_um(value, unit)
+
+
+def axis_positions(
+    file_axes: str, shape: Sequence[int], axes: str | None = None, what: str = "the image"
+) -> dict[str, int]:
+    """Where each canonical axis (T, C, Z, Y, X) lies in a stored array: ``{letter: stored
+    dimension}``, as :func:`read_image` maps a file's axes (``axes``: the caller's letters).
+    Stored dimensions not in the result have length 1.
+
+    Raises
+    ------
+    AmbiguousAxesError, ValueError
+        As :func:`read_image`.
+    """
+    shape = tuple(int(n) for n in shape)
+    # the mapping of read_image, run on a stand-in whose lengths name the stored dimensions
+    dummy = np.zeros([1 if n == 1 else 2 + i for i, n in enumerate(shape)], np.uint8)
+    out, out_axes = _canonical_axes(dummy, _given_axes(axes, shape, file_axes), what, shape)
+    return {a: n - 2 for a, n in zip(out_axes, out.shape) if n > 1}
 
 
 def check_axes(axes: str) -> str:
@@ -353,6 +381,58 @@ def image_layout(path: str | os.PathLike, *, axes: str | None = None) -> ImageLa
         dz = file_vox[0] if file_vox[0] is not None else dx
         vox = (float(dz), float(dy), float(dx))
     return ImageLayout(out_axes, canon, vox, source if vox is not None else "none")
+
+
+def read_image_metadata(path: str | os.PathLike, *, axes: str | None = None) -> dict:
+    """What a lazy reader needs of a TIFF, its pixels unread: the first series' ``shape``,
+    ``file_axes``, ``dtype``, ``dataoffset`` (None unless its pixels lie contiguously),
+    ``compression`` (1: none), ``voxel_size_um`` (or None), ``voxel_size_source`` and
+    ``channel_names``; the file is checked for truncation (:func:`check_tiff_complete`).
+
+    Raises
+    ------
+    ValueError
+        For a file that is not a readable TIFF, or truncated.
+    """
+    import tifffile
+
+    from napari_usignal3d.imaging.tiff_checks import (
+        TruncatedFileError,
+        capture_tifffile_warnings,
+        check_tiff_complete,
+    )
+
+    path = Path(path)
+    try:
+        with capture_tifffile_warnings() as log, tifffile.TiffFile(path) as tif:
+            check_tiff_complete(tif, path, log)
+            series = tif.series[0]
+            out = {
+                "shape": tuple(int(n) for n in series.shape),
+                "file_axes": series.axes,
+                "dtype": series.dtype,
+                "dataoffset": series.dataoffset,
+                "compression": int(series.keyframe.compression),
+            }
+            file_vox, names, source = _file_calibration(tif)
+    except TruncatedFileError:
+        raise
+    except (tifffile.TiffFileError, OSError, ValueError, EOFError, ET.ParseError) as exc:
+        raise ValueError(f"{path}: not a readable TIFF file ({exc})") from exc
+    if axes is not None:
+        _given_axes(axes, out["shape"], out["file_axes"])
+    vox = None
+    dx = file_vox[2] if file_vox[2] is not None else file_vox[1]
+    if dx is not None:
+        dy = file_vox[1] if file_vox[1] is not None else dx
+        dz = file_vox[0] if file_vox[0] is not None else dx
+        vox = check_voxel_size((dz, dy, dx))
+    out.update(
+        voxel_size_um=vox,
+        voxel_size_source=source if vox is not None else "none",
+        channel_names=names or None,
+    )
+    return out
 
 
 def read_image(

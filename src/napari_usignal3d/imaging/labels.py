@@ -4,7 +4,9 @@ A label image names many cells or nuclei at once: 0 is background, each other va
 object.  :func:`check_labels` turns an array into a checked integer (Z, Y, X) label image (or
 says what is wrong with it), :func:`read_labels` reads one from a TIFF, and
 :func:`label_objects` lists its objects (:class:`LabelObject`: label, voxel count, bounding
-box, image faces it touches) in one pass over the image.
+box, image faces it touches) in one pass over the image; :func:`scan_labels` does the same
+block by block on a label image read lazily (a TIFF, zarr or dask array that need not fit in
+memory), in the label image's own dtype.
 """
 
 from __future__ import annotations
@@ -18,7 +20,14 @@ import numpy as np
 
 from napari_usignal3d.imaging.io import ImageData, as_stack, read_image
 
-__all__ = ["LabelObject", "check_labels", "label_objects", "read_labels", "labels_of"]
+__all__ = [
+    "LabelObject",
+    "check_labels",
+    "label_objects",
+    "scan_labels",
+    "read_labels",
+    "labels_of",
+]
 
 
 @dataclass(frozen=True)
@@ -93,34 +102,125 @@ def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
 def label_objects(labels) -> list[LabelObject]:
     """Every object of a label image: its label, voxel count, bounding box and border contact.
 
-    Cost is one pass over the image (``ndimage.find_objects`` and a bincount); label values
-    far above the number of objects are compacted first.
+    One pass over the image, in its own dtype (:func:`scan_labels` of the checked array).
+    """
+    return scan_labels(check_labels(labels))
+
+
+def scan_labels(
+    labels,
+    *,
+    shape: Sequence[int] | None = None,
+    time_point: int = 0,
+    channel: int | None = None,
+    block_voxels: int | None = None,
+    what: str = "the label image",
+) -> list[LabelObject]:
+    """The objects of a label image from one blockwise pass: labels, voxel counts, boxes and
+    border contact, sorted by label.
+
+    The label image is read block by block (whole chunks of a chunked file, at most
+    ``block_voxels`` voxels each), in its own dtype: each block's boxes come from
+    ``scipy.ndimage.find_objects`` and its counts from a bincount of that block only, so the
+    memory is one block, whatever the field.
+
+    Parameters
+    ----------
+    labels : array, Volume or path
+        A (Z, Y, X) integer array (numpy, dask, zarr), a
+        :class:`~napari_usignal3d.imaging.volumes.Volume`, or a TIFF / zarr path.
+    shape : (Z, Y, X), optional
+        The image grid the labels must be on.
+    time_point, channel : int
+        Of a label volume with a T axis, or labels stored as a channel of the image.
+    block_voxels : int, optional
+        Default :data:`~napari_usignal3d.imaging.volumes.BLOCK_VOXELS`.
+    what : str
+        Names the label image in messages.
+
+    Raises
+    ------
+    ValueError
+        As :func:`check_labels`: a float label image, negative labels, another grid, no
+        object.
     """
     from scipy import ndimage as ndi
 
-    a = check_labels(labels)
-    top = int(a.max())
-    if top > 4 * a.size or top > 2**26:  # sparse huge ids: compact them
-        ids, inv = np.unique(a, return_inverse=True)
-        compact = inv.reshape(a.shape)
-        if ids[0] != 0:
-            ids, compact = np.concatenate([[0], ids]), compact + 1
-    else:
-        ids, compact = None, a
-    counts = np.bincount(compact.ravel())
+    from napari_usignal3d.imaging.volumes import BLOCK_VOXELS, Volume, as_volume
+
+    vol = labels if isinstance(labels, Volume) else as_volume(labels, labels=True)
+    if vol.dtype == bool:
+        vol = as_volume(np.asarray(vol.read_labels()).astype(np.uint8), labels=True)
+    if not np.issubdtype(vol.dtype, np.integer):
+        raise ValueError(
+            f"{what} has dtype {vol.dtype}: labels must be integers (0 = background, one value"
+            " per object), e.g. cellpose masks or a napari Labels layer"
+        )
+    if vol.n_channels > 1 and channel is None:
+        raise ValueError(
+            f"{what} has {vol.n_channels} channels; it must be one (Z, Y, X) integer image"
+        )
+    grid = vol.grid
+    if shape is not None and tuple(grid) != tuple(int(n) for n in shape):
+        raise ValueError(
+            f"{what} has shape {tuple(grid)} but the image grid is {tuple(shape)} (Z, Y, X):"
+            " labels must be on the image's own grid (same size, not resampled)"
+        )
+    found: dict[int, list[int]] = {}  # label -> [count, z0, z1, y0, y1, x0, x1]
+    for off, blk in vol.blocks(
+        time_point=time_point, channel=channel, block_voxels=block_voxels or BLOCK_VOXELS
+    ):
+        _scan_block(blk, off, found, what, ndi)
+    if not found:
+        raise ValueError(f"{what} holds no object: every voxel is 0 (background)")
     out = []
-    for i, box in enumerate(ndi.find_objects(compact), start=1):
-        if box is None:
-            continue
+    for label in sorted(found):
+        n, z0, z1, y0, y1, x0, x1 = found[label]
+        box = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
         faces = []
-        for axis, (s, n) in enumerate(zip(box, a.shape)):
+        for axis, (s, size) in enumerate(zip(box, grid)):
             if s.start == 0:
                 faces.append(f"{'zyx'[axis]}=0")
-            if s.stop == n:
-                faces.append(f"{'zyx'[axis]}={n - 1}")
-        label = int(ids[i]) if ids is not None else i
-        out.append(LabelObject(label, int(counts[i]), tuple(box), tuple(faces)))
+            if s.stop == size:
+                faces.append(f"{'zyx'[axis]}={size - 1}")
+        out.append(LabelObject(int(label), int(n), box, tuple(faces)))
     return out
+
+
+def _scan_block(blk: np.ndarray, off, found: dict, what: str, ndi) -> None:
+    """Add one block's objects (counts and boxes, offset by ``off``) to ``found``."""
+    if blk.size == 0:
+        return
+    top = int(blk.max())
+    if np.issubdtype(blk.dtype, np.signedinteger):
+        low = int(blk.min())
+        if low < 0:
+            raise ValueError(
+                f"{what} holds negative values (down to {low}); labels must be >= 0"
+                " (0 = background)"
+            )
+    if top == 0:
+        return
+    if top <= 4 * blk.size and top <= 2**24:
+        counts = np.bincount(blk.ravel(), minlength=top + 1)  # this block's copy only
+        ids = np.flatnonzero(counts[1:]) + 1
+        boxes = ndi.find_objects(blk, max_label=top)  # in the block's own dtype
+        items = [(int(k), int(counts[k]), boxes[k - 1]) for k in ids]
+    else:  # sparse huge ids: compact this block's
+        uniq, inv, counts = np.unique(blk, return_inverse=True, return_counts=True)
+        boxes = ndi.find_objects(inv.reshape(blk.shape) + 1)
+        items = [(int(k), int(c), boxes[i]) for i, (k, c) in enumerate(zip(uniq, counts)) if k]
+    for k, n, box in items:
+        lo = [s.start + o for s, o in zip(box, off)]
+        hi = [s.stop + o for s, o in zip(box, off)]
+        rec = found.get(k)
+        if rec is None:
+            found[k] = [n, lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]
+            continue
+        rec[0] += n
+        for a in range(3):
+            rec[1 + 2 * a] = min(rec[1 + 2 * a], lo[a])
+            rec[2 + 2 * a] = max(rec[2 + 2 * a], hi[a])
 
 
 def read_labels(

@@ -31,13 +31,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from napari_usignal3d.imaging.intensity import IntensityOptions
-from napari_usignal3d.imaging.io import channel_stack
 from napari_usignal3d.imaging.labels import (
     LabelObject,
     check_labels,
     label_objects,
     read_labels,
+    scan_labels,
 )
 from napari_usignal3d.processes import check_workers, idle_cores, resolve_start_method, run_tasks
 from napari_usignal3d.workflows.pipeline import (
@@ -50,7 +52,7 @@ from napari_usignal3d.workflows.pipeline import (
     Progress,
     analyze_object,
     cut_margin,
-    cut_out,
+    label_folder,
     label_layer_name,
     label_surface_options,
     measured_channel_names,
@@ -128,6 +130,8 @@ class LabelsAnalysis:
     skipped: pd.DataFrame
     parameters: dict
     info: dict = field(default_factory=dict)
+    #: the folder the objects were written to as they finished (``output_dir=``), else None
+    saved_to: Path | None = None
 
     @property
     def labels(self) -> list[int]:
@@ -160,22 +164,37 @@ class LabelsAnalysis:
             folder/table.csv          one row per analysed label (:attr:`table`)
             folder/spectra.csv        tidy spectra of every label (:attr:`spectra`)
             folder/skipped.csv        labels left out and why (:attr:`skipped`)
-            folder/label_0007/        mesh.ply, spectrum.csv, parameters.json of label 7
+            folder/labels/0000-0099/label_0007/
+                                      mesh.ply, spectrum.csv, parameters.json of label 7,
+                                      complete.json (checksums, written last); 100 labels
+                                      per group folder
             folder/parameters.json    written last: parameters, counts, the label folders
 
         Existing files are refused (nothing is written) unless ``overwrite``; with it, label
         folders of an earlier save that this analysis does not hold are removed (only the
         files this method writes).  Returns the paths by kind (``"label_7"`` for label 7's
-        folder).
+        folder).  An analysis run with ``output_dir=`` wrote its objects already: saving it
+        again into that folder writes the tables; another folder is refused (copy the
+        folder instead).
         """
         from napari_usignal3d._version import __version__
         from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_json
         from napari_usignal3d.provenance import write_provenance
 
+        from napari_usignal3d.workflows.pipeline import LABEL_FILES, save_label_folder
+
         folder = Path(folder)
         tables = {name: folder / f"{name}.csv" for name in ("table", "spectra", "skipped")}
-        subs = {k: folder / _label_folder(k) for k in self.results}
-        per_label = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json")
+        subs = {k: label_folder(folder, k) for k in self.results}
+        per_label = (*LABEL_FILES, "complete.json")
+        streamed = self.saved_to is not None
+        if streamed and folder.resolve() != Path(self.saved_to).resolve():
+            raise ValueError(
+                f"the objects of this analysis were written to {self.saved_to} as they finished"
+                " (output_dir=) and are not held in memory; copy that folder instead"
+            )
+        if streamed:
+            overwrite = True  # its own folder: the tables are replaced
         if not overwrite:
             planned = [*tables.values(), folder / "parameters.json"]
             planned += [d / f for d in subs.values() for f in per_label]
@@ -194,7 +213,8 @@ class LabelsAnalysis:
             _remove_stale_label_folders(folder, set(subs.values()), per_label)
         paths: dict[str, Path] = {}
         for k, res in self.results.items():
-            res.save(subs[k], overwrite=overwrite)
+            if not streamed:
+                save_label_folder(res, folder)
             paths[f"label_{k}"] = subs[k]
         for name, path in tables.items():
             with atomic_path(path, overwrite=overwrite) as tmp:
@@ -208,7 +228,7 @@ class LabelsAnalysis:
             "info": self.info,
             "n_analysed": len(self.results),
             "n_skipped": len(self.skipped),
-            "label_folders": {str(k): subs[k].name for k in self.results},
+            "label_folders": {str(k): subs[k].relative_to(folder).as_posix() for k in self.results},
         }
         paths["parameters"] = write_json(marker, record, overwrite=True)
         return paths
@@ -227,13 +247,10 @@ def _labels_provenance(analysis: LabelsAnalysis) -> dict:
     }
 
 
-def _label_folder(label: int) -> str:
-    return f"label_{int(label):04d}"
-
-
 def _remove_stale_label_folders(folder: Path, keep: set, names: Sequence[str]) -> None:
-    """Our files in ``label_*`` folders of an earlier save that are not in ``keep``."""
-    for d in folder.glob("label_*"):
+    """Our files in label folders of an earlier save that are not in ``keep`` (grouped ones,
+    ``labels/*/label_*``, and the flat ``label_*`` of earlier versions)."""
+    for d in [*folder.glob("label_*"), *folder.glob("labels/*/label_*")]:
         if not d.is_dir() or d in keep:
             continue
         for name in names:
@@ -241,6 +258,9 @@ def _remove_stale_label_folders(folder: Path, keep: set, names: Sequence[str]) -
                 (d / name).unlink()
         with contextlib.suppress(OSError):
             d.rmdir()  # only when nothing else is left in it
+    for group in folder.glob("labels/*"):
+        with contextlib.suppress(OSError):
+            group.rmdir()  # an empty group
 
 
 def plan_objects(objects, min_voxels: int, exclude_border: bool):
@@ -300,6 +320,9 @@ def analyze_labels(
     client=None,
     progress: Progress | None = None,
     cancel=None,
+    output_dir: str | os.PathLike | None = None,
+    keep_bases: bool = False,
+    overwrite: bool = False,
     **surface_options,
 ) -> LabelsAnalysis:
     """Every object of a label image through the pipeline, each on its own.
@@ -311,13 +334,19 @@ def analyze_labels(
     cell [1]_.  Each label is cut out with a margin first, so the cost follows the object,
     not the field, and the objects run in parallel worker processes.
 
+    Fields of thousands of objects need not fit in memory: files and dask arrays are read
+    lazily, the label image in one blockwise pass (:func:`~napari_usignal3d.imaging.labels.scan_labels`)
+    and each object's box (plus the margin) by the worker that analyses it.
+
     Parameters
     ----------
-    image : (Z, Y, X) or (C, Z, Y, X) array, ImageData, or TIFF path
-        The intensities to measure.
-    labels : (Z, Y, X) integer array or TIFF path
+    image : (Z, Y, X) or (C, Z, Y, X) array, ImageData, or path
+        The intensities to measure: a numpy, dask or zarr array, a TIFF (read box by box:
+        memory-mapped rows when uncompressed, the strips or tiles of the box when compressed),
+        or a zarr / OME-Zarr store (level 0; its voxel size from the OME metadata).
+    labels : (Z, Y, X) integer array or path
         On the image's grid; 0 is background, each other value one object (cellpose,
-        StarDist or napari Labels).
+        StarDist or napari Labels); the same kinds as ``image``.
     voxel_size_um : (dz, dy, dx)
         Micrometres (optional for calibrated files).
     channels : int or sequence of int, optional
@@ -367,6 +396,18 @@ def analyze_labels(
         labels are cancelled (worker processes too) and go to ``skipped`` with reason
         ``"cancelled"`` (``result.cancelled`` is True).  An exception raised by ``progress``
         also stops the run, and propagates.
+    output_dir : path, optional
+        Write each object to its folder as soon as it is finished (by the worker that
+        computed it), then the tables (the layout of :meth:`LabelsAnalysis.save`); the result
+        then keeps only each object's spectra, table row and info in memory (its mesh is in
+        its folder), so memory does not grow with the number of objects.  Existing outputs
+        are refused unless ``overwrite``.
+    keep_bases : bool
+        Keep each object's basis in ``results[label].basis`` (default False: ``None``; a
+        basis is ``8 N (L+1)^2`` bytes, 3 MB for 3k vertices at level 10).  The table and
+        the spectra are always kept.
+    overwrite : bool
+        With ``output_dir``: replace what an earlier run wrote there.
     **surface_options
         Meshing options of :func:`napari_usignal3d.surface_from_image`: ``mask_sigma_px``,
         ``mesh_smoothing_iterations``, ``mesh_smoothing_step_um2``, ``target_vertices``,
@@ -414,15 +455,15 @@ def analyze_labels(
         sampling_radius_um, background, normalize, intensity_convention, positive_only, region,
         bool(depth_normalize),
     )  # fmt: skip
-    stack = channel_stack(image, voxel_size_um, time_point=time_point)
-    vox = stack.voxel_size_um
-    chans = selected_channels(stack.n_channels, channels)
-    names = measured_channel_names(chans, channel_names, stack.channel_names, stack.n_channels)
-    if isinstance(labels, (str, os.PathLike)):
-        labels = read_labels(labels)
-    labels = check_labels(labels, stack.data.shape[1:])
-    objects = label_objects(labels)
+    img, lab, labels_t = _field_volumes(image, labels, voxel_size_um, time_point)
+    vox = img.voxel_size_um
+    chans = selected_channels(img.n_channels, channels)
+    names = measured_channel_names(chans, channel_names, img.channel_names, img.n_channels)
+    objects = scan_labels(lab, shape=img.grid, time_point=labels_t)
     todo, skipped = plan_objects(objects, int(min_voxels), bool(exclude_border))
+    out = None if output_dir is None else Path(output_dir)
+    if out is not None:
+        _prepare_output(out, overwrite)
     params = {
         "voxel_size_um": list(vox),
         "channels": chans,
@@ -437,12 +478,15 @@ def analyze_labels(
         **surface.record,
     }
     settings = ObjectSettings(
-        names, vox, surface, intensity, max_level, laplacian, eigensolver, cache, params
-    )
-    margin = cut_margin(surface.mask_sigma_px, vox)
-    # the largest objects first: the workers then finish together (the results are by label)
+        names, vox, surface, intensity, max_level, laplacian, eigensolver, cache, params,
+        None if out is None else str(out), bool(keep_bases),
+    )  # fmt: skip
+    margin = tuple(int(m) for m in cut_margin(surface.mask_sigma_px, vox))
+    t_img = 0 if time_point is None or "T" not in img.dims else int(time_point)
+    # the largest objects first: the workers then finish together (the results are by label);
+    # a job is its box: the worker reads it (a file) or it travels cut out (an array)
     by_size = sorted(todo, key=lambda ob: (-ob.n_voxels, ob.label))
-    jobs = [ObjectJob(cut_out(ob, stack.data, labels, chans, margin), settings) for ob in by_size]
+    jobs = [ObjectJob(ob, settings, img, lab, chans, margin, t_img, labels_t) for ob in by_size]
     run = _Collector({ob.label: ob for ob in objects}, skipped, len(jobs), progress)
     t = time.perf_counter()
     left, used = _execute(jobs, run, n_workers, client, cancel)
@@ -450,13 +494,62 @@ def analyze_labels(
         run.skip(job.label, "cancelled", "the run was cancelled")
     _warn_grouped(run.caught, [ob for ob in todo if ob.label in run.results])
     info = {
-        "image_shape": list(stack.data.shape),
+        "image_shape": [img.n_channels, *img.grid],
+        "image_kind": img.kind,
+        "bytes_read": int(sum(r.info.get("bytes_read", 0) for r in run.results.values())),
         "n_labels": len(objects),
         "workers": used,
         "cancelled": bool(left),
         "seconds": {"labels": time.perf_counter() - t, "all": time.perf_counter() - t0},
     }
-    return run.analysis(params, info)
+    res = run.analysis(params, info)
+    if out is not None:
+        res.saved_to = out
+        res.save(out, overwrite=True)  # the tables; the objects' folders are written
+    return res
+
+
+def _field_volumes(image, labels, voxel_size_um, time_point):
+    """The image and label volumes of a run (read lazily), checked; and the labels' time
+    point."""
+    from napari_usignal3d.imaging.volumes import as_volume
+
+    img = as_volume(image, voxel_size_um, time_point=time_point)
+    if img.voxel_size_um is None:
+        where = img.path or "the image"
+        raise ValueError(
+            f"{where} holds no voxel size: pass voxel_size_um=(dz, dy, dx) in micrometres"
+        )
+    if isinstance(labels, (str, os.PathLike)) or hasattr(labels, "read_labels"):
+        lab = as_volume(labels, labels=True)  # a file or a Volume: checked by the scan
+    else:
+        if isinstance(labels, np.ndarray) or not hasattr(labels, "shape"):
+            labels = check_labels(labels, img.grid)  # in memory: the full check, no copy
+        elif len(labels.shape) != 3:
+            raise ValueError(
+                f"the label image has shape {tuple(labels.shape)}; it must be one 3D (Z, Y, X)"
+                " stack on the image's grid"
+            )
+        lab = as_volume(labels, axes="ZYX")
+    labels_t = int(time_point or 0) if "T" in lab.dims else 0
+    return img, lab, labels_t
+
+
+def _prepare_output(out: Path, overwrite: bool) -> None:
+    """Refuse what an earlier run wrote in ``out`` (unless ``overwrite``); a folder being
+    written must not look finished (``parameters.json`` goes last)."""
+    from napari_usignal3d.atomic_files import OutputExistsError
+
+    planned = [out / f"{n}.csv" for n in ("table", "spectra", "skipped")] + [out / "parameters.json"]
+    existing = [str(p) for p in planned if p.exists()]
+    if (out / "labels").is_dir() and any((out / "labels").iterdir()):
+        existing.append(str(out / "labels"))
+    if existing and not overwrite:
+        raise OutputExistsError(
+            f"{', '.join(existing[:3])} already exist; pass overwrite=True to replace them"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "parameters.json").unlink(missing_ok=True)
 
 
 def _execute(jobs: list, run: _Collector, workers, client, cancel) -> tuple[list, int | str]:
@@ -496,7 +589,7 @@ def _worth_processes(jobs: list, n: int) -> bool:
     with pool.lock:
         idle = len(pool.idle)
     k = n_pairs(jobs[0].settings.max_level)
-    work_s = sum(5e-6 * job.cut.n_voxels ** (2 / 3) * k for job in jobs)
+    work_s = sum(5e-6 * job.n_voxels ** (2 / 3) * k for job in jobs)
     return work_s / max(n - idle, 1) > _SPAWN_WORTH_S or idle >= n
 
 

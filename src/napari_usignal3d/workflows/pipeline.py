@@ -54,6 +54,11 @@ __all__ = [
     "ObjectCutout",
     "cut_margin",
     "cut_out",
+    "grown_box",
+    "label_folder",
+    "save_label_folder",
+    "light_result",
+    "LABEL_FILES",
     "LabelSurfaceOptions",
     "label_surface_options",
     "object_surface",
@@ -205,20 +210,44 @@ def cut_margin(mask_sigma_px: float, voxel_size_um: Sequence[float]) -> np.ndarr
     return box + np.array([int(4.0 * a + 0.5) for a in per_axis]) + 1
 
 
-def cut_out(
-    ob: LabelObject, stack: np.ndarray, labels: np.ndarray, chans: Sequence[int], margin
-) -> ObjectCutout:
-    """The cut-out of one object: its box grown by ``margin`` voxels, within the image."""
-    z, y, x = (
-        slice(max(s.start - int(m), 0), min(s.stop + int(m), n))
-        for s, m, n in zip(ob.bbox, margin, labels.shape)
+def grown_box(bbox: Sequence[slice], margin, grid: Sequence[int]) -> tuple[slice, ...]:
+    """An object's box grown by ``margin`` voxels per axis, within the image grid."""
+    return tuple(
+        slice(max(s.start - int(m), 0), min(s.stop + int(m), int(n)))
+        for s, m, n in zip(bbox, margin, grid)
     )
-    box = (z, y, x)
+
+
+def cut_out(
+    ob: LabelObject,
+    image,
+    labels,
+    chans: Sequence[int],
+    margin,
+    *,
+    time_point: int = 0,
+    labels_time_point: int = 0,
+    labels_channel: int | None = None,
+) -> ObjectCutout:
+    """The cut-out of one object: its box grown by ``margin`` voxels, within the image.
+
+    ``image`` and ``labels`` are :class:`~napari_usignal3d.imaging.volumes.Volume` objects
+    (only the box is read from a file) or arrays: ``(C, Z, Y, X)`` channels and ``(Z, Y, X)``
+    labels.
+    """
+    from napari_usignal3d.imaging.volumes import Volume, as_volume
+
+    img = image if isinstance(image, Volume) else as_volume(image, axes="CZYX")
+    lab = labels if isinstance(labels, Volume) else as_volume(labels, axes="ZYX")
+    box = grown_box(ob.bbox, margin, lab.grid)
+    z, y, x = box
     return ObjectCutout(
         label=ob.label,
         offset=(int(z.start), int(y.start), int(x.start)),
-        labels=np.ascontiguousarray(labels[box]),
-        channels=np.ascontiguousarray(stack[(list(chans), *box)]),
+        labels=np.ascontiguousarray(
+            lab.read_labels(box, time_point=labels_time_point, channel=labels_channel)
+        ),
+        channels=np.ascontiguousarray(img.read(box, time_point=time_point, channels=chans)),
         n_voxels=ob.n_voxels,
         touches_border=ob.touches_border,
     )
@@ -439,6 +468,8 @@ class ImageAnalysis:
         :func:`~napari_usignal3d.imaging.surface.surface_quality`)."""
         from napari_usignal3d.imaging.surface import surface_quality
 
+        if self.mesh is None and "summary" in self.info:  # a light result (saved as it went)
+            return self.info["summary"]
         out = {name: s.summary() for name, s in self.spectra.items()}
         out["mesh"] = {
             "n_vertices": self.mesh.n_vertices,
@@ -620,6 +651,8 @@ class LabelResult(ImageAnalysis):
     def row(self) -> dict:
         """Its row of :attr:`~napari_usignal3d.LabelsAnalysis.table`: :data:`TABLE_COLUMNS`,
         the per-channel columns, then :data:`STAGE_COLUMNS`."""
+        if self.mesh is None and "row" in self.info:  # a light result (saved as it went)
+            return dict(self.info["row"])
         row = {
             "label": self.label,
             "n_voxels": self.n_voxels,
@@ -640,7 +673,12 @@ class LabelResult(ImageAnalysis):
 # -- one object in a worker ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class ObjectSettings:
-    """What every object of a run is analysed with (one per run, shared by its jobs)."""
+    """What every object of a run is analysed with (one per run, shared by its jobs).
+
+    ``output_dir``: each object is written to its folder there as soon as it is finished (by
+    the worker) and only a light result comes back (spectra, table row, info: no mesh, mask
+    or basis); ``keep_bases``: results keep their basis.
+    """
 
     names: list[str]
     voxel_size_um: VoxelSize
@@ -651,18 +689,52 @@ class ObjectSettings:
     eigensolver: str
     cache: bool | str | os.PathLike | None
     parameters: dict
+    output_dir: str | None = None
+    keep_bases: bool = False
 
 
 @dataclass
 class ObjectJob:
-    """One object for a worker: its cut-out and the run's settings."""
+    """One object for a worker: where its box lies and the run's settings.
 
-    cut: ObjectCutout
+    The cut-out is read where the job runs (:meth:`cutout`: a worker reads its own box of a
+    file); a job pickled for another process with an in-memory image carries its cut-out
+    instead (read at pickling time, one job at a time).
+    """
+
+    ob: LabelObject
     settings: ObjectSettings
+    image: Any  # Volume (C, Z, Y, X) of the measured image
+    labels: Any  # Volume of the labels
+    chans: list[int]
+    margin: tuple[int, int, int]
+    time_point: int = 0
+    labels_time_point: int = 0
+    cut: ObjectCutout | None = None
 
     @property
     def label(self) -> int:
-        return self.cut.label
+        return self.ob.label
+
+    @property
+    def n_voxels(self) -> int:
+        return self.ob.n_voxels
+
+    def cutout(self) -> ObjectCutout:
+        if self.cut is not None:
+            return self.cut
+        return cut_out(
+            self.ob, self.image, self.labels, self.chans, self.margin,
+            time_point=self.time_point, labels_time_point=self.labels_time_point,
+        )  # fmt: skip
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        portable = getattr(self.image, "portable", False) and getattr(self.labels, "portable", False)
+        if state["cut"] is None and not portable:  # ship the box, not the whole field
+            state["cut"] = self.cutout()
+            state["image"] = state["labels"] = None
+        return state
 
 
 @dataclass
@@ -683,7 +755,8 @@ class ObjectTooSmallError(ValueError):
 def analyze_object(job: ObjectJob, solver_workers: int | None = 1) -> LabelResult | ObjectFailure:
     """Surface, intensities, basis and spectra of one object; an :class:`ObjectFailure` on
     error.  Runs with one BLAS thread and records its warnings (``info["warnings"]``);
-    ``solver_workers`` goes to the eigensolver (1 where objects run in parallel)."""
+    ``solver_workers`` goes to the eigensolver (1 where objects run in parallel).  With the
+    run's ``output_dir`` the object's folder is written here and a light result returned."""
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1), warnings.catch_warnings(record=True) as caught:
@@ -701,6 +774,64 @@ def analyze_object(job: ObjectJob, solver_workers: int | None = 1) -> LabelResul
                 _warning_records(caught),
             )
     res.info["warnings"] = _warning_records(caught)
+    st = job.settings
+    if st.output_dir is not None:
+        try:
+            save_label_folder(res, st.output_dir)
+        except Exception as exc:
+            return ObjectFailure(
+                job.label, "failed", f"writing its folder: {type(exc).__name__}: {exc}",
+                traceback.format_exc(limit=8), res.info["warnings"],
+            )  # fmt: skip
+        return light_result(res, keep_basis=st.keep_bases)
+    if not st.keep_bases:
+        res.basis = None  # type: ignore[assignment]
+    return res
+
+
+def label_folder(output_dir: str | os.PathLike, label: int) -> Path:
+    """The folder of one label of a label analysis: ``labels/<hundreds>/label_<k>``
+    (``labels/0000-0099/label_0007``): at most 100 label folders per folder, so that fields of
+    thousands of objects stay quick to list on network file systems."""
+    k = int(label)
+    lo = k // 100 * 100
+    return Path(output_dir) / "labels" / f"{lo:04d}-{lo + 99:04d}" / f"label_{k:04d}"
+
+
+#: the files of one label's folder (``complete.json``, written last, lists them)
+LABEL_FILES = ("mesh.ply", "spectrum.csv", "spectrum.csv.json", "parameters.json")
+
+
+def save_label_folder(res: LabelResult, output_dir: str | os.PathLike) -> Path:
+    """Write one label's folder (:func:`label_folder`): mesh, spectrum, parameters, and its
+    checksummed marker ``complete.json`` last."""
+    from napari_usignal3d.workflows.cell_folders import MARKER, output_record, write_marker
+
+    folder = label_folder(output_dir, res.label)
+    (folder / MARKER).unlink(missing_ok=True)
+    res.save(folder, overwrite=True)
+    write_marker(
+        folder,
+        {
+            "label": int(res.label),
+            "version": __version__,
+            "files": output_record(folder, LABEL_FILES),
+            "row": res.row(),
+        },
+    )
+    return folder
+
+
+def light_result(res: LabelResult, keep_basis: bool = False) -> LabelResult:
+    """``res`` without its mesh, mask, intensities (and basis unless ``keep_basis``): what a
+    run that writes each object to its folder keeps in memory (its row and summary stay)."""
+    res.info["row"] = res.row()
+    res.info["summary"] = res.summary()
+    res.mesh = None  # type: ignore[assignment]
+    res.mask = None  # type: ignore[assignment]
+    res.intensities = {}
+    if not keep_basis:
+        res.basis = None  # type: ignore[assignment]
     return res
 
 
@@ -716,13 +847,23 @@ def _warning_records(caught) -> list[tuple[type, str]]:
     ]
 
 
+def _bytes_read(job: ObjectJob) -> int:
+    """Pixel bytes the job's volumes read in this process so far (its box, after)."""
+    return sum(int(getattr(v, "bytes_read", 0)) for v in (job.image, job.labels) if v is not None)
+
+
 def _object_analysis(job: ObjectJob, solver_workers) -> LabelResult:
     from napari_usignal3d.harmonics.basis import n_pairs
 
-    cut, st = job.cut, job.settings
+    st = job.settings
     t0 = time.perf_counter()
+    before = _bytes_read(job)
+    cut = job.cutout()
+    seconds: dict[str, float] = {"read": time.perf_counter() - t0}
+    n_read = _bytes_read(job) - before
+    t = time.perf_counter()
     mesh, mask, sinfo = object_surface(cut, st.voxel_size_um, st.surface)
-    seconds: dict[str, float] = {"mesh": time.perf_counter() - t0}
+    seconds["mesh"] = time.perf_counter() - t
     k = n_pairs(st.max_level)
     if mesh.n_vertices <= k:
         raise ObjectTooSmallError(
@@ -744,6 +885,8 @@ def _object_analysis(job: ObjectJob, solver_workers) -> LabelResult:
         "surface": sinfo,
         "intensity": {n: r.info.to_dict() for n, r in measured.items()},
         "seconds": seconds,
+        "box_shape": list(cut.labels.shape),
+        "bytes_read": int(n_read),
         # of the spectra, as their summaries give it (the mesh may resolve higher levels)
         "resolved_level": min(basis.resolution.resolved_level, int(st.max_level)),
     }
