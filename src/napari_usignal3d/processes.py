@@ -757,34 +757,81 @@ def _task_key(run: str, name: str) -> str:
     return f"usignal3d-{run}-{name}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
 
 
+#: Dask tasks in flight per worker thread of the cluster (the rest wait here, unsubmitted)
+DASK_TASKS_PER_THREAD = 2
+#: and at least this many (an adaptive cluster may have no worker yet)
+DASK_MIN_IN_FLIGHT = 8
+
+
+def _cluster_threads(client) -> int:
+    try:
+        return int(sum(client.nthreads().values()))
+    except Exception:  # pragma: no cover - a scheduler that does not answer now
+        return 0
+
+
 def _run_dask(client, fn, jobs, on_done, key, cancel) -> list:
+    """The jobs as Dask tasks, submitted as the cluster takes them and each released as soon
+    as it is handled.
+
+    A handled future is dropped at once: its result leaves the cluster's memory, so a worker
+    lost later loses nothing finished and the scheduler recomputes nothing already handled.
+    ``pure=False`` keys unique per run.  Completion handling is O(1) per task
+    (``distributed.as_completed``, a dict from future to job); at most
+    :data:`DASK_TASKS_PER_THREAD` tasks per worker thread are submitted at a time, so the
+    scheduler (and, for jobs that carry their data, its memory) never holds every job.
+    """
     import uuid
 
     import distributed
 
     run = uuid.uuid4().hex[:8]  # keys unique per run: a shared client may still hold old ones
-    by_future = {client.submit(fn, job, pure=False, key=_task_key(run, key(job))): job
-                 for job in jobs}  # fmt: skip
-    pending = set(by_future)
+    todo = iter(jobs)
+    pending: dict = {}  # future -> job, of the submitted and unhandled tasks only
+    done = distributed.as_completed()
+    t_threads, window = 0.0, DASK_MIN_IN_FLIGHT
+
+    def fill() -> None:
+        nonlocal t_threads, window
+        now = time.monotonic()
+        if now - t_threads > 5.0:  # the cluster may grow (adaptive) or shrink
+            window = max(DASK_MIN_IN_FLIGHT, DASK_TASKS_PER_THREAD * _cluster_threads(client))
+            t_threads = now
+        while len(pending) < window:
+            job = next(todo, _END)
+            if job is _END:
+                return
+            fut = client.submit(fn, job, pure=False, key=_task_key(run, key(job)))
+            pending[fut] = job
+            done.add(fut)
+
+    def unsubmitted() -> list:
+        return [*pending.values(), *todo]
+
     try:
+        fill()
         while pending:
             if cancel is not None and cancel():
                 client.cancel(list(pending))
-                return [by_future[f] for f in by_future if f in pending]
-            try:
-                # a short wait while a cancel hook is polled, so it stops running jobs too
-                finished, pending = distributed.wait(
-                    pending, timeout=None if cancel is None else 0.2, return_when="FIRST_COMPLETED"
-                )
-            except distributed.TimeoutError:
+                return unsubmitted()
+            batch = done.next_batch(block=cancel is None)
+            if not batch:
+                time.sleep(POLL_S)
                 continue
-            for fut in (f for f in by_future if f in finished):  # in submission order
+            for fut in batch:
+                job = pending.pop(fut)
                 try:
                     res, err = fut.result(), None
                 except Exception as exc:  # the worker died (memory, kill) or the task was lost
                     res, err = None, exc
-                on_done(by_future[fut], res, err)
+                fut.release()  # its result leaves the cluster now
+                del fut
+                on_done(job, res, err)
+            fill()
     except BaseException:
-        client.cancel(list(by_future))
+        client.cancel(list(pending))
         raise
     return []
+
+
+_END = object()

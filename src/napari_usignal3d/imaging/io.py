@@ -343,7 +343,8 @@ class ImageLayout:
 
 
 def image_layout(path: str | os.PathLike, *, axes: str | None = None) -> ImageLayout:
-    """Axes, shape and calibration of a TIFF without reading its pixels.
+    """Axes, shape and calibration of a TIFF (or a zarr / OME-Zarr store) without reading its
+    pixels.
 
     Parameters
     ----------
@@ -361,6 +362,11 @@ def image_layout(path: str | os.PathLike, *, axes: str | None = None) -> ImageLa
     import tifffile
 
     path = Path(path)
+    from napari_usignal3d.imaging.volumes import is_zarr_path, open_volume
+
+    if is_zarr_path(path):  # zarr / OME-Zarr: its metadata
+        vol = open_volume(path, axes=axes)
+        return ImageLayout(vol.axes, vol.shape, vol.voxel_size_um, vol.voxel_size_source)
     try:
         from napari_usignal3d.imaging.tiff_checks import capture_tifffile_warnings
 

@@ -49,6 +49,7 @@ __all__ = [
     "open_volume",
     "as_volume",
     "is_zarr_path",
+    "write_ome_zarr",
     "BLOCK_VOXELS",
 ]
 
@@ -622,3 +623,84 @@ def as_volume(
             )
         vol.voxel_size_um, vol.voxel_size_source = v, "user"
     return vol
+
+
+# -- writing (OME-Zarr 0.4) -----------------------------------------------------------------
+def write_ome_zarr(
+    path: str | os.PathLike,
+    data,
+    voxel_size_um: Sequence[float],
+    *,
+    axes: str = "ZYX",
+    chunks: Sequence[int] | None = None,
+    channel_names: Sequence[str] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write an array as a single-level OME-Zarr 0.4 image (zarr format 2), chunk by chunk.
+
+    Parameters
+    ----------
+    path : str or Path
+        The store to create (``field.ome.zarr``).
+    data : array
+        Numpy, a memory map or dask; written one block of chunks at a time.
+    voxel_size_um : (dz, dy, dx)
+        Micrometres, recorded as the level's ``scale`` (unit ``micrometer``).
+    axes : str
+        Canonical letters of ``data``'s axes (``"ZYX"``, ``"CZYX"``, ``"TCZYX"``).
+    chunks : sequence of int, optional
+        Default: one chunk per (1, 256, 256) of the last three axes, whole along T and C
+        split per index.
+    channel_names : sequence of str, optional
+        Recorded as ``omero`` channel labels.
+
+    Raises
+    ------
+    OutputExistsError
+        If ``path`` exists and not ``overwrite``.
+    """
+    import shutil
+
+    import zarr
+
+    from napari_usignal3d.atomic_files import OutputExistsError
+
+    p = Path(path)
+    axes = check_axes(axes)
+    if len(axes) != data.ndim:
+        raise ValueError(f"axes {axes!r} do not match an array with {data.ndim} dimensions")
+    if p.exists():
+        if not overwrite:
+            raise OutputExistsError(f"{p} already exists; pass overwrite=True to replace it")
+        shutil.rmtree(p)
+    vox = check_voxel_size(voxel_size_um)
+    if chunks is None:
+        chunks = [1 if a in "TC" else min(n, 16 if a == "Z" else 256)
+                  for a, n in zip(axes, data.shape)]  # fmt: skip
+    root = zarr.open_group(str(p), mode="w", zarr_format=2)
+    arr = root.create_array(
+        "0", shape=data.shape, chunks=tuple(int(c) for c in chunks), dtype=data.dtype
+    )
+    kinds = {"T": "time", "C": "channel", "Z": "space", "Y": "space", "X": "space"}
+    ome_axes = [
+        {"name": a.lower(), "type": kinds[a], **({"unit": "micrometer"} if a in "ZYX" else {})}
+        for a in axes
+    ]
+    scale = [dict(zip("ZYX", vox)).get(a, 1.0) for a in axes]
+    root.attrs["multiscales"] = [
+        {
+            "version": "0.4",
+            "axes": ome_axes,
+            "datasets": [
+                {"path": "0", "coordinateTransformations": [{"type": "scale", "scale": scale}]}
+            ],
+        }
+    ]
+    if channel_names is not None:
+        root.attrs["omero"] = {"channels": [{"label": str(n)} for n in channel_names]}
+    # one slab of whole chunks along the first axis at a time: bounded memory
+    step = int(chunks[0])
+    for i in range(0, data.shape[0], step):
+        part = data[i : i + step]
+        arr[i : i + step] = np.asarray(part.compute() if hasattr(part, "compute") else part)
+    return p

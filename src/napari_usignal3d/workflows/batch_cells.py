@@ -48,6 +48,7 @@ from napari_usignal3d.workflows.cell_folders import (
 
 __all__ = [
     "run_cell",
+    "written_in_run",
     "cell_status",
     "cell_state",
     "error_record",
@@ -99,6 +100,30 @@ def cell_state(
             what = task.file if task.label is None else f"{task.file} or its label image"
             return "changed", f"{what} changed since it was analysed"
     return "complete", ""
+
+
+def written_in_run(
+    task: CellTask, params: BatchParams, output_dir, run_id: str, fingerprint: dict | None
+) -> dict | None:
+    """The record of a cell this very run (``run_id``) finished already, verified, or None.
+
+    A scheduler that loses a worker may run a finished task again; the task then returns
+    this record instead of recomputing and rewriting its cell.
+    """
+    rec, _ = check_marker(task.folder(output_dir))
+    if rec is None or rec.get("run_id") != run_id:
+        return None
+    state, _ = cell_state(task, params, output_dir, fingerprint)
+    if state != "complete":
+        return None
+    return {
+        **_task_fields(task),
+        "status": "ok",
+        "seconds": 0.0,
+        "cpu_seconds": 0.0,
+        "warning_counts": rec.get("warning_counts", {}),
+        "already_written": True,
+    }
 
 
 # -- one cell -------------------------------------------------------------------------------
@@ -176,6 +201,7 @@ def run_cell(
     *,
     fingerprint: dict | None = None,
     basis_cache: str | os.PathLike | None = None,
+    run_id: str | None = None,
 ) -> dict:
     """Analyse one cell task and write its folder; never raises for a bad input.
 
@@ -193,6 +219,9 @@ def run_cell(
         :func:`~.cell_process.run_with_time_limit`.
     basis_cache : path, optional
         Folder of the basis cache (``compute_basis(..., cache=basis_cache)``).
+    run_id : str, optional
+        The batch run's id, recorded in the marker: a task that a scheduler runs again
+        within the same run finds its cell written and returns it (:func:`written_in_run`).
 
     Returns
     -------
@@ -211,8 +240,9 @@ def run_cell(
         with threadpool_limits(1), warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             counts = _run_cell(
-                task, params, output_dir, (t0, c0), caught, solver_workers, fingerprint, basis_cache
-            )
+                task, params, output_dir, (t0, c0), caught, solver_workers, fingerprint,
+                basis_cache, run_id,
+            )  # fmt: skip
     except (Exception, SystemExit) as exc:  # some readers sys.exit() on bad files
         from napari_usignal3d.workflows.failures import describe_failure
 
@@ -297,6 +327,7 @@ def _run_cell(
     solver_workers: int | None = 1,
     fingerprint: dict | None = None,
     basis_cache=None,
+    run_id: str | None = None,
 ) -> dict[str, int]:
     """The work of :func:`run_cell`; returns the counts of the warnings per code."""
     from napari_usignal3d.harmonics.basis import compute_basis
@@ -374,6 +405,7 @@ def _run_cell(
         "seconds": time.perf_counter() - clocks[0],
         "cpu_seconds": time.thread_time() - clocks[1],
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        **({"run_id": run_id} if run_id is not None else {}),
     }
     # the marker goes last: only a folder with it counts as finished
     write_marker(folder, record)

@@ -44,6 +44,8 @@ __all__ = [
 ]
 
 IMAGE_EXTENSIONS = (".tif", ".tiff")
+#: image stores that are folders (zarr, OME-Zarr): one input each
+STORE_EXTENSIONS = (".zarr",)
 _TIME_SUFFIX = re.compile(r"^(?P<stem>.+?)[_-]t(?P<time>\d+)$", re.IGNORECASE)
 # u-shape3D's surface_<channel>_<frame>: cell "surface_<channel>", time point frame - 1
 _USHAPE3D_FRAME = re.compile(r"^(?P<stem>surface_\d+)_(?P<frame>[1-9]\d*)$", re.IGNORECASE)
@@ -271,29 +273,79 @@ class CellTask:
     label: int | None = None
     labels: str | None = None  # the label image file (None: a channel of the image)
     labels_channel: int | None = None
+    # the label's box in the image (z0, z1, y0, y1, x0, x1) and voxels, from the parent's
+    # one scan of the label image: the task reads only that box
+    box: tuple[int, ...] | None = None
+    n_voxels: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.box is not None and not isinstance(self.box, tuple):  # read from JSON
+            object.__setattr__(self, "box", tuple(int(v) for v in self.box))
 
     @property
     def key(self) -> str:
         return f"{self.condition}/{self.cell}/t{self.time:04d}"
 
+    @property
+    def image_cell(self) -> str:
+        """The cell id of the image a label belongs to (``cell`` without ``_label<k>``)."""
+        suffix = f"_label{self.label}"
+        if self.label is not None and self.cell.endswith(suffix):
+            return self.cell[: -len(suffix)]
+        return self.cell
+
     def folder(self, output_dir: str | os.PathLike) -> Path:
-        """``output_dir/cells/<condition>/<cell>/tNNNN`` (names from :func:`folder_name`)."""
-        return (
-            Path(output_dir)
-            / "cells"
-            / folder_name(self.condition)
-            / folder_name(self.cell)
-            / f"t{self.time:04d}"
-        )
+        """``output_dir/cells/<condition>/<cell>/tNNNN`` (names from :func:`folder_name`).
+
+        A label's cell goes in a group of 100 under its image's cell,
+        ``cells/<condition>/<image cell>/labels/0000-0099/label_0007/tNNNN``, so that a field of
+        thousands of labels makes folders of at most 100 entries; a finished label cell of an
+        earlier version (``cells/<condition>/<cell>_label7/tNNNN``) stays where it is.
+        """
+        base = Path(output_dir) / "cells" / folder_name(self.condition)
+        t = f"t{self.time:04d}"
+        if self.label is None:
+            return base / folder_name(self.cell) / t
+        k = int(self.label)
+        lo = k // 100 * 100
+        grouped = (
+            base / folder_name(self.image_cell) / "labels" / f"{lo:04d}-{lo + 99:04d}"
+            / f"label_{k:04d}" / t
+        )  # fmt: skip
+        legacy = base / folder_name(self.cell) / t
+        if not (grouped / "complete.json").exists() and (legacy / "complete.json").exists():
+            return legacy
+        return grouped
 
 
 def _kind(path: Path) -> str | None:
     ext = path.suffix.lower()
+    if ext in STORE_EXTENSIONS:
+        return "image"
     if ext in MESH_EXTENSIONS or ext == COLLADA_EXTENSION or is_ushape3d_surface(path):
         return "mesh"
     if ext in IMAGE_EXTENSIONS:
         return "image"
     return None
+
+
+def _is_input(p: Path) -> bool:
+    return p.is_file() or (p.is_dir() and p.suffix.lower() in STORE_EXTENSIONS)
+
+
+def _inside_store(p: Path) -> bool:
+    return any(q.suffix.lower() in STORE_EXTENSIONS for q in p.parents)
+
+
+def _folder_inputs(folder: Path) -> list[Path]:
+    """The files of a folder and its subfolders, and its zarr stores (not their chunks)."""
+    out = []
+    for root, dirs, files in os.walk(folder):
+        r = Path(root)
+        stores = [d for d in dirs if Path(d).suffix.lower() in STORE_EXTENSIONS]
+        dirs[:] = [d for d in dirs if d not in stores]
+        out += [r / d for d in stores] + [r / f for f in files]
+    return sorted(out)
 
 
 def collect_inputs(inputs) -> list[Path]:
@@ -310,12 +362,12 @@ def collect_inputs(inputs) -> list[Path]:
     for item in inputs:
         s = str(item)
         if glob.has_magic(s):
-            hits = [Path(p) for p in sorted(glob.glob(s, recursive=True)) if Path(p).is_file()]
+            hits = [Path(p) for p in sorted(glob.glob(s, recursive=True)) if _is_input(Path(p))]
             if not hits:
                 raise ValueError(f"the pattern {s!r} matches no file")
-            files += [p for p in hits if _kind(p)]
-        elif Path(s).is_dir():
-            files += [p for p in sorted(Path(s).rglob("*")) if p.is_file() and _kind(p)]
+            files += [p for p in hits if _kind(p) and not _inside_store(p)]
+        elif Path(s).is_dir() and _kind(Path(s)) is None:
+            files += [p for p in _folder_inputs(Path(s)) if _kind(p)]
         else:
             p = Path(s)
             if not p.exists():
@@ -399,9 +451,9 @@ def _split_time(stem: str, ushape3d: bool = False) -> tuple[str, int | None]:
 
 
 def file_stem(path: Path) -> str:
-    """A file name without its extension (``.ome.tif`` counts as one)."""
+    """A file name without its extension (``.ome.tif`` and ``.ome.zarr`` count as one)."""
     name = path.name
-    for ext in (".ome.tiff", ".ome.tif"):
+    for ext in (".ome.tiff", ".ome.tif", ".ome.zarr"):
         if name.lower().endswith(ext):
             return name[: -len(ext)]
     return path.stem

@@ -52,6 +52,7 @@ from napari_usignal3d.workflows.batch_cells import (
     cell_status,
     error_record,
     run_cell,
+    written_in_run,
 )
 from napari_usignal3d.workflows.batch_tables import (
     SPECTRA_COLUMNS,
@@ -246,9 +247,12 @@ def batch(
     """
     params = BatchParams.from_any(params)
     workers = check_workers(workers)
+    import uuid
+
     cell_options = {
         "time_limit": _checked_timeout(cell_timeout),
         "basis_cache": None if basis_cache is None else str(basis_cache),
+        "run_id": uuid.uuid4().hex,
     }
     out = Path(output_dir)
     log = log or (lambda msg: None)
@@ -534,11 +538,23 @@ class _Bar:
 
 
 def _run_planned_cell(
-    job, params, output_dir, solver_workers: int | None = 1, *, time_limit=None, basis_cache=None
+    job,
+    params,
+    output_dir,
+    solver_workers: int | None = 1,
+    *,
+    time_limit=None,
+    basis_cache=None,
+    run_id=None,
 ):
     """:func:`run_cell` of a ``(task, fingerprint)`` job, in a child process stopped at
-    ``time_limit`` seconds when there is one."""
+    ``time_limit`` seconds when there is one; a cell this run wrote already (a task the
+    scheduler ran again after losing a worker) is returned as it is, not recomputed."""
     task, fingerprint = job
+    if run_id is not None:
+        done = written_in_run(task, params, output_dir, run_id, fingerprint)
+        if done is not None:
+            return done
     if time_limit is not None:
         from napari_usignal3d.workflows.cell_process import run_with_time_limit
 
@@ -550,6 +566,7 @@ def _run_planned_cell(
             solver_workers=solver_workers,
             fingerprint=fingerprint,
             basis_cache=basis_cache,
+            run_id=run_id,
         )
     return run_cell(
         task,
@@ -558,6 +575,7 @@ def _run_planned_cell(
         solver_workers=solver_workers,
         fingerprint=fingerprint,
         basis_cache=basis_cache,
+        run_id=run_id,
     )
 
 

@@ -73,15 +73,30 @@ def folder_name(name: str) -> str:
 
 # -- inputs ---------------------------------------------------------------------------------
 def input_fingerprint(path: str | os.PathLike) -> dict:
-    """``{"size", "mtime_ns", "blake2b"}`` of an input file (the hash reads the whole file).
+    """``{"size", "mtime_ns", "blake2b"}`` of an input file (the hash reads the whole file);
+    of a zarr store (a folder), over all its files and their names.
 
     Raises
     ------
     OSError
         If the file cannot be read.
     """
+    if Path(path).is_dir():  # a zarr store: every file of it, by relative path
+        return _folder_fingerprint(Path(path))
     st = os.stat(path)
     return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "blake2b": file_checksum(path)}
+
+
+def _folder_fingerprint(folder: Path) -> dict:
+    """Size, latest modification time and BLAKE2b hash of a folder's files (names included)."""
+    h = hashlib.blake2b(digest_size=16)
+    size, mtime = 0, 0
+    for p in sorted(q for q in folder.rglob("*") if q.is_file()):
+        st = p.stat()
+        size, mtime = size + st.st_size, max(mtime, st.st_mtime_ns)
+        h.update(p.relative_to(folder).as_posix().encode("utf-8") + b"\0")
+        h.update(file_checksum(p).encode("ascii"))
+    return {"size": size, "mtime_ns": mtime, "blake2b": h.hexdigest()}
 
 
 def same_input(recorded: dict | None, current: dict | None) -> bool:
@@ -187,5 +202,8 @@ def clear_cell_folder(folder: Path) -> None:
 
 
 def marker_folders(output_dir: str | os.PathLike) -> list[Path]:
-    """Every cell folder under ``output_dir/cells`` that holds a marker, sorted."""
-    return sorted(p.parent for p in Path(output_dir).glob(f"cells/*/*/t*/{MARKER}"))
+    """Every cell folder under ``output_dir/cells`` that holds a marker, sorted (label cells
+    grouped by hundreds: ``cells/<condition>/<cell>/labels/<group>/<label>/t0000``)."""
+    cells = Path(output_dir) / "cells"
+    found = [*cells.glob(f"*/*/t*/{MARKER}"), *cells.glob(f"*/*/labels/*/*/t*/{MARKER}")]
+    return sorted(p.parent for p in found)

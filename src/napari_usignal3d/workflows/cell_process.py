@@ -22,7 +22,9 @@ from napari_usignal3d.workflows.batch_cells import error_record, run_cell
 __all__ = ["run_with_time_limit"]
 
 
-def _cell(send, task, params, output_dir, solver_workers, fingerprint, basis_cache) -> dict:
+def _cell(
+    send, task, params, output_dir, solver_workers, fingerprint, basis_cache, run_id=None
+) -> dict:
     """The child's work: :func:`run_cell` (which never raises for a bad input)."""
     return run_cell(
         task,
@@ -31,6 +33,7 @@ def _cell(send, task, params, output_dir, solver_workers, fingerprint, basis_cac
         solver_workers,
         fingerprint=fingerprint,
         basis_cache=basis_cache,
+        run_id=run_id,
     )
 
 
@@ -43,6 +46,7 @@ def run_with_time_limit(
     solver_workers: int | None = 1,
     fingerprint: dict | None = None,
     basis_cache=None,
+    run_id: str | None = None,
 ) -> dict:
     """:func:`~napari_usignal3d.workflows.batch_cells.run_cell` in a child process, stopped
     after ``limit_s`` seconds; returns its record, or an error record (``CellTimeoutError`` at
@@ -59,6 +63,7 @@ def run_with_time_limit(
             solver_workers,
             fingerprint,
             basis_cache,
+            run_id,
             method="spawn",
             time_limit_s=limit_s,
         )

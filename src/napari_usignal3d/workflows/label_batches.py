@@ -1,12 +1,14 @@
 """Many cells per image in a batch: every label of every image a cell task of its own.
 
 :func:`label_tasks` expands the image tasks of :func:`napari_usignal3d.batch` into one task
-per (image, time point, label), reading each label image once (a file found by a
-``{stem}``/``{parent}`` pattern, or a channel of the image); :func:`label_signals` computes
-one such task in a worker: the label is cut out of the image and meshed alone by the
-single-object pipeline (:mod:`.pipeline`), exactly as :func:`napari_usignal3d.analyze_labels`
-does, and the batch runner adds the basis, the spectra and the cell folder.  The labels left
-out are listed with their reason in ``skipped.csv``.
+per (image, time point, label), scanning each label image once, block by block, in the parent
+(a file found by a ``{stem}``/``{parent}`` pattern, or a channel of the image:
+:func:`~napari_usignal3d.imaging.labels.scan_labels`): each task carries its label's box.
+:func:`label_signals` computes one such task in a worker: it reads only that box (plus the
+margin) of the image and of the labels (:mod:`napari_usignal3d.imaging.volumes`), and the
+label is meshed alone by the single-object pipeline (:mod:`.pipeline`), exactly as
+:func:`napari_usignal3d.analyze_labels` does; the batch runner adds the basis, the spectra
+and the cell folder.  The labels left out are listed with their reason in ``skipped.csv``.
 """
 
 from __future__ import annotations
@@ -16,10 +18,8 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
-from napari_usignal3d.imaging.labels import label_objects, labels_of, read_quietly
+from napari_usignal3d.imaging.labels import LabelObject, scan_labels
 from napari_usignal3d.workflows.batch_tasks import file_stem
 from napari_usignal3d.workflows.label_analysis import plan_objects
 from napari_usignal3d.workflows.pipeline import (
@@ -74,25 +74,48 @@ def _image_grid(path: str, axes: str | None = None) -> tuple[int, int, int]:
     return size["Z"], size["Y"], size["X"]
 
 
-def _task_labels(task, params, cache: dict | None = None) -> np.ndarray:
-    """The label image of a cell task's time point (from its file or the image's channel)."""
-    key = (task.labels, task.file, task.labels_channel, task.frame)
-    if cache is not None and key in cache:
-        return cache[key]
+def _label_volume(task, params):
+    """The volume the labels of a cell task are read from, and its channel (None: its own
+    file): the label image, or the image itself for a labels channel."""
+    from napari_usignal3d.imaging.volumes import open_volume
+
     if task.labels is not None:
-        # a (T, Z, Y, X) label image follows the image's time points; a 3D one serves them all
         try:
-            img = read_quietly(task.labels, params.labels_axes)
+            return open_volume(task.labels, axes=params.labels_axes), None
         except AmbiguousAxesError as exc:  # the label images have their own option
             raise AmbiguousAxesError(str(exc).replace("with axes=", "with labels_axes=")) from None
-        a = labels_of(img, task.frame or 0, task.labels)
-    else:
-        img = read_quietly(task.file, params.axes)
-        a = labels_of(img, task.frame or 0, task.file, channel=task.labels_channel)
+    vol = open_volume(task.file, axes=params.axes)
+    c = task.labels_channel
+    if not -vol.n_channels <= c < vol.n_channels or "C" not in vol.dims:
+        raise ValueError(
+            f"{task.file}: no channel {c} to read the labels from (the image has"
+            f" {vol.n_channels} channel(s))"
+        )
+    return vol, c % vol.n_channels
+
+
+def _labels_frame(vol, task) -> int:
+    """A (T, Z, Y, X) label image follows the image's time points; a 3D one serves them all."""
+    return (task.frame or 0) if "T" in vol.dims else 0
+
+
+def _task_objects(task, params, cache: dict | None = None) -> list[LabelObject]:
+    """The objects of a cell task's label image at its time point: one blockwise scan per
+    label image and time point (``cache``: the last one, for the image's other tasks)."""
+    vol, channel = _label_volume(task, params)
+    frame = _labels_frame(vol, task)
+    key = (task.labels, task.file if task.labels is None else None, task.labels_channel, frame)
+    if cache is not None and key in cache:
+        return cache[key]
+    where = task.labels if task.labels is not None else f"{task.file}, channel {channel}"
+    try:
+        objects = scan_labels(vol, time_point=frame, channel=channel, what="the label image")
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
     if cache is not None:
         cache.clear()  # one label image at a time
-        cache[key] = a
-    return a
+        cache[key] = objects
+    return objects
 
 
 def label_tasks(
@@ -150,7 +173,7 @@ def label_tasks(
         )
     missing = []
     for t in tasks:
-        if labels is not None and not labels_path(labels, t.file).is_file():
+        if labels is not None and not labels_path(labels, t.file).exists():
             missing.append(f"{t.file} -> {labels_path(labels, t.file)}")
     if missing:
         raise ValueError(
@@ -159,29 +182,34 @@ def label_tasks(
             " folder)"
         )
     out, skipped = [], []
-    cache: dict[tuple, np.ndarray] = {}  # label images already read (see _task_labels)
+    cache: dict[tuple, list] = {}  # the objects of the label image scanned last
     for t in tasks:
         lab = str(labels_path(labels, t.file)) if labels is not None else None
         base = dataclasses.replace(t, labels=lab, labels_channel=labels_channel)
         grid = _image_grid(t.file, params.axes)
+        if lab is not None:
+            lab_grid = _image_grid(lab, params.labels_axes)
+            if lab_grid != grid:
+                raise ValueError(
+                    f"{lab}: the label image has shape {lab_grid} but {t.file} has the grid"
+                    f" {grid} (Z, Y, X); labels must be on the image's own grid"
+                )
         try:
-            arr = _task_labels(base, params, cache)
+            objects = _task_objects(base, params, cache)
         except ValueError as exc:
             if "holds no object" not in str(exc):
                 raise
             skipped.append(_batch_skip(base, None, None, "empty", str(exc)))
             continue
-        if arr.shape != grid:
-            raise ValueError(
-                f"{lab or t.file}: the label image has shape {arr.shape} but {t.file} has the"
-                f" grid {grid} (Z, Y, X); labels must be on the image's own grid"
-            )
-        todo, left = plan_objects(label_objects(arr), int(min_voxels), bool(exclude_border))
+        todo, left = plan_objects(objects, int(min_voxels), bool(exclude_border))
         for row in left:
             skipped.append(_batch_skip(base, row["label"], row["n_voxels"], row["reason"],
                                        row["message"]))  # fmt: skip
         out += [
-            dataclasses.replace(base, cell=f"{t.cell}_label{ob.label}", label=ob.label)
+            dataclasses.replace(
+                base, cell=f"{t.cell}_label{ob.label}", label=ob.label,
+                box=tuple(v for s in ob.bbox for v in (s.start, s.stop)), n_voxels=ob.n_voxels,
+            )  # fmt: skip
             for ob in todo
         ]
     return out, skipped
@@ -201,43 +229,81 @@ def _batch_skip(task, label, n_voxels, reason: str, message: str) -> dict:
     }
 
 
+def _task_object(task, params, grid) -> LabelObject:
+    """The label object of a task: its box from the parent's scan (or, for a task of an
+    earlier version without one, a scan now)."""
+    if task.box is None:
+        ob = next((o for o in _task_objects(task, params) if o.label == task.label), None)
+        if ob is None:
+            raise ValueError(f"label {task.label} does not occur in the label image")
+        return ob
+    b = task.box
+    box = (slice(b[0], b[1]), slice(b[2], b[3]), slice(b[4], b[5]))
+    faces = []
+    for axis, (sl, n) in enumerate(zip(box, grid)):
+        if sl.start == 0:
+            faces.append(f"{'zyx'[axis]}=0")
+        if sl.stop == n:
+            faces.append(f"{'zyx'[axis]}={n - 1}")
+    return LabelObject(int(task.label), int(task.n_voxels or 0), box, tuple(faces))
+
+
+def _measured_channels(task, params, n_channels: int) -> list[int]:
+    if params.channel is not None:
+        chans = selected_channels(n_channels, params.channel)
+    else:  # every channel but the one that holds the labels
+        lc = None if task.labels_channel is None else task.labels_channel % n_channels
+        chans = [c for c in range(n_channels) if c != lc]
+    if not chans:
+        raise ValueError(f"{task.file}: no channel left to measure besides the labels channel")
+    return chans
+
+
 def label_signals(task, params):
     """Surface and per-channel intensities of one label's cell task (the batch runner's part).
 
+    Reads only the label's box (plus the margin) of the image and of the label image; with
+    bleach correction the whole time series of the measured channels (the fit needs it).
     Returns ``(mesh, {channel index: values}, info)`` like the image cells of the batch.
     """
     import json
 
     from napari_usignal3d.atomic_files import json_default
-    from napari_usignal3d.imaging.io import channel_stack, read_image
+    from napari_usignal3d.imaging.volumes import as_volume, open_volume
 
-    img = read_image(task.file, voxel_size_um=params.voxel_size_um, axes=params.axes)
-    stack = channel_stack(img, params.voxel_size_um, time_point=task.frame)
-    vox = stack.voxel_size_um
-    labels = _task_labels(task, params)
-    if labels.shape != stack.data.shape[1:]:
+    img = as_volume(open_volume(task.file, axes=params.axes), params.voxel_size_um)
+    if img.voxel_size_um is None:
         raise ValueError(
-            f"the label image has shape {labels.shape} but the image grid is {stack.data.shape[1:]}"
+            f"{task.file} holds no voxel size: pass voxel_size_um=(dz, dy, dx) in micrometres"
         )
-    if params.channel is not None:
-        chans = selected_channels(stack.n_channels, params.channel)
-    else:  # every channel but the one that holds the labels
-        lc = None if task.labels_channel is None else task.labels_channel % stack.n_channels
-        chans = [c for c in range(stack.n_channels) if c != lc]
-    if not chans:
-        raise ValueError(f"{task.file}: no channel left to measure besides the labels channel")
-    data, bleach = stack.data, dict[int, dict]()
-    if params.bleach_correction is not None:
-        data, bleach = bleach_corrected(
-            img, stack.data, chans, task.frame or 0, params.bleach_correction
+    vox = img.voxel_size_um
+    lab, lab_channel = _label_volume(task, params)
+    if lab.grid != img.grid:
+        raise ValueError(
+            f"the label image has shape {lab.grid} but the image grid is {img.grid}"
         )
-    ob = next((o for o in label_objects(labels) if o.label == task.label), None)
-    if ob is None:
-        raise ValueError(f"label {task.label} does not occur in the label image")
+    chans = _measured_channels(task, params, img.n_channels)
+    ob = _task_object(task, params, img.grid)
     surface = label_surface_options(params.surface_options, "batch --labels")
-    cut = cut_out(ob, data, labels, chans, cut_margin(surface.mask_sigma_px, vox))
+    margin = cut_margin(surface.mask_sigma_px, vox)
+    frame, bleach = task.frame or 0, dict[int, dict]()
+    source = img
+    if params.bleach_correction is not None:
+        from napari_usignal3d.imaging.io import channel_stack, read_image
+
+        whole = read_image(task.file, voxel_size_um=params.voxel_size_um, axes=params.axes)
+        stack = channel_stack(whole, params.voxel_size_um, time_point=task.frame)
+        data, bleach = bleach_corrected(whole, stack.data, chans, frame, params.bleach_correction)
+        source, frame = as_volume(data, axes="CZYX"), 0
+    before = img.bytes_read + lab.bytes_read + source.bytes_read * (source is not img)
+    cut = cut_out(
+        ob, source, lab, chans, margin, time_point=frame,
+        labels_time_point=_labels_frame(lab, task), labels_channel=lab_channel,
+    )  # fmt: skip
+    n_read = img.bytes_read + lab.bytes_read + source.bytes_read * (source is not img) - before
+    chan_index = {c: i for i, c in enumerate(chans)}
     mesh, mask, sinfo = object_surface(cut, vox, surface)
-    names = {f"c{c}": i for i, c in enumerate(chans)}
+    names = {f"c{c}": chan_index[c] for c in chans}
     measured = measure_on_surface(
         cut.channels, names, mesh, mask, vox, params.intensity(), offset=cut.offset
     )
@@ -247,6 +313,8 @@ def label_signals(task, params):
         "label": ob.label,
         "n_voxels": ob.n_voxels,
         "channels": chans,
+        "box_shape": list(cut.labels.shape),
+        "bytes_read": int(n_read),
         "n_unreached": {c: measured[f"c{c}"].info.n_unreached for c in chans},
         "intensity": {c: measured[f"c{c}"].info.to_dict() for c in chans},
         "surface": json.loads(json.dumps(sinfo, default=json_default)),
