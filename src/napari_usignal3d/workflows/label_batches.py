@@ -18,6 +18,8 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
 from napari_usignal3d.imaging.labels import LabelObject, scan_labels
 from napari_usignal3d.workflows.batch_tasks import file_stem
@@ -314,6 +316,7 @@ def label_signals(task, params):
         "n_voxels": ob.n_voxels,
         "channels": chans,
         "box_shape": list(cut.labels.shape),
+        "bbox_voxels": int(np.prod([sl.stop - sl.start for sl in ob.bbox])),
         "bytes_read": int(n_read),
         "n_unreached": {c: measured[f"c{c}"].info.n_unreached for c in chans},
         "intensity": {c: measured[f"c{c}"].info.to_dict() for c in chans},
