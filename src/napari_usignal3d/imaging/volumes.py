@@ -215,8 +215,11 @@ class Volume:
     ) -> Iterator[tuple[tuple[int, int, int], np.ndarray]]:
         """``(offset, (z, y, x) block)`` covering one time point (of one channel), block by
         block along the file's chunks, each at most ``block_voxels`` voxels (or one chunk)."""
-        Z, Y, X = self.grid
-        for z0, y0, x0, shape in _block_grid(self.grid, self._zyx_chunks(), block_voxels):
+        from napari_usignal3d import settings
+
+        # each block within the declared-size limit of one read, too
+        budget = min(int(block_voxels), settings.max_input_bytes() // self.dtype.itemsize)
+        for z0, y0, x0, shape in _block_grid(self.grid, self._zyx_chunks(), max(budget, 1)):
             box = (slice(z0, z0 + shape[0]), slice(y0, y0 + shape[1]), slice(x0, x0 + shape[2]))
             yield (z0, y0, x0), self.read_labels(box, time_point=time_point, channel=channel)
 
