@@ -420,3 +420,33 @@ def test_all_labels_keeps_the_event_loop_free(make_napari_viewer, qtbot, monkeyp
     print(f"all labels: stall {worst:.3f} s, own {own:.3f} s, frames {computing} + {after}")
     assert computing == 0  # nothing repaints while the labels are analysed
     assert own < 0.5
+
+
+class _BoxesOnly:
+    """An array-like that refuses any read of more than a quarter of it (a lazy field)."""
+
+    def __init__(self, a):
+        self.a, self.shape, self.dtype, self.ndim = a, a.shape, a.dtype, a.ndim
+
+    def __getitem__(self, index):
+        out = self.a[index]
+        if out.size > self.a.size // 4:
+            raise AssertionError(f"read {out.shape} of a field of {self.a.shape}")
+        return out
+
+
+def test_all_labels_of_dask_layers_reads_boxes_only(make_napari_viewer, qtbot, small_field):
+    """A dask-backed image is never loaded whole: the task reads each object's box."""
+    da = pytest.importorskip("dask.array")
+    image, labels, vox, truth = small_field
+    v = make_napari_viewer()
+    lazy = da.from_array(_BoxesOnly(image[1]), chunks=(8, 32, 32))
+    img = v.add_image(lazy, name="envelope", scale=vox, contrast_limits=(0, 1000))
+    lab = v.add_labels(da.from_array(labels, chunks=(8, 32, 32)), name="nuclei", scale=vox)
+    s = surface_dock(v, img, lab, max_level=4)
+    assert list(s.label.choices)[2:] == sorted(int(k) for k in np.unique(labels) if k)
+    s.ask_all_labels = lambda layer, n: True
+    s.run()
+    table = wait_layers(qtbot, s, 6)
+    assert table.n_rows == 6 and len(s.label_layers) == 6
+    assert all(layer.data[0].shape[1] == 3 for layer in s.label_layers)

@@ -27,8 +27,10 @@ from .imaging.intensity import (
     measure_intensity_result,
 )
 from .imaging.io import ImageData, image_layout, read_image
+from .imaging.labels import scan_labels
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
+from .imaging.volumes import Volume, open_volume, write_ome_zarr
 from .mapping.orbifold import (
     MappedSignal,
     map_signal,
@@ -104,6 +106,10 @@ __all__ = [
     "label_cells",
     "read_image",
     "image_layout",
+    "open_volume",
+    "Volume",
+    "write_ome_zarr",
+    "scan_labels",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",

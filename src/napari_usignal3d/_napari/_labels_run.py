@@ -37,7 +37,17 @@ _TURN_GAP_MS = 30
 
 
 def label_ids(data) -> np.ndarray:
-    """The labels (> 0) an integer image holds, sorted."""
+    """The labels (> 0) an integer image holds, sorted (a dask-backed or multiscale layer's
+    data: one blockwise scan, never loaded whole)."""
+    if isinstance(data, (list, tuple)) and data and hasattr(data[0], "shape"):
+        data = data[0]  # multiscale: the full resolution
+    if not isinstance(data, np.ndarray) and hasattr(data, "dtype") and len(data.shape) == 3:
+        from napari_usignal3d.imaging.labels import scan_labels
+
+        try:
+            return np.array([o.label for o in scan_labels(data)], dtype=np.int64)
+        except ValueError:  # not a label image, or no object
+            return np.zeros(0, dtype=np.int64)
     a = np.asarray(data)
     if a.size == 0 or not np.issubdtype(a.dtype, np.integer) and a.dtype != bool:
         return np.zeros(0, dtype=np.int64)
@@ -141,15 +151,20 @@ def start_all_labels(
     """
     from napari_usignal3d.workflows.label_analysis import analyze_labels, check_labels
 
-    img = np.asarray(image.data if t is None else image.data[t])
-    lab = labels.data
-    lab = np.asarray(lab if lab.ndim == 3 else lab[t or 0])
-    if lab.shape != img.shape:
+    # a dask-backed (or multiscale) layer stays lazy: the task scans the labels block by block
+    # and reads each object's box only
+    data = image.data[0] if getattr(image, "multiscale", False) else image.data
+    img = data if t is None else data[t]
+    lab = labels.data[0] if getattr(labels, "multiscale", False) else labels.data
+    lab = lab if lab.ndim == 3 else lab[t or 0]
+    if tuple(lab.shape) != tuple(img.shape):
         raise ValueError(
-            f"the Labels layer {labels.name!r} has shape {lab.shape} but the image"
-            f" {image.name!r} has {img.shape}: labels must be on the image's own grid"
+            f"the Labels layer {labels.name!r} has shape {tuple(lab.shape)} but the image"
+            f" {image.name!r} has {tuple(img.shape)}: labels must be on the image's own grid"
         )
-    check_labels(lab)  # a clear message now, not from the task
+    in_memory = isinstance(lab, np.ndarray)
+    if in_memory:
+        check_labels(lab)  # a clear message now, not from the task
     voxel = tuple(float(s) for s in image.scale[-3:])
     n = len(label_ids(lab))
     channel = image.name
@@ -161,6 +176,7 @@ def start_all_labels(
             voxel_size_um=voxel,
             channel_names=[channel],
             progress=lambda k, total, stage: report(k, total, f"labels ({total} to analyse)"),
+            keep_bases=True,  # each layer keeps its basis for the Harmonics dock
             **report.core_options(analyze_labels),
             **options,
         )

@@ -9,7 +9,8 @@ reads its own box (plus a margin) and the label scan reads the label image block
     the bytes read are the box's own.
 ``TIFF``, compressed or scattered
     Through ``tifffile``'s zarr store: only the strips or tiles the box touches are read and
-    decoded.
+    decoded (with ``zarr`` installed, ``pip install "napari-usignal3d[zarr]"``; without it
+    such a TIFF is read whole, as :func:`~napari_usignal3d.read_image` does).
 ``zarr`` / ``OME-Zarr``
     Only the chunks the box touches; OME-Zarr images are read at level 0 of their multiscale
     pyramid, with the voxel size of its ``coordinateTransformations`` (and the axes' units),
@@ -417,10 +418,15 @@ def _open_tiff(path: Path, axes: str | None) -> Volume:
     }
     if meta["dataoffset"] is not None and meta["compression"] == 1:
         return TiffVolume(path, meta["dataoffset"], series, meta["dtype"], dims, **kw)
+    try:
+        import zarr
+    except ImportError:  # compressed without zarr: read whole (pip install ...[zarr])
+        from napari_usignal3d.imaging.io import read_image
+
+        img = read_image(path, axes=axes)
+        return ArrayVolume(img.data, img.axes, path=path, **kw)
     with tifffile.TiffFile(path) as tif:  # the chunks of its zarr store: strips or tiles
         store = tif.series[0].aszarr(level=0)
-        import zarr
-
         chunks = zarr.open(store, mode="r").chunks
         store.close()
     return TiffZarrVolume(path, series, meta["dtype"], dims, chunks=chunks, **kw)
