@@ -53,11 +53,7 @@ def _centres(n: int, shape, rng) -> list[tuple[np.ndarray, float]]:
         r = rng.uniform(3.0, 5.0)
         c = rng.uniform(r + 0.6, ext - r - 0.6)
         key = tuple((c // cell).astype(int))
-        near = [
-            j
-            for d in np.ndindex(3, 3, 3)
-            for j in grid.get(tuple(np.add(key, d) - 1), [])
-        ]
+        near = [j for d in np.ndindex(3, 3, 3) for j in grid.get(tuple(np.add(key, d) - 1), [])]
         if any(np.linalg.norm(placed[j][0] - c) < placed[j][1] + r + 1.0 for j in near):
             continue
         grid.setdefault(key, []).append(len(placed))
@@ -207,8 +203,7 @@ def run_analyze_labels(field: dict, image, labels, out: Path, workers: int) -> d
     from napari_usignal3d.imaging.labels import scan_labels
 
     boxes = {
-        ob.label: int(np.prod([s.stop - s.start for s in ob.bbox]))
-        for ob in scan_labels(labels)
+        ob.label: int(np.prod([s.stop - s.start for s in ob.bbox])) for ob in scan_labels(labels)
     }
     with Monitor() as mon:
         t = time.perf_counter()
@@ -258,7 +253,8 @@ def run_batch(field: dict, image, labels, out: Path, workers: int, dask: bool) -
     rows = []
     for p in out.glob("cells/*/*/labels/*/*/t*/params.json"):
         info = json.loads(p.read_text())["pipeline"]
-        rows.append({"bytes_read": info["bytes_read"], "box_bytes": _box_bytes(info["bbox_voxels"])})
+        box = _box_bytes(info["bbox_voxels"])
+        rows.append({"bytes_read": info["bytes_read"], "box_bytes": box})
     return {
         "wall_s": round(wall, 1),
         "per_label_s": round(wall / max(res.n_total, 1), 3),

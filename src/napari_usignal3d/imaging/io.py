@@ -426,7 +426,7 @@ def read_image_metadata(path: str | os.PathLike, *, axes: str | None = None) -> 
     except (tifffile.TiffFileError, OSError, ValueError, EOFError, ET.ParseError) as exc:
         raise ValueError(f"{path}: not a readable TIFF file ({exc})") from exc
     if axes is not None:
-        _given_axes(axes, out["shape"], out["file_axes"])
+        _given_axes(axes, series.shape, series.axes)
     vox = None
     dx = file_vox[2] if file_vox[2] is not None else file_vox[1]
     if dx is not None:

@@ -21,8 +21,9 @@ arrays (numpy, memory maps, dask, any array that slices)
 A file-backed volume pickles as its path (a worker process opens it itself); an in-memory one
 does not travel (:attr:`Volume.portable`): its boxes are cut where it lives.
 
-The declared-size check of whole reads (:func:`~napari_usignal3d.imaging.tiff_checks.check_tiff_size`,
-``USIGNAL3D_MAX_INPUT_GB``) applies here to what each read decodes (a box, a block of the label
+The declared-size check of whole reads
+(:func:`~napari_usignal3d.imaging.tiff_checks.check_tiff_size`, ``USIGNAL3D_MAX_INPUT_GB``)
+applies here to what each read decodes (a box, a block of the label
 scan, the chunks they touch), not to the whole field, which is never held.
 """
 
@@ -33,6 +34,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from itertools import product
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -194,7 +196,9 @@ class Volume:
     def _read3(self, box, time_point: int, channel: int) -> np.ndarray:
         nt = self.n_timepoints
         if not -nt <= time_point < nt:
-            raise ValueError(f"time_point {time_point} out of range: the image has {nt} time points")
+            raise ValueError(
+                f"time_point {time_point} out of range: the image has {nt} time points"
+            )
         zyx = _box_slices(box, self.grid)
         index: list = [0] * len(self.stored_shape)
         for a, s in zip("ZYX", zyx):
@@ -311,7 +315,7 @@ class TiffVolume(Volume):
 
     def _file(self) -> int:
         if self._fd is None or self._pid != os.getpid():
-            self._fd, self._pid = os.open(self.path, os.O_RDONLY), os.getpid()
+            self._fd, self._pid = os.open(str(self.path), os.O_RDONLY), os.getpid()
         return self._fd
 
     def close(self) -> None:
@@ -427,7 +431,8 @@ def _open_tiff(path: Path, axes: str | None) -> Volume:
         return ArrayVolume(img.data, img.axes, path=path, **kw)
     with tifffile.TiffFile(path) as tif:  # the chunks of its zarr store: strips or tiles
         store = tif.series[0].aszarr(level=0)
-        chunks = zarr.open(store, mode="r").chunks
+        opened: Any = zarr.open(store, mode="r")
+        chunks = opened.chunks
         store.close()
     return TiffZarrVolume(path, series, meta["dtype"], dims, chunks=chunks, **kw)
 
@@ -522,7 +527,7 @@ def _open_zarr(path: Path, axes: str | None) -> Volume:
         )
     ms = multiscales[0]
     comp = ms["datasets"][0]["path"]
-    arr = node[comp]
+    arr: Any = node[comp]
     ome_axes = [a if isinstance(a, dict) else {"name": str(a)} for a in ms.get("axes", [])]
     if not ome_axes:  # OME-Zarr 0.1-0.3 without axes: TCZYX
         ome_axes = [{"name": a} for a in "tczyx"[-arr.ndim :]]
@@ -531,7 +536,8 @@ def _open_zarr(path: Path, axes: str | None) -> Volume:
         letters = check_axes(axes)
     dims = axis_positions(letters, arr.shape, None, str(path))
     vox = _ome_voxel_size(ms, ome_axes)
-    omero = node.attrs.asdict().get("omero") or (node.attrs.asdict().get("ome") or {}).get("omero")
+    attrs: dict[str, Any] = dict(node.attrs.asdict())
+    omero = attrs.get("omero") or (attrs.get("ome") or {}).get("omero")
     names = None
     if isinstance(omero, dict) and omero.get("channels"):
         names = [str(ch.get("label", f"c{i}")) for i, ch in enumerate(omero["channels"])]

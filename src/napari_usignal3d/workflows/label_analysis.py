@@ -180,7 +180,6 @@ class LabelsAnalysis:
         from napari_usignal3d._version import __version__
         from napari_usignal3d.atomic_files import OutputExistsError, atomic_path, write_json
         from napari_usignal3d.provenance import write_provenance
-
         from napari_usignal3d.workflows.pipeline import LABEL_FILES, save_label_folder
 
         folder = Path(folder)
@@ -188,7 +187,7 @@ class LabelsAnalysis:
         subs = {k: label_folder(folder, k) for k in self.results}
         per_label = (*LABEL_FILES, "complete.json")
         streamed = self.saved_to is not None
-        if streamed and folder.resolve() != Path(self.saved_to).resolve():
+        if self.saved_to is not None and folder.resolve() != Path(self.saved_to).resolve():
             raise ValueError(
                 f"the objects of this analysis were written to {self.saved_to} as they finished"
                 " (output_dir=) and are not held in memory; copy that folder instead"
@@ -335,8 +334,9 @@ def analyze_labels(
     not the field, and the objects run in parallel worker processes.
 
     Fields of thousands of objects need not fit in memory: files and dask arrays are read
-    lazily, the label image in one blockwise pass (:func:`~napari_usignal3d.imaging.labels.scan_labels`)
-    and each object's box (plus the margin) by the worker that analyses it.
+    lazily, the label image in one blockwise pass
+    (:func:`~napari_usignal3d.imaging.labels.scan_labels`) and each object's box (plus the
+    margin) by the worker that analyses it.
 
     Parameters
     ----------
@@ -481,7 +481,8 @@ def analyze_labels(
         names, vox, surface, intensity, max_level, laplacian, eigensolver, cache, params,
         None if out is None else str(out), bool(keep_bases),
     )  # fmt: skip
-    margin = tuple(int(m) for m in cut_margin(surface.mask_sigma_px, vox))
+    mz, my, mx = (int(m) for m in cut_margin(surface.mask_sigma_px, vox))
+    margin = (mz, my, mx)
     t_img = 0 if time_point is None or "T" not in img.dims else int(time_point)
     # the largest objects first: the workers then finish together (the results are by label);
     # a job is its box: the worker reads it (a file) or it travels cut out (an array)
@@ -540,7 +541,8 @@ def _prepare_output(out: Path, overwrite: bool) -> None:
     written must not look finished (``parameters.json`` goes last)."""
     from napari_usignal3d.atomic_files import OutputExistsError
 
-    planned = [out / f"{n}.csv" for n in ("table", "spectra", "skipped")] + [out / "parameters.json"]
+    planned = [out / f"{n}.csv" for n in ("table", "spectra", "skipped")]
+    planned.append(out / "parameters.json")
     existing = [str(p) for p in planned if p.exists()]
     if (out / "labels").is_dir() and any((out / "labels").iterdir()):
         existing.append(str(out / "labels"))

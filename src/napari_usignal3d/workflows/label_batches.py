@@ -209,8 +209,11 @@ def label_tasks(
                                        row["message"]))  # fmt: skip
         out += [
             dataclasses.replace(
-                base, cell=f"{t.cell}_label{ob.label}", label=ob.label,
-                box=tuple(v for s in ob.bbox for v in (s.start, s.stop)), n_voxels=ob.n_voxels,
+                base,
+                cell=f"{t.cell}_label{ob.label}",
+                label=ob.label,
+                box=tuple(v for s in ob.bbox for v in (s.start, s.stop)),
+                n_voxels=ob.n_voxels,
             )  # fmt: skip
             for ob in todo
         ]
@@ -281,9 +284,7 @@ def label_signals(task, params):
     vox = img.voxel_size_um
     lab, lab_channel = _label_volume(task, params)
     if lab.grid != img.grid:
-        raise ValueError(
-            f"the label image has shape {lab.grid} but the image grid is {img.grid}"
-        )
+        raise ValueError(f"the label image has shape {lab.grid} but the image grid is {img.grid}")
     chans = _measured_channels(task, params, img.n_channels)
     ob = _task_object(task, params, img.grid)
     surface = label_surface_options(params.surface_options, "batch --labels")

@@ -730,7 +730,7 @@ class ObjectJob:
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        portable = getattr(self.image, "portable", False) and getattr(self.labels, "portable", False)
+        portable = all(getattr(v, "portable", False) for v in (self.image, self.labels))
         if state["cut"] is None and not portable:  # ship the box, not the whole field
             state["cut"] = self.cutout()
             state["image"] = state["labels"] = None
