@@ -25,6 +25,7 @@ __all__ = [
     "check_labels",
     "label_objects",
     "scan_labels",
+    "border_faces",
     "read_labels",
     "labels_of",
 ]
@@ -177,14 +178,19 @@ def scan_labels(
     for label in sorted(found):
         n, z0, z1, y0, y1, x0, x1 = found[label]
         box = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
-        faces = []
-        for axis, (s, size) in enumerate(zip(box, grid)):
-            if s.start == 0:
-                faces.append(f"{'zyx'[axis]}=0")
-            if s.stop == size:
-                faces.append(f"{'zyx'[axis]}={size - 1}")
-        out.append(LabelObject(int(label), int(n), box, tuple(faces)))
+        out.append(LabelObject(int(label), int(n), box, border_faces(box, grid)))
     return out
+
+
+def border_faces(box: Sequence[slice], grid: Sequence[int]) -> tuple[str, ...]:
+    """The image faces a box touches (``"z=0"``, ``"y=255"``, ...) on the grid (Z, Y, X)."""
+    faces = []
+    for axis, (s, size) in enumerate(zip(box, grid)):
+        if s.start == 0:
+            faces.append(f"{'zyx'[axis]}=0")
+        if s.stop == size:
+            faces.append(f"{'zyx'[axis]}={int(size) - 1}")
+    return tuple(faces)
 
 
 def _scan_block(blk: np.ndarray, off, found: dict, what: str, ndi) -> None:

@@ -373,11 +373,9 @@ def _drop_ints(out: np.ndarray, index: tuple) -> np.ndarray:
     return out[tuple(0 if not isinstance(ix, slice) else slice(None) for ix in index)]
 
 
-class TiffZarrVolume(Volume):
-    """A compressed (or scattered) TIFF through tifffile's zarr store: only the strips or
-    tiles a box touches are read."""
+class _ChunkedFile(Volume):
+    """A file read through a zarr array, opened once per process (a pickled copy reopens)."""
 
-    kind = "tiff-zarr"
     portable = True
     chunked = True
 
@@ -391,20 +389,28 @@ class TiffZarrVolume(Volume):
         state["_array"], state["bytes_read"] = None, 0
         return state
 
-    def _open(self):
-        if self._array is None or self._pid != os.getpid():
-            import tifffile
-            import zarr
-
-            store = tifffile.imread(self.path, aszarr=True, series=0, level=0)
-            self._array, self._pid = zarr.open(store, mode="r"), os.getpid()
-        return self._array
+    def _connect(self):  # pragma: no cover - every kind has its own
+        raise NotImplementedError
 
     def _read(self, index: tuple) -> np.ndarray:
-        out = np.asarray(self._open()[index])
-        zyx = [out.shape[i] for i in range(out.ndim)][-3:]
-        self.bytes_read += self.chunk_bytes(zyx)
+        if self._array is None or self._pid != os.getpid():
+            self._array, self._pid = self._connect(), os.getpid()
+        out = np.asarray(self._array[index])
+        self.bytes_read += self.chunk_bytes(out.shape[-3:])  # whole chunks are decoded
         return out
+
+
+class TiffZarrVolume(_ChunkedFile):
+    """A compressed (or scattered) TIFF through tifffile's zarr store: only the strips or
+    tiles a box touches are read."""
+
+    kind = "tiff-zarr"
+
+    def _connect(self):
+        import tifffile
+        import zarr
+
+        return zarr.open(tifffile.imread(self.path, aszarr=True, series=0, level=0), mode="r")
 
 
 def _open_tiff(path: Path, axes: str | None) -> Volume:
@@ -438,33 +444,17 @@ def _open_tiff(path: Path, axes: str | None) -> Volume:
 
 
 # -- zarr and OME-Zarr --------------------------------------------------------------------------
-class ZarrVolume(Volume):
+class ZarrVolume(_ChunkedFile):
     """An array of a zarr store (``component``: its path in the store; OME-Zarr: level 0)."""
 
     kind = "zarr"
-    portable = True
-    chunked = True
 
     def __init__(self, path, component: str | None, stored_shape, dtype, dims, **kw) -> None:
-        super().__init__(stored_shape, dtype, dims, path=path, **kw)
+        super().__init__(path, stored_shape, dtype, dims, **kw)
         self.component = component
-        self._array = None
-        self._pid = 0
 
-    def __getstate__(self):
-        state = dict(self.__dict__)
-        state["_array"], state["bytes_read"] = None, 0
-        return state
-
-    def _open(self):
-        if self._array is None or self._pid != os.getpid():
-            self._array, self._pid = _zarr_array(self.path, self.component), os.getpid()
-        return self._array
-
-    def _read(self, index: tuple) -> np.ndarray:
-        out = np.asarray(self._open()[index])
-        self.bytes_read += self.chunk_bytes(out.shape[-3:])
-        return out
+    def _connect(self):
+        return _zarr_array(self.path, self.component)
 
 
 def _zarr_array(path, component):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
-from napari_usignal3d.imaging.labels import LabelObject, scan_labels
+from napari_usignal3d.imaging.labels import LabelObject, border_faces, scan_labels
 from napari_usignal3d.workflows.batch_tasks import file_stem
 from napari_usignal3d.workflows.label_analysis import plan_objects
 from napari_usignal3d.workflows.pipeline import (
@@ -244,13 +244,7 @@ def _task_object(task, params, grid) -> LabelObject:
         return ob
     b = task.box
     box = (slice(b[0], b[1]), slice(b[2], b[3]), slice(b[4], b[5]))
-    faces = []
-    for axis, (sl, n) in enumerate(zip(box, grid)):
-        if sl.start == 0:
-            faces.append(f"{'zyx'[axis]}=0")
-        if sl.stop == n:
-            faces.append(f"{'zyx'[axis]}={n - 1}")
-    return LabelObject(int(task.label), int(task.n_voxels or 0), box, tuple(faces))
+    return LabelObject(int(task.label), int(task.n_voxels or 0), box, border_faces(box, grid))
 
 
 def _measured_channels(task, params, n_channels: int) -> list[int]:
