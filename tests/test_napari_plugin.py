@@ -43,7 +43,9 @@ def add_mesh(viewer, mesh, name, **values):
 def test_manifest_validates():
     mf = manifest()
     assert mf.name == PLUGIN
-    assert len(mf.contributions.widgets) == 9  # + the Results table, Shape signals
+    names = [w.display_name for w in mf.contributions.widgets]
+    assert {"Results table", "Shape signals", "Conditions and statistics"} <= set(names)
+    assert len(names) >= 10 and len(set(names)) == len(names)
     # every command resolves to a real callable
     for cmd in mf.contributions.commands:
         mod, _, attr = cmd.python_name.partition(":")

@@ -5,7 +5,14 @@
 from . import stats as analysis
 from ._version import __version__
 from .atomic_files import OutputExistsError
-from .harmonics.basis import Basis, compute_basis, default_cache_dir, level_of_index, n_pairs
+from .harmonics.basis import (
+    Basis,
+    compute_basis,
+    default_cache_dir,
+    level_of_index,
+    load_cached_basis,
+    n_pairs,
+)
 from .harmonics.laplacian import laplacian_matrices, lumped_mass, robust_matrices
 from .harmonics.memory import MemoryLimitError, estimate_basis_memory
 from .harmonics.resolution import ResolutionReport, estimate_resolution
@@ -70,6 +77,7 @@ from .warning_types import (
     ResolutionWarning,
     RobustLaplacianWarning,
     SignalRangeWarning,
+    SmallSampleWarning,
     TopologyWarning,
     UnreachedVerticesWarning,
     USignal3DWarning,
@@ -143,6 +151,7 @@ __all__ = [
     "as_mesh",
     "check_mesh",
     "compute_basis",
+    "load_cached_basis",
     "cotan_stiffness",
     "default_cache_dir",
     "ellipsoid",
@@ -169,6 +178,7 @@ __all__ = [
     "spectrum",
     "spectrum_from_coefficients",
     "USignal3DWarning",
+    "SmallSampleWarning",
     "BorderContactWarning",
     "CacheWarning",
     "CalibrationWarning",
