@@ -111,6 +111,39 @@ def make_field(folder: Path, n: int, size: int, zarr: bool, seed: int = 0) -> di
     return out
 
 
+def reused(folder: Path, n: int, size: int, zarr: bool) -> dict | None:
+    """The field :func:`make_field` left in ``folder`` (``--keep``), if it has ``n`` nuclei in
+    60 x size x size (and its OME-Zarr copies with ``zarr``); None otherwise."""
+    import tifffile
+
+    from napari_usignal3d.imaging.labels import scan_labels
+    from napari_usignal3d.imaging.volumes import open_volume
+
+    paths = {"image": folder / "image.tif", "labels": folder / "labels.tif"}
+    if not all(p.is_file() for p in paths.values()):
+        return None
+    if zarr and not (folder / "labels.ome.zarr").exists():
+        return None
+    shape = (60, size, size)
+    for p in paths.values():
+        with tifffile.TiffFile(p) as tif:
+            if tuple(tif.series[0].shape) != shape:
+                return None
+    t = time.perf_counter()
+    found = len(scan_labels(open_volume(paths["labels"])))
+    if found != n:
+        return None
+    out: dict = {
+        **paths,
+        "n": n,
+        "shape": shape,
+        "reused_scan_s": round(time.perf_counter() - t, 1),
+    }
+    if zarr:
+        out["zarr_chunks"] = (16, 64, 64)
+    return out
+
+
 # -- measuring ------------------------------------------------------------------------------
 class Monitor:
     """Peak RSS, CPU seconds and /proc io of this process and of every descendant."""
@@ -274,11 +307,17 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--folder", type=Path, default=None)
     ap.add_argument("--keep", action="store_true", help="keep the generated fields")
+    ap.add_argument(
+        "--reuse", action="store_true", help="the field in --folder, if of this shape and count"
+    )
     args = ap.parse_args()
+    args.keep = args.keep or args.reuse
     warnings.simplefilter("ignore")
     folder = args.folder or Path(tempfile.mkdtemp(prefix="bench_fields_"))
     try:
-        field = make_field(folder / "field", args.nuclei, args.size, args.zarr)
+        where = folder / "field"
+        field = reused(where, args.nuclei, args.size, args.zarr) if args.reuse else None
+        field = field or make_field(where, args.nuclei, args.size, args.zarr)
         sizes = {k: os.path.getsize(field[k]) for k in ("image", "labels")}
         print(json.dumps({"field": {k: str(v) for k, v in field.items()},
                           "file_MB": {k: round(v / 1e6) for k, v in sizes.items()},

@@ -280,34 +280,41 @@ def test_label_cells_are_grouped_and_legacy_folders_resume(files, tmp_path):
 
 
 # -- Dask: a lost worker ----------------------------------------------------------------------
+@pytest.mark.timeout(240)
 def test_killed_dask_worker_recomputes_no_written_cell(files, tmp_path):
+    """A worker killed (SIGKILL) after two cells: the scheduler reruns nothing written."""
     distributed = pytest.importorskip("distributed")
     img, lab = files["tiff"]
     out = tmp_path / "out"
     cluster = distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
     )
     client = distributed.Client(cluster)
     try:
         pids = list(client.run(os.getpid).values())
         seen: dict = {}
+        killed: list = []
 
         def progress(done, total, stage):
             if stage != "cells":
                 return
             for m in out.glob("cells/**/complete.json"):
                 seen.setdefault(m, m.stat().st_mtime_ns)
-            if done == 2:
+            if done == 2 and not killed:
+                killed.append(pids[0])
                 os.kill(pids[0], signal.SIGKILL)
 
         with distributed.get_task_stream(client) as ts:
             res = us.batch(img, {"max_level": L}, output_dir=out, labels=str(lab),
                            client=client, progress=progress)  # fmt: skip
+        assert killed and killed[0] not in client.run(os.getpid).values()  # it died
         assert res.n_computed == 6 and res.n_failed == 0
         runs = [t for t in ts.data if str(t["key"]).startswith("usignal3d-")]
         assert len(runs) == 6  # one finished run per cell: nothing recomputed
         assert len(seen) == 6
         assert all(m.stat().st_mtime_ns == t for m, t in seen.items())  # nothing rewritten
     finally:
-        client.close()
-        cluster.close()
+        try:
+            client.close()
+        finally:
+            cluster.close()  # ends its workers and nannies

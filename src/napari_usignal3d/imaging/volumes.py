@@ -381,7 +381,7 @@ class _ChunkedFile(Volume):
 
     def __init__(self, path, stored_shape, dtype, dims, **kw) -> None:
         super().__init__(stored_shape, dtype, dims, path=path, **kw)
-        self._array = None
+        self._array: Any = None  # the zarr array, opened on the first read of this process
         self._pid = 0
 
     def __getstate__(self):
