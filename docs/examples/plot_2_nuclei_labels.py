@@ -39,16 +39,26 @@ reporter = reporter.astype(np.float32)
 # two touching nuclei stay two), measures the reporter and computes its spectrum. Nuclei
 # cut by the image border are marked in the `touches_border` column (or left out with
 # `exclude_border=True`). `workers=` runs the nuclei in parallel processes; one worker keeps
-# this page simple.
-res = us.analyze_labels(
-    reporter,
-    labels,
-    voxel_size_um=voxel_um,
-    channel_names=["reporter"],
-    max_level=8,
-    workers=1,
-)
+# this page simple. `keep_bases=True` keeps each nucleus's basis for the detail below (a
+# field of thousands of nuclei leaves it out: only spectra and table rows stay in memory).
+# What deserves a look comes as warnings (one per kind, naming the
+# labels); here we collect them to print their messages.
+import warnings
+
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    res = us.analyze_labels(
+        reporter,
+        labels,
+        voxel_size_um=voxel_um,
+        channel_names=["reporter"],
+        max_level=8,
+        workers=1,
+        keep_bases=True,
+    )
 print(f"{len(res)} nuclei analysed, {len(res.skipped)} left out")
+for w in caught:
+    print(f"{type(w.message).__name__}: {w.message}")
 
 # %%
 # One row per nucleus: its size, whether it touches the border, the level its mesh
@@ -107,8 +117,8 @@ ax.legend()
 # %%
 # ## One nucleus in detail
 #
-# `res.results[k]` holds the mesh, the basis and the spectra of label `k`; the same objects
-# as for a single cell, so everything else in these docs applies to it.
+# `res.results[k]` holds the mesh, the basis (kept here) and the spectra of label `k`; the
+# same objects as for a single cell, so everything else in these docs applies to it.
 k = int(res.table.sort_values("volume_um3")["label"].iloc[len(res) // 2])
 one = res.results[k]
 print(k, one.mesh, "resolved up to level", one.basis.resolution.resolved_level)
