@@ -115,5 +115,7 @@ def test_label_cells_then_batch_labels(tmp_path, capsys):
     assert main([*argv, "--workers", "1", "--max-level", "2", "--no-progress"]) == 0
     summary = (res / "summary.csv").read_text()
     assert summary.count("field_label1") == 2 and summary.count("field_label2") == 2
-    rec = json.loads(next(res.glob("cells/*/field_label1/t0000/params.json")).read_text())
+    rec = json.loads(
+        next(res.glob("cells/*/field/labels/*/label_0001/t0000/params.json")).read_text()
+    )
     assert rec["pipeline"]["intensity"]["0"]["region"] == "inside"
