@@ -4,7 +4,7 @@
 
 from . import stats as analysis
 from ._version import __version__
-from .atomic_files import OutputExistsError
+from .atomic_files import OutputExistsError, OutputWriteError
 from .harmonics.basis import (
     Basis,
     compute_basis,
@@ -35,6 +35,7 @@ from .imaging.intensity import (
 )
 from .imaging.io import ImageData, image_layout, read_image
 from .imaging.labels import scan_labels
+from .imaging.mesh_mask import mask_from_mesh
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
 from .imaging.volumes import Volume, open_volume, write_ome_zarr
@@ -52,6 +53,7 @@ from .mesh.remeshing import decimate_mesh, refine_mesh, smooth_mesh
 from .mesh.repair import RepairReport, largest_component, repair_mesh
 from .mesh.shapes import ellipsoid, icosphere
 from .mesh.topology import MeshReport, check_mesh
+from .processes import SchedulerConnectionError
 from .shape.blebs import BlebClassifier, BlebResult, detect_blebs, train_bleb_classifier
 from .shape.curvature import gaussian_curvature, mean_curvature
 from .shape.regions import enrichment
@@ -68,12 +70,15 @@ from .warning_types import (
     CacheWarning,
     CalibrationWarning,
     ConstantSignalWarning,
+    EigensolverFallbackWarning,
     FaceValuesWarning,
     FileFormatWarning,
+    LabelPiecesWarning,
     MappingWarning,
     MeshDefectWarning,
     MeshRepairWarning,
     MissingDependencyWarning,
+    RenamedKeywordWarning,
     ResolutionWarning,
     RobustLaplacianWarning,
     SignalRangeWarning,
@@ -83,10 +88,12 @@ from .warning_types import (
     USignal3DWarning,
     VertexCountWarning,
 )
-from .workflows.batches import BatchParams, BatchResult, batch
+from .workflows.analysis_folder import write_analysis
+from .workflows.batches import BatchParams, BatchResult, BatchStopped, batch
 from .workflows.image_analysis import analyze_image
 from .workflows.label_analysis import LabelsAnalysis, analyze_labels
 from .workflows.pipeline import ImageAnalysis, LabelResult
+from .workflows.results_lock import FolderInUseError
 
 __all__ = [
     "__version__",
@@ -102,6 +109,7 @@ __all__ = [
     "IntensityInfo",
     "IntensityResult",
     "analyze_image",
+    "write_analysis",
     "analyze_labels",
     "LabelsAnalysis",
     "LabelResult",
@@ -112,6 +120,7 @@ __all__ = [
     "bleach_correction",
     "BleachCorrection",
     "label_cells",
+    "mask_from_mesh",
     "read_image",
     "image_layout",
     "open_volume",
@@ -137,6 +146,9 @@ __all__ = [
     "batch",
     "BatchParams",
     "BatchResult",
+    "BatchStopped",
+    "FolderInUseError",
+    "SchedulerConnectionError",
     "read_results",
     "Basis",
     "Mesh",
@@ -145,6 +157,7 @@ __all__ = [
     "MeshReadError",
     "MeshReport",
     "OutputExistsError",
+    "OutputWriteError",
     "RepairReport",
     "ResolutionReport",
     "Spectrum",
@@ -179,7 +192,9 @@ __all__ = [
     "spectrum_from_coefficients",
     "USignal3DWarning",
     "SmallSampleWarning",
+    "RenamedKeywordWarning",
     "BorderContactWarning",
+    "LabelPiecesWarning",
     "CacheWarning",
     "CalibrationWarning",
     "ConstantSignalWarning",
@@ -191,6 +206,7 @@ __all__ = [
     "AxisOrderWarning",
     "FaceValuesWarning",
     "MissingDependencyWarning",
+    "EigensolverFallbackWarning",
     "ResolutionWarning",
     "SignalRangeWarning",
     "TopologyWarning",

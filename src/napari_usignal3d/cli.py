@@ -93,24 +93,107 @@ _AXES_HELP = (
 
 
 def _add_topology(p) -> None:
-    """The topology options of surfaces from images (``MeshingParams``)."""
-    p.add_argument(
+    """The topology options of surfaces from images (``MeshingParams``): one definition for
+    ``analyze`` and ``batch``."""
+    g = p.add_argument_group(
+        "surface topology (image inputs)",
+        "a segmented cell is meshed as a closed surface of the object's topology (genus 0 for"
+        " a solid blob)",
+    )
+    g.add_argument(
         "--topology",
         choices=["close", "keep"],
-        help="image inputs: 'close' (default) removes handles of the segmented surface by the"
-        " smallest closing up to --max-closing; 'keep' keeps the mask's own tunnels",
+        help="'close' (default) removes handles of the segmented surface by the smallest"
+        " closing up to --max-closing; 'keep' keeps the mask's own tunnels",
     )
-    p.add_argument(
+    g.add_argument(
         "--max-closing",
         type=float,
         metavar="UM",
-        help="image inputs: largest closing radius in um (default 1)",
+        help="largest closing radius in um (default 1)",
     )
-    p.add_argument(
+    g.add_argument(
         "--keep-cavities",
         action="store_true",
-        help="image inputs: leave enclosed cavities out of the cell mask (default: filled)",
+        help="leave enclosed cavities out of the cell mask (default: filled)",
     )
+
+
+def _add_intensity(p) -> None:
+    """How the intensities are measured at the vertices (``measure_intensity``) and the
+    bleach correction of time-lapses: one definition for ``analyze`` and ``batch``."""
+    g = p.add_argument_group(
+        "intensity (image inputs)",
+        "each vertex gets the mean of the voxels within the sampling radius; see"
+        " docs/intensity-modes.md",
+    )
+    g.add_argument(
+        "--sampling-radius",
+        type=float,
+        default=1.0,
+        metavar="UM",
+        help="intensity of a vertex: mean of the cell's voxels within this radius, in um",
+    )
+    g.add_argument(
+        "--intensity-convention",
+        choices=["paper", "u-signal3d"],
+        default="paper",
+        help="'paper' (default) subtracts the median inside the cell and averages the cell's"
+        " voxels in a ball of the sampling radius; 'u-signal3d' measures as the original code"
+        " (isotropic grid, median outside subtracted, mean of the voxels above 0 within the"
+        " radius in whole pixels)",
+    )
+    g.add_argument(
+        "--background",
+        help="background subtracted before measuring: median_inside (default), none, or a number",
+    )
+    g.add_argument(
+        "--normalize",
+        choices=list(NORMALIZE_MODES),
+        help="divide the intensities by their mean over the vertices (mean, default), by the"
+        " cell's mean (inside_mean) or not (none)",
+    )
+    g.add_argument(
+        "--region",
+        choices=list(REGIONS),
+        help="voxels averaged: inside the cell (default), outside it (a second channel around"
+        " the cell) or all",
+    )
+    g.add_argument(
+        "--depth-normalize",
+        action="store_true",
+        help="divide every voxel by the mean at its distance from the cell surface first"
+        " (u-signal3D's intensityInsideDepthNormal)",
+    )
+    g.add_argument(
+        "--bleach-correction",
+        choices=list(BLEACH_METHODS),
+        help="time-lapses: correct the measured channels for photobleaching (simple ratio,"
+        " exponential fit or histogram matching) before measuring (default: none)",
+    )
+
+
+def _intensity_options(args) -> dict:
+    """The keywords of :func:`~napari_usignal3d.analyze_image` of the intensity flags
+    (``sampling_radius_um`` and ``intensity_convention`` always; the others when given)."""
+    out: dict = {
+        "sampling_radius_um": args.sampling_radius,
+        "intensity_convention": args.intensity_convention,
+    }
+    if args.background is not None:
+        try:
+            out["background"] = float(args.background)
+        except ValueError:
+            out["background"] = args.background
+    if args.normalize is not None:
+        out["normalize"] = args.normalize
+    if args.region is not None:
+        out["region"] = args.region
+    if args.depth_normalize:
+        out["depth_normalize"] = True
+    if args.bleach_correction is not None:
+        out["bleach_correction"] = args.bleach_correction
+    return out
 
 
 def _topology_options(args) -> dict:
@@ -348,20 +431,6 @@ def _add_analyze(sub) -> None:
         help="refine the mesh until it resolves --max-level (default: warn only)",
     )
     p.add_argument("--max-level", type=_positive_int, default=30, help=_MAX_LEVEL_HELP)
-    p.add_argument(
-        "--sampling-radius",
-        type=float,
-        default=1.0,
-        metavar="UM",
-        help="intensity of a vertex: mean of the cell's voxels within this radius (um)",
-    )
-    p.add_argument(
-        "--intensity-convention",
-        choices=["paper", "u-signal3d"],
-        default="paper",
-        help="'paper' subtracts the median inside the cell; 'u-signal3d' measures as the"
-        " original code (isotropic grid, median outside subtracted)",
-    )
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help=_LAPLACIAN_HELP)
     p.add_argument("--cache", help="folder for cached bases (default: no cache)")
     p.add_argument(
@@ -369,6 +438,22 @@ def _add_analyze(sub) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument(
+        "--surface",
+        metavar="MESH",
+        help="a surface made elsewhere for this image (Collada .dae as u-signal3D and Imaris"
+        " write, u-shape3D .mat, .ply, ...): measured as it is, the image is not segmented"
+        " (default: segment --surface-channel)",
+    )
+    p.add_argument(
+        "--surface-units",
+        choices=("auto", "um", "px"),
+        default="auto",
+        help="--surface coordinates: px (pixels of this image), um, or auto (px for .dae and"
+        " .mat, um otherwise)",
+    )
+    _add_intensity(p)
+    _add_topology(p)
     _add_segmentation_options(p)
 
 
@@ -376,9 +461,19 @@ def _analyze_options(args) -> dict:
     """The keywords of analyze_image from the flags, checked before any work."""
     if args.channel_name and len(args.channel_name) != len(args.channel or []):
         raise CLIError("give one --channel-name per --channel, in the same order")
-    surface = _segmentation_options(args)
+    surface = {**_topology_options(args), **_segmentation_options(args)}
     if args.target_vertices is not None:
         surface["target_vertices"] = args.target_vertices
+    if args.surface is not None:
+        if surface:
+            named = {"max_closing_um": "max-closing", "fill_cavities": "keep-cavities"}
+            flags = ", ".join(f"--{named.get(k, k.replace('_', '-'))}" for k in sorted(surface))
+            raise CLIError(
+                f"--surface replaces the segmentation: drop the segmentation options ({flags})"
+            )
+        if not Path(args.surface).is_file():
+            raise CLIError(f"--surface {args.surface}: no such file")
+        surface = {"surface": args.surface, "surface_units": args.surface_units}
     return {
         "segmentation_channel": args.surface_channel,
         "channels": args.channel,
@@ -386,8 +481,7 @@ def _analyze_options(args) -> dict:
         "time_point": args.time_point,
         "max_level": args.max_level,
         "laplacian": args.laplacian,
-        "sampling_radius_um": args.sampling_radius,
-        "intensity_convention": args.intensity_convention,
+        **_intensity_options(args),
         "refine_for_max_level": args.refine,
         "cache": args.cache,
         **surface,
@@ -569,45 +663,7 @@ def _add_batch(sub) -> None:
         " xyz; zyx for dumps of napari Surface data)",
     )
     p.add_argument("--axes", type=_axes, help="image inputs: " + _AXES_HELP)
-    p.add_argument("--sampling-radius", type=float, default=1.0, help="um (default 1)")
-    p.add_argument(
-        "--intensity-convention",
-        choices=["paper", "u-signal3d"],
-        default="paper",
-        help="image inputs: 'paper' (default) subtracts the median inside the cell and"
-        " averages the cell's voxels in a ball of the sampling radius; 'u-signal3d' measures"
-        " as the original code (isotropic grid, median outside subtracted, mean of the voxels"
-        " above 0 within the radius in whole pixels)",
-    )
-    p.add_argument(
-        "--background",
-        help="image inputs: background subtracted before measuring: median_inside (default),"
-        " none, or a number",
-    )
-    p.add_argument(
-        "--normalize",
-        choices=list(NORMALIZE_MODES),
-        help="image inputs: divide the intensities by their mean over the vertices (mean,"
-        " default), by the cell's mean (inside_mean) or not (none)",
-    )
-    p.add_argument(
-        "--region",
-        choices=list(REGIONS),
-        help="image inputs: voxels averaged: inside the cell (default), outside it (a second"
-        " channel around the cell) or all",
-    )
-    p.add_argument(
-        "--depth-normalize",
-        action="store_true",
-        help="image inputs: divide every voxel by the mean at its distance from the cell"
-        " surface first (u-signal3D's intensityInsideDepthNormal)",
-    )
-    p.add_argument(
-        "--bleach-correction",
-        choices=list(BLEACH_METHODS),
-        help="image time-lapses: correct the measured channels for photobleaching (simple"
-        " ratio, exponential fit or histogram matching) before measuring (default: none)",
-    )
+    _add_intensity(p)
     p.add_argument(
         "--target-vertices",
         type=_positive_int,
@@ -640,6 +696,14 @@ def _add_batch(sub) -> None:
         " cluster, see --workers)",
     )
     p.add_argument(
+        "--scheduler-timeout",
+        type=_positive_seconds,
+        default=30.0,
+        metavar="SECONDS",
+        help="give up on a --scheduler address that does not answer as a Dask scheduler"
+        " within this time (default 30)",
+    )
+    p.add_argument(
         "--workers",
         type=_cluster_size,
         help="worker processes on this machine (default or 0: one per core; 1: one cell after"
@@ -655,6 +719,12 @@ def _add_batch(sub) -> None:
         "--overwrite",
         action="store_true",
         help="recompute finished cells (and cells computed with other parameters)",
+    )
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help="when another batch run writes the same results folder, wait for it to end"
+        " (default: refuse at once, naming that run)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_label_options(p)
@@ -821,6 +891,13 @@ def _add_label_options(p) -> None:
         action="store_true",
         help="leave out labels that touch the image border (listed in OUTPUT/skipped.csv)",
     )
+    g.add_argument(
+        "--pieces",
+        choices=["largest", "skip"],
+        help="a label made of separate pieces: analyse its largest piece, with a warning and"
+        " the summary's n_pieces and largest_piece_fraction (largest, default), or leave it"
+        " out (skip; listed in OUTPUT/skipped.csv)",
+    )
 
 
 def _label_options(args) -> dict:
@@ -828,8 +905,10 @@ def _label_options(args) -> dict:
     if args.labels is not None and args.labels_channel is not None:
         raise CLIError("--labels and --labels-channel exclude each other; give one")
     if args.labels is None and args.labels_channel is None:
-        if args.min_voxels is not None or args.exclude_border:
-            raise CLIError("--min-voxels and --exclude-border need --labels or --labels-channel")
+        if args.min_voxels is not None or args.exclude_border or args.pieces is not None:
+            raise CLIError(
+                "--min-voxels, --exclude-border and --pieces need --labels or --labels-channel"
+            )
         if args.labels_axes is not None:
             raise CLIError("--labels-axes needs --labels")
         return {}
@@ -838,16 +917,19 @@ def _label_options(args) -> dict:
         "labels_channel": args.labels_channel,
         "min_voxels": 64 if args.min_voxels is None else args.min_voxels,
         "exclude_border": args.exclude_border,
+        "pieces": args.pieces or "largest",
     }
 
 
 def _batch_params(args) -> dict:
+    intensity = _intensity_options(args)
     params: dict = {
         "max_level": args.max_level,
         "laplacian": args.laplacian,
-        "sampling_radius_um": args.sampling_radius,
-        "intensity_convention": args.intensity_convention,
+        "sampling_radius_um": intensity.pop("sampling_radius_um"),
+        "intensity_convention": intensity.pop("intensity_convention"),
     }
+    bleach = intensity.pop("bleach_correction", None)
     for key, val in (
         ("channel", args.channel),
         ("signal", args.signal),
@@ -860,22 +942,10 @@ def _batch_params(args) -> dict:
     ):
         if val is not None:
             params[key] = val
-    intensity = {}
-    if args.background is not None:
-        try:
-            intensity["background"] = float(args.background)
-        except ValueError:
-            intensity["background"] = args.background
-    if args.normalize is not None:
-        intensity["normalize"] = args.normalize
-    if args.region is not None:
-        intensity["region"] = args.region
-    if args.depth_normalize:
-        intensity["depth_normalize"] = True
     if intensity:
         params["intensity_options"] = intensity
-    if args.bleach_correction is not None:
-        params["bleach_correction"] = args.bleach_correction
+    if bleach is not None:
+        params["bleach_correction"] = bleach
     surface = {**_topology_options(args), **_segmentation_options(args)}
     if args.target_vertices is not None:
         surface["target_vertices"] = args.target_vertices
@@ -903,6 +973,8 @@ def _cmd_batch(args) -> int:
             log=lambda m: print(cli_wording(m, "batch"), file=sys.stderr),
             cell_timeout=args.cell_timeout,
             basis_cache=args.cache,
+            wait=args.wait,
+            scheduler_timeout=args.scheduler_timeout,
             **label_options,
         )
     except ImportError as exc:  # Dask missing: say how to install it or run serially
@@ -1049,7 +1121,7 @@ def _cmd_plot(args) -> int:
         raise CLIError(f"{out}: use a figure file ending in {', '.join(FIGURE_FORMATS)}")
     if out.exists() and not args.overwrite:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
-    kw = {"value": args.value, "channel": args.channel}
+    kw = {"value": args.value, "signal": args.channel}
     if args.kind == "groups":
         kw.update(a=args.a, b=args.b, time=args.time, seed=args.seed, beside=args.beside)
     elif args.kind == "paired":
@@ -1219,17 +1291,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _, run = COMMANDS[args.command]
+    from napari_usignal3d.processes import sigterm_as_interrupt
+
     with warnings.catch_warnings():
         # Warnings (e.g. unresolved levels) are one line each on the command line.
         warnings.simplefilter("default")
         warnings.showwarning = functools.partial(_show_warning, command=args.command)
         try:
-            _check_paths(args)
-            return int(run(args) or 0)
-        except KeyboardInterrupt:
-            msg = "usignal3d: interrupted; finished outputs are kept, re-run to resume"
-            print(msg, file=sys.stderr)
-            return 130
+            with sigterm_as_interrupt():  # Slurm, Kubernetes: stop as on Ctrl-C
+                _check_paths(args)
+                return int(run(args) or 0)
+        except KeyboardInterrupt as exc:
+            return _stopped(args.command, exc)
         except Exception as exc:
             if args.debug:
                 raise
@@ -1242,12 +1315,29 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
 
+def _stopped(command: str, exc: KeyboardInterrupt) -> int:
+    """One line for Ctrl-C or SIGTERM; the exit status a shell gives that signal."""
+    from napari_usignal3d.processes import Terminated
+
+    cause = getattr(exc, "signal", "SIGTERM" if isinstance(exc, Terminated) else "SIGINT")
+    if type(exc).__name__ == "BatchStopped":
+        msg = f"usignal3d {command}: {exc}"
+    else:
+        how = "stopped by SIGTERM" if cause == "SIGTERM" else "interrupted"
+        msg = f"usignal3d: {how}; finished outputs are kept, re-run to resume"
+    print(msg, file=sys.stderr)
+    return 143 if cause == "SIGTERM" else 130
+
+
 def _error_line(command: str, message: str) -> None:
     print(f"usignal3d {command}: error: {cli_wording(message, command)}", file=sys.stderr)
 
 
 def _is_user_error(exc: BaseException) -> bool:
-    return isinstance(exc, (CLIError, ValueError, FileNotFoundError, FileExistsError, OSError))
+    from napari_usignal3d.workflows.results_lock import FolderInUseError
+
+    user = (CLIError, ValueError, FileNotFoundError, FileExistsError, OSError, FolderInUseError)
+    return isinstance(exc, user)
 
 
 def _is_worker_failure(exc: BaseException) -> bool:
@@ -1275,8 +1365,12 @@ _CLI_WORDS: list[tuple[str, str]] = [
     (r"\bworkers=1 / --workers 1\b", "--workers 1"),
     (r"\brerun with workers=1\b", "rerun with --workers 1"),
     (r"\bcell_timeout=", "--cell-timeout"),
+    (r"\(wait=True, --wait\)", "(--wait)"),
+    (r"the scheduler address \(client=\)", "the --scheduler address"),
+    (r"\bscheduler_timeout=", "--scheduler-timeout"),
     (r"\banother output_dir\b", "another results folder (-o)"),
-    (r"\b(pick|choose) one with channel=(<index>)?", r"\1 one with --channel"),
+    (r"\b(pick|choose) one with (channel|signal)=(<index>)?", r"\1 one with --channel"),
+    (r"\bpick it with signal=", "pick it with --channel"),
     (r"\bpass channel=", "pass --channel"),
     (r"\bpick one with condition=", "pick one with --condition"),
     (r"\bbackground='none'", "--background none"),

@@ -19,6 +19,7 @@ __all__ = [
     "ConstantSignalWarning",
     "SignalRangeWarning",
     "BorderContactWarning",
+    "LabelPiecesWarning",
     "TopologyWarning",
     "UnreachedVerticesWarning",
     "MeshRepairWarning",
@@ -32,6 +33,7 @@ __all__ = [
     "FileFormatWarning",
     "CacheWarning",
     "MissingDependencyWarning",
+    "EigensolverFallbackWarning",
     "SmallSampleWarning",
     "WARNING_TYPES",
     "warning_code",
@@ -67,6 +69,12 @@ class BorderContactWarning(USignal3DWarning):
     """The segmented cell touches the image border: the surface there is the border's."""
 
     code = "border"
+
+
+class LabelPiecesWarning(USignal3DWarning):
+    """A label is made of separate pieces: only its largest piece is analysed."""
+
+    code = "label_pieces"
 
 
 class TopologyWarning(USignal3DWarning):
@@ -147,10 +155,24 @@ class MissingDependencyWarning(USignal3DWarning):
     code = "missing_dependency"
 
 
+class EigensolverFallbackWarning(USignal3DWarning):
+    """The default eigensolver could not give a verified basis for this mesh (a numerical
+    failure); another solver computed it, and its result passed the same checks."""
+
+    code = "eigensolver_fallback"
+
+
 class SmallSampleWarning(USignal3DWarning):
     """A condition holds fewer than 3 cells: its tests cannot reach significance."""
 
     code = "small_sample"
+
+
+class RenamedKeywordWarning(USignal3DWarning, FutureWarning):
+    """A keyword was called by its older name (``channel=`` of the statistics, now
+    ``signal=``); it still works, and will be removed in a later version."""
+
+    code = "renamed_keyword"
 
 
 WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
@@ -159,6 +181,7 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     ConstantSignalWarning,
     SignalRangeWarning,
     BorderContactWarning,
+    LabelPiecesWarning,
     TopologyWarning,
     UnreachedVerticesWarning,
     MeshRepairWarning,
@@ -172,7 +195,9 @@ WARNING_TYPES: tuple[type[USignal3DWarning], ...] = (
     FileFormatWarning,
     CacheWarning,
     MissingDependencyWarning,
+    EigensolverFallbackWarning,
     SmallSampleWarning,
+    RenamedKeywordWarning,
 )
 
 

@@ -4,9 +4,14 @@ A label image names many cells or nuclei at once: 0 is background, each other va
 object.  :func:`check_labels` turns an array into a checked integer (Z, Y, X) label image (or
 says what is wrong with it), :func:`read_labels` reads one from a TIFF, and
 :func:`label_objects` lists its objects (:class:`LabelObject`: label, voxel count, bounding
-box, image faces it touches) in one pass over the image; :func:`scan_labels` does the same
-block by block on a label image read lazily (a TIFF, zarr or dask array that need not fit in
-memory), in the label image's own dtype.
+box, image faces it touches, connected pieces) in one pass over the image; :func:`scan_labels`
+does the same (pieces aside) block by block on a label image read lazily (a TIFF, zarr or dask
+array that need not fit in memory), in the label image's own dtype, and :func:`with_pieces`
+counts the pieces of each object from its box alone.  A label made of
+separate pieces (two blobs given one value) has one surface per piece, and the
+Laplace-Beltrami basis of a surface of several pieces has one constant eigenvector per piece:
+its spectrum would mix the pieces.  So :func:`label_pieces` counts the pieces of a label
+within its box, and :func:`largest_piece_only` keeps its largest one.
 """
 
 from __future__ import annotations
@@ -26,6 +31,9 @@ __all__ = [
     "label_objects",
     "scan_labels",
     "border_faces",
+    "with_pieces",
+    "label_pieces",
+    "largest_piece_only",
     "read_labels",
     "labels_of",
 ]
@@ -43,12 +51,25 @@ class LabelObject:
         Its bounding box in the image (z, y, x).
     touches_border : tuple of str
         Image faces it touches (``"z=0"``, ``"y=255"``, ...); empty when inside.
+    n_pieces : int
+        Its connected pieces (26-connected voxels; see :func:`label_pieces`).
+    largest_piece_voxels : int
+        Voxels of its largest piece (``n_voxels`` for a label of one piece).
     """
 
     label: int
     n_voxels: int
     bbox: tuple[slice, slice, slice]
     touches_border: tuple[str, ...] = ()
+    n_pieces: int = 1
+    largest_piece_voxels: int = 0
+
+    @property
+    def largest_piece_fraction(self) -> float:
+        """The share of its voxels in its largest piece (1.0 for a label of one piece)."""
+        if self.n_pieces <= 1 or not self.largest_piece_voxels:
+            return 1.0
+        return self.largest_piece_voxels / self.n_voxels
 
 
 def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
@@ -100,12 +121,40 @@ def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
     return a
 
 
-def label_objects(labels) -> list[LabelObject]:
-    """Every object of a label image: its label, voxel count, bounding box and border contact.
+def label_objects(labels, *, pieces: bool = True) -> list[LabelObject]:
+    """Every object of a label image: its label, voxel count, bounding box, border contact and
+    (``pieces``) its connected pieces.
 
-    One pass over the image, in its own dtype (:func:`scan_labels` of the checked array).
+    One pass over the image, in its own dtype (:func:`scan_labels` of the checked array),
+    plus, for the pieces, a connected-component labelling of each object's box
+    (:func:`label_pieces`).
     """
-    return scan_labels(check_labels(labels))
+    a = check_labels(labels)
+    objects = scan_labels(a)
+    return with_pieces(objects, a) if pieces else objects
+
+
+def with_pieces(
+    objects: Sequence[LabelObject],
+    labels,
+    *,
+    time_point: int = 0,
+    channel: int | None = None,
+) -> list[LabelObject]:
+    """``objects`` with their connected pieces counted (:func:`label_pieces`), each from its
+    own box of ``labels`` (an array or a :class:`~napari_usignal3d.imaging.volumes.Volume`):
+    the memory is one box, the reads the boxes alone."""
+    import dataclasses
+
+    from napari_usignal3d.imaging.volumes import Volume, as_volume
+
+    vol = labels if isinstance(labels, Volume) else as_volume(labels, labels=True)
+    out = []
+    for ob in objects:
+        box = vol.read_labels(ob.bbox, time_point=time_point, channel=channel)
+        n, largest = label_pieces(box, ob.label)
+        out.append(dataclasses.replace(ob, n_pieces=n, largest_piece_voxels=largest))
+    return out
 
 
 def scan_labels(
@@ -179,6 +228,39 @@ def scan_labels(
         n, z0, z1, y0, y1, x0, x1 = found[label]
         box = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
         out.append(LabelObject(int(label), int(n), box, border_faces(box, grid)))
+    return out
+
+
+#: 26-connectivity: voxels that share a face, an edge or a corner are one piece
+_CONNECTED = np.ones((3, 3, 3), dtype=bool)
+
+
+def label_pieces(box: np.ndarray, label: int) -> tuple[int, int]:
+    """``(pieces, voxels of the largest)`` of ``label`` within ``box`` (a part of a label
+    image that holds the whole label, e.g. its bounding box).
+
+    Pieces are 26-connected: voxels that touch at a face, an edge or a corner are one piece.
+    The cost follows the box (one connected-component labelling of it).
+    """
+    from scipy import ndimage as ndi
+
+    mask = np.asarray(box) == label
+    pieces, n = ndi.label(mask, structure=_CONNECTED)
+    if n <= 1:
+        return int(n), int(np.count_nonzero(mask))
+    return int(n), int(np.bincount(pieces.ravel())[1:].max())
+
+
+def largest_piece_only(box: np.ndarray, label: int) -> np.ndarray:
+    """``box`` (a copy) with every piece of ``label`` but its largest set to 0 (background);
+    of pieces of equal size the first in scan order is kept."""
+    from scipy import ndimage as ndi
+
+    out = np.array(box, copy=True)
+    pieces, n = ndi.label(out == label, structure=_CONNECTED)
+    if n > 1:
+        keep = 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))
+        out[(pieces > 0) & (pieces != keep)] = 0
     return out
 
 

@@ -31,6 +31,8 @@ __all__ = [
     "spectra_matrix",
     "curve_summaries",
     "read_results",
+    "read_table",
+    "label_ids",
     "has_parquet",
 ]
 
@@ -107,22 +109,44 @@ def check_table(spectra, value: str) -> None:
         raise ValueError("the spectra table is empty")
 
 
-def select_rows(spectra, *, channel=None, time=None, conditions=None):
-    """Rows of one signal (``channel``: a value of the ``signal`` column), time, conditions."""
+def signal_keyword(signal, channel, func: str):
+    """The ``signal=`` of a statistics function: ``channel=``, its older name, still works
+    (with a :class:`~napari_usignal3d.RenamedKeywordWarning`); both, disagreeing, are refused."""
+    if channel is None:
+        return signal
+    if signal is not None and str(signal) != str(channel):
+        raise TypeError(
+            f"{func}: signal={signal!r} and channel={channel!r} disagree; pass signal= only"
+        )
+    import warnings
+
+    from napari_usignal3d.warning_types import RenamedKeywordWarning
+
+    warnings.warn(
+        f"{func}(channel=...) is now {func}(signal=...) (the 'signal' column of the spectra"
+        " tables); channel= will be removed in a later version",
+        RenamedKeywordWarning,
+        stacklevel=3,
+    )
+    return channel
+
+
+def select_rows(spectra, *, signal=None, time=None, conditions=None):
+    """Rows of one signal (a value of the ``signal`` column), time point and conditions."""
     df = with_signal_column(spectra).copy()
     for c in ("cell", "condition", "signal"):
         df[c] = df[c].astype(str)
     chans = sorted(df["signal"].unique())
-    if channel is None:
+    if signal is None:
         if len(chans) > 1:
             raise ValueError(
-                f"the table holds several channels (signals) {chans}; pick one with channel="
+                f"the table holds several signals (channels) {chans}; pick one with signal="
             )
     else:
-        channel = str(channel)
-        if channel not in chans:
-            raise ValueError(f"no channel (signal) {channel!r} in the table; it has {chans}")
-        df = df[df["signal"] == channel]
+        signal = str(signal)
+        if signal not in chans:
+            raise ValueError(f"no signal (channel) {signal!r} in the table; it has {chans}")
+        df = df[df["signal"] == signal]
     if time is not None and time != "mean":
         times = sorted(df["time"].unique())
         if int(time) not in times:
@@ -141,6 +165,7 @@ def spectra_matrix(
     spectra: pd.DataFrame,
     *,
     value: str = "density",
+    signal: str | int | None = None,
     channel: str | int | None = None,
     time: int | None = None,
     conditions: Sequence[str] | None = None,
@@ -154,9 +179,11 @@ def spectra_matrix(
         Tidy table (``cell, condition, time, signal, level, <value>``).
     value : str
         Column to use (``"density"`` or ``"energy"``).
-    channel, time : optional
+    signal, time : optional
         Keep one signal (a value of the ``signal`` column: the channel or field analysed) /
-        one time point.  With several signals ``channel`` is required.
+        one time point.  With several signals ``signal`` is required.
+    channel : optional
+        The older name of ``signal`` (a :class:`~napari_usignal3d.RenamedKeywordWarning`).
     conditions : sequence of str, optional
         Keep these conditions.
     average_time : bool
@@ -170,9 +197,10 @@ def spectra_matrix(
     """
     spectra = with_signal_column(spectra)
     check_table(spectra, value)
-    df = select_rows(spectra, channel=channel, time=time, conditions=conditions)
+    signal = signal_keyword(signal, channel, "spectra_matrix")
+    df = select_rows(spectra, signal=signal, time=time, conditions=conditions)
     if len(df) == 0:
-        raise ValueError("no spectra left after selecting channel/time/conditions")
+        raise ValueError("no spectra left after selecting signal/time/conditions")
     wide = df.pivot_table(index=KEY, columns="level", values=value, aggfunc="mean")
     if wide.isna().any().any():
         lmax = df.groupby(KEY)["level"].max()
@@ -239,19 +267,17 @@ def read_results(path: str | os.PathLike):
     ValueError
         If the folder holds no ``spectra`` table.
     """
-    import pandas as pd
 
     p = Path(path)
     if p.is_file():  # a spectra table given directly
-        spectra = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
-        return _typed(spectra), None
+        return read_table(p), None
     tables = {}
     for name in ("spectra", "summary"):
         pq, csv = p / f"{name}.parquet", p / f"{name}.csv"
         if pq.exists() and has_parquet():
-            tables[name] = _typed(pd.read_parquet(pq))
+            tables[name] = read_table(pq)
         elif csv.exists():
-            tables[name] = _typed(pd.read_csv(csv))
+            tables[name] = read_table(csv)
         else:
             tables[name] = None
     if tables["spectra"] is None:
@@ -262,6 +288,77 @@ def read_results(path: str | os.PathLike):
     return tables["spectra"], tables["summary"]
 
 
+def read_table(path: str | os.PathLike) -> pd.DataFrame:
+    """One table this package wrote (Parquet, or CSV), with its identifiers as written.
+
+    A CSV's text cells and column names lose the ``'`` that kept a spreadsheet from reading
+    them as formulas (:func:`~napari_usignal3d.atomic_files.write_csv`); ``label`` is read as
+    exact integers (``UInt64``: ids up to 2**64 - 1 stay exact), ``cell``, ``condition`` and
+    ``signal`` as text.
+    """
+    import pandas as pd
+
+    from napari_usignal3d.atomic_files import plain_text
+
+    p = Path(path)
+    if p.suffix == ".parquet":
+        return _typed(pd.read_parquet(p))
+    text = {c: str for c in ("cell", "condition", "signal", "channel", "file")}
+    df = pd.read_csv(p, dtype={**text, "label": str}, keep_default_na=False, na_values=[""])
+    df.columns = [plain_text(c) for c in df.columns]
+    for c in df.columns:
+        if df[c].dtype == object or pd.api.types.is_string_dtype(df[c].dtype):
+            df[c] = df[c].map(plain_text, na_action="ignore")
+    return _typed(df)
+
+
+def label_ids(values) -> pd.api.extensions.ExtensionArray:
+    """Label ids as exact, nullable unsigned 64-bit integers (pandas ``UInt64``).
+
+    Accepts integers (numpy or Python, up to 2**64 - 1), their text, None/NaN (no label) and
+    the whole-number floats that tables of earlier versions hold (exact below 2**53).
+
+    Raises
+    ------
+    ValueError
+        For a negative, fractional or non-numeric label.
+    """
+    import pandas as pd
+
+    series = pd.Series(values, copy=False)
+    if pd.api.types.is_integer_dtype(series.dtype) and not pd.api.types.is_bool_dtype(series.dtype):
+        low = series.min()  # NA for an empty or all-NA column
+        if not pd.isna(low) and low < 0:
+            raise ValueError(f"label {low} is outside 0 .. 2**64 - 1")
+        return pd.array(series.to_numpy(dtype=object, na_value=None), dtype="UInt64")
+    exact = {v: _label_id(v) for v in series.dropna().unique()}  # each distinct value once
+    return pd.array(
+        [None if pd.isna(v) else exact[v] for v in series.to_numpy(dtype=object)],
+        dtype="UInt64",
+    )
+
+
+def _label_id(v) -> int:
+    """One label id as an exact int (see :func:`label_ids`)."""
+    if isinstance(v, str):
+        try:
+            k = int(v.strip())
+        except ValueError:
+            f = float(v)  # a ValueError for text that is no number
+            if not (np.isfinite(f) and f == int(f)):
+                raise ValueError(f"label {v!r} is not a whole number") from None
+            k = int(f)
+    elif isinstance(v, (float, np.floating)):
+        if not (np.isfinite(v) and v == int(v)):
+            raise ValueError(f"label {v!r} is not a whole number")
+        k = int(v)
+    else:
+        k = int(v)
+    if not 0 <= k < 2**64:
+        raise ValueError(f"label {k} is outside 0 .. 2**64 - 1")
+    return k
+
+
 def _typed(df):
     """Identifier columns as strings, ``label`` as nullable integers."""
     df = with_signal_column(df)  # tables of earlier versions call it "channel"
@@ -269,5 +366,5 @@ def _typed(df):
         if c in df.columns:
             df[c] = df[c].astype(str)
     if "label" in df.columns:
-        df["label"] = df["label"].astype("Int64")
+        df["label"] = label_ids(df["label"])
     return df

@@ -13,6 +13,7 @@ and the cell folder.  The labels left out are listed with their reason in ``skip
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 from collections.abc import Callable
@@ -21,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from napari_usignal3d.imaging.io import AmbiguousAxesError, image_layout
-from napari_usignal3d.imaging.labels import LabelObject, border_faces, scan_labels
+from napari_usignal3d.imaging.labels import LabelObject, border_faces, scan_labels, with_pieces
 from napari_usignal3d.workflows.batch_tasks import file_stem
-from napari_usignal3d.workflows.label_analysis import plan_objects
+from napari_usignal3d.workflows.label_analysis import check_pieces, plan_objects, warn_pieces
 from napari_usignal3d.workflows.pipeline import (
     bleach_corrected,
     cut_margin,
@@ -76,16 +77,23 @@ def _image_grid(path: str, axes: str | None = None) -> tuple[int, int, int]:
     return size["Z"], size["Y"], size["X"]
 
 
+@contextlib.contextmanager
+def _labels_axes_named():
+    """An :class:`AmbiguousAxesError` of a label image names its own option, ``labels_axes=``."""
+    try:
+        yield
+    except AmbiguousAxesError as exc:
+        raise AmbiguousAxesError(str(exc).replace("with axes=", "with labels_axes=")) from None
+
+
 def _label_volume(task, params):
     """The volume the labels of a cell task are read from, and its channel (None: its own
     file): the label image, or the image itself for a labels channel."""
     from napari_usignal3d.imaging.volumes import open_volume
 
     if task.labels is not None:
-        try:
+        with _labels_axes_named():
             return open_volume(task.labels, axes=params.labels_axes), None
-        except AmbiguousAxesError as exc:  # the label images have their own option
-            raise AmbiguousAxesError(str(exc).replace("with axes=", "with labels_axes=")) from None
     vol = open_volume(task.file, axes=params.axes)
     c = task.labels_channel
     if not -vol.n_channels <= c < vol.n_channels or "C" not in vol.dims:
@@ -112,6 +120,7 @@ def _task_objects(task, params, cache: dict | None = None) -> list[LabelObject]:
     where = task.labels if task.labels is not None else f"{task.file}, channel {channel}"
     try:
         objects = scan_labels(vol, time_point=frame, channel=channel, what="the label image")
+        objects = with_pieces(objects, vol, time_point=frame, channel=channel)  # box by box
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
     if cache is not None:
@@ -128,6 +137,7 @@ def label_tasks(
     labels_channel: int | None = None,
     min_voxels: int = 64,
     exclude_border: bool = False,
+    pieces: str = "largest",
 ):
     """Every label of every image task as a cell task of its own.
 
@@ -141,7 +151,7 @@ def label_tasks(
         (:func:`labels_path`).
     labels_channel : int, optional
         Read the labels from this channel of each image instead.
-    min_voxels, exclude_border
+    min_voxels, exclude_border, pieces
         Which objects become tasks (see :func:`analyze_labels`).
 
     Returns
@@ -190,7 +200,8 @@ def label_tasks(
         base = dataclasses.replace(t, labels=lab, labels_channel=labels_channel)
         grid = _image_grid(t.file, params.axes)
         if lab is not None:
-            lab_grid = _image_grid(lab, params.labels_axes)
+            with _labels_axes_named():
+                lab_grid = _image_grid(lab, params.labels_axes)
             if lab_grid != grid:
                 raise ValueError(
                     f"{lab}: the label image has shape {lab_grid} but {t.file} has the grid"
@@ -203,7 +214,9 @@ def label_tasks(
                 raise
             skipped.append(_batch_skip(base, None, None, "empty", str(exc)))
             continue
-        todo, left = plan_objects(objects, int(min_voxels), bool(exclude_border))
+        todo, left = plan_objects(
+            objects, int(min_voxels), bool(exclude_border), check_pieces(pieces)
+        )
         for row in left:
             skipped.append(_batch_skip(base, row["label"], row["n_voxels"], row["reason"],
                                        row["message"]))  # fmt: skip
@@ -298,6 +311,10 @@ def label_signals(task, params):
         labels_time_point=_labels_frame(lab, task), labels_channel=lab_channel,
     )  # fmt: skip
     n_read = img.bytes_read + lab.bytes_read + source.bytes_read * (source is not img) - before
+    ob = dataclasses.replace(
+        ob, n_pieces=cut.n_pieces, largest_piece_voxels=cut.largest_piece_voxels
+    )  # counted in the cut-out
+    warn_pieces([ob])  # caught by the cell: its warnings column and the run's count
     chan_index = {c: i for i, c in enumerate(chans)}
     mesh, mask, sinfo = object_surface(cut, vox, surface)
     names = {f"c{c}": chan_index[c] for c in chans}
@@ -309,6 +326,10 @@ def label_signals(task, params):
         "voxel_size_source": img.voxel_size_source,
         "label": ob.label,
         "n_voxels": ob.n_voxels,
+        "pieces": {
+            "n_pieces": ob.n_pieces,
+            "largest_piece_fraction": ob.largest_piece_fraction,
+        },
         "channels": chans,
         "box_shape": list(cut.labels.shape),
         "bbox_voxels": int(np.prod([sl.stop - sl.start for sl in ob.bbox])),
@@ -329,15 +350,14 @@ def write_skipped(
     ``provenance`` is given) and a one-line summary in ``log``."""
     import pandas as pd
 
-    from napari_usignal3d.atomic_files import atomic_path
+    from napari_usignal3d.atomic_files import write_csv
     from napari_usignal3d.provenance import write_provenance
+    from napari_usignal3d.stats.tables import label_ids
 
     df = pd.DataFrame(rows, columns=SKIPPED_COLUMNS)
-    df["label"] = df["label"].astype("Int64")
+    df["label"] = label_ids(df["label"])
     df["n_voxels"] = df["n_voxels"].astype("Int64")
-    path = Path(output_dir) / "skipped.csv"
-    with atomic_path(path, overwrite=True) as tmp:
-        df.to_csv(tmp, index=False)
+    path = write_csv(df, Path(output_dir) / "skipped.csv", overwrite=True)
     if provenance is not None:
         write_provenance(path, kind="batch skipped labels", **provenance)
     if len(df):
@@ -353,8 +373,10 @@ def superseded_cells(earlier, tasks, skipped: list[dict], log: Callable[[str], N
     exactly this run's tasks and ``skipped`` rows (a label removed from the label image, or
     now left out, must not stay in the tables from an earlier run).
     """
-    images = {t.file for t in tasks} | {row["file"] for row in skipped}
-    keep = [t for t in earlier if t.label is None or t.file not in images]
+    images = {os.path.abspath(t.file) for t in tasks} | {
+        os.path.abspath(row["file"]) for row in skipped
+    }
+    keep = [t for t in earlier if t.label is None or os.path.abspath(t.file) not in images]
     gone = len(earlier) - len(keep)
     if gone:
         log(

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_usignal3d._version import __version__
-from napari_usignal3d.atomic_files import atomic_path, write_json
+from napari_usignal3d.atomic_files import write_csv, write_json
 from napari_usignal3d.imaging.intensity import IntensityOptions, IntensityResult, measure_channels
 from napari_usignal3d.imaging.io import ImageData, VoxelSize
 from napari_usignal3d.imaging.labels import LabelObject
@@ -86,6 +86,7 @@ TABLE_COLUMNS = [
     "label",
     "n_voxels",
     "n_pieces",
+    "largest_piece_fraction",
     "n_vertices",
     "area_um2",
     "volume_um3",
@@ -185,8 +186,14 @@ class ObjectCutout:
     channels : (C, z, y, x) array
         The cut-out of the measured channels.
     n_voxels : int
+        Voxels of the label (every piece).
     touches_border : tuple of str
         Image faces the object touches.
+    n_pieces : int
+        Connected pieces of the label; of several, only the largest is left in ``labels``
+        (the others are background there): one surface, one basis.
+    largest_piece_voxels : int
+        Voxels of the piece analysed.
     """
 
     label: int
@@ -195,6 +202,8 @@ class ObjectCutout:
     channels: np.ndarray
     n_voxels: int
     touches_border: tuple[str, ...]
+    n_pieces: int = 1
+    largest_piece_voxels: int = 0
 
 
 def cut_margin(mask_sigma_px: float, voxel_size_um: Sequence[float]) -> np.ndarray:
@@ -233,23 +242,35 @@ def cut_out(
 
     ``image`` and ``labels`` are :class:`~napari_usignal3d.imaging.volumes.Volume` objects
     (only the box is read from a file) or arrays: ``(C, Z, Y, X)`` channels and ``(Z, Y, X)``
-    labels.
+    labels.  A label of several pieces keeps only its largest piece in the cut-out
+    (:func:`~napari_usignal3d.imaging.labels.largest_piece_only`); its pieces are counted
+    from the cut-out when ``ob`` does not say (``largest_piece_voxels`` 0: a task given only
+    the object's box).
     """
+    from napari_usignal3d.imaging.labels import label_pieces, largest_piece_only
     from napari_usignal3d.imaging.volumes import Volume, as_volume
 
     img = image if isinstance(image, Volume) else as_volume(image, axes="CZYX")
     lab = labels if isinstance(labels, Volume) else as_volume(labels, axes="ZYX")
     box = grown_box(ob.bbox, margin, lab.grid)
     z, y, x = box
+    cut = np.ascontiguousarray(
+        lab.read_labels(box, time_point=labels_time_point, channel=labels_channel)
+    )
+    n_pieces, largest = ob.n_pieces, ob.largest_piece_voxels
+    if not largest:  # the grown box holds the whole label: its pieces are all in it
+        n_pieces, largest = label_pieces(cut, ob.label)
+    if n_pieces > 1:
+        cut = largest_piece_only(cut, ob.label)
     return ObjectCutout(
         label=ob.label,
         offset=(int(z.start), int(y.start), int(x.start)),
-        labels=np.ascontiguousarray(
-            lab.read_labels(box, time_point=labels_time_point, channel=labels_channel)
-        ),
+        labels=cut,
         channels=np.ascontiguousarray(img.read(box, time_point=time_point, channels=chans)),
         n_voxels=ob.n_voxels,
         touches_border=ob.touches_border,
+        n_pieces=n_pieces,
+        largest_piece_voxels=largest or ob.n_voxels,
     )
 
 
@@ -538,8 +559,7 @@ class ImageAnalysis:
                 )
         folder.mkdir(parents=True, exist_ok=True)
         save_mesh(paths["mesh"], self.mesh, overwrite=overwrite)
-        with atomic_path(paths["spectrum"], overwrite=overwrite) as tmp:
-            self.spectra_frame().to_csv(tmp, index=False)
+        write_csv(self.spectra_frame(), paths["spectrum"], overwrite=overwrite)
         write_provenance(
             paths["spectrum"], kind="spectra of one cell", parameters_file="parameters.json",
             **self.provenance(),
@@ -627,12 +647,25 @@ class LabelResult(ImageAnalysis):
         Voxels of the label in the label image.
     touches_border : tuple of str
         Image faces the label touches.
+    n_pieces : int
+        Connected pieces of the label; of several, only the largest was analysed.
+    largest_piece_voxels : int
+        Voxels of the piece analysed.
     """
 
     label: int = 0
     offset: tuple[int, int, int] = (0, 0, 0)
     n_voxels: int = 0
     touches_border: tuple[str, ...] = ()
+    n_pieces: int = 1
+    largest_piece_voxels: int = 0
+
+    @property
+    def largest_piece_fraction(self) -> float:
+        """The share of the label's voxels in the piece analysed (1.0: one piece)."""
+        if self.n_pieces <= 1 or not self.n_voxels:
+            return 1.0
+        return (self.largest_piece_voxels or self.n_voxels) / self.n_voxels
 
     def full_mask(self, shape: Sequence[int]) -> np.ndarray:
         """The label's cell mask on the whole image grid ``shape``."""
@@ -656,7 +689,8 @@ class LabelResult(ImageAnalysis):
         row = {
             "label": self.label,
             "n_voxels": self.n_voxels,
-            "n_pieces": int(self.info["surface"].get("n_mask_components", 1)),
+            "n_pieces": int(self.n_pieces),
+            "largest_piece_fraction": float(self.largest_piece_fraction),
             "touches_border": bool(self.touches_border),
             **surface_row(
                 self.mesh, self.spectra, self.info["resolved_level"], self.info["surface"]
@@ -902,6 +936,8 @@ def _object_analysis(job: ObjectJob, solver_workers) -> LabelResult:
         offset=cut.offset,
         n_voxels=cut.n_voxels,
         touches_border=cut.touches_border,
+        n_pieces=cut.n_pieces,
+        largest_piece_voxels=cut.largest_piece_voxels,
     )
 
 

@@ -271,7 +271,10 @@ class Window:
             lam_c = np.append(inside[inside > sigma], sigma + rho)
             if self.tail is not None:
                 self._cut, self.gap = self._tail_cut(inside, mean_gap)
-            else:
+            if self._cut is None and (self.tail is None or rho >= self.radius):
+                # (a tail window: the pairs wanted lie beyond the radius -- the local spacing
+                # was underestimated -- and never converge here; an ordinary cut, the next
+                # window takes the rest)
                 self._cut, self.gap = self._upper_cut(lam_c, mean_gap)
         return covered, lam_c
 
@@ -335,7 +338,7 @@ class Window:
                 if self._cut is None:
                     raise EigenSolverError(
                         f"spectrum slicing did not converge near sigma = {self.sigma:.6g}"
-                        f" ({lz.j} Lanczos vectors); use method='eigsh'"
+                        f" ({lz.j} Lanczos vectors)"
                     )
                 break
             self._plan_next_check(covered)
@@ -510,7 +513,6 @@ class WindowSequence:
             win.fac.n_below,
             n_below,
             f"inertia check failed at sigma = {win.sigma:.6g}",
-            "use method='eigsh' or 'dense'",
         )
 
     def _meet_upper(self, win: Window) -> None:
@@ -556,7 +558,6 @@ class WindowSequence:
             fin.n_below,
             self.offset + int(np.count_nonzero(allv < fin.sigma)),
             f"final inertia check failed at {fin.sigma:.6g}",
-            "use method='eigsh'",
         )
         self.windows.append(
             {
@@ -628,6 +629,9 @@ class WindowSequence:
                 break
             sigma = self._next_shift(win, n_here)
             del win  # the factorisation goes before the next one is made
+        # the last window's Lanczos storage and factorisation go before the checks (a polish
+        # there needs room for a window's columns)
+        del win
         return self._result(t_begin, cpu_begin)
 
     def _result(self, t_begin: float, cpu_begin: float) -> WorkerResult:
