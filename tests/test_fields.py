@@ -157,8 +157,10 @@ def test_each_task_reads_only_its_box(field, files, monkeypatch):
         ob = next(o for o in scan_labels(labels) if o.label == k)
         bbox = int(np.prod([s.stop - s.start for s in ob.bbox])) * 4
         assert r.info["bytes_read"] <= 4 * bbox
-    # the scan reads the label image once, the tasks their boxes: nothing else
-    assert sum(reads) == labels.nbytes + sum(per_task)
+    # the scan reads the label image once, the piece count each label's box of the labels,
+    # the tasks their boxes: nothing else
+    boxes = sum(int(np.prod([s.stop - s.start for s in o.bbox])) for o in scan_labels(labels))
+    assert sum(reads) == labels.nbytes + boxes * labels.itemsize + sum(per_task)
     assert sum(per_task) < 0.5 * field_bytes
 
 
