@@ -34,9 +34,11 @@ from .imaging.intensity import (
     measure_intensity_result,
 )
 from .imaging.io import ImageData, image_layout, read_image
+from .imaging.labels import scan_labels
 from .imaging.mesh_mask import mask_from_mesh
 from .imaging.params import DeconvolutionParams, MeshingParams, SegmentationParams
 from .imaging.surface import SurfaceResult, surface_from_image
+from .imaging.volumes import Volume, open_volume, write_ome_zarr
 from .mapping.orbifold import (
     MappedSignal,
     map_signal,
@@ -121,6 +123,10 @@ __all__ = [
     "mask_from_mesh",
     "read_image",
     "image_layout",
+    "open_volume",
+    "Volume",
+    "write_ome_zarr",
+    "scan_labels",
     "refine_mesh",
     "smooth_mesh",
     "surface_from_image",
