@@ -34,6 +34,7 @@ __all__ = [
     "with_pieces",
     "label_pieces",
     "largest_piece_only",
+    "piece_fraction",
     "read_labels",
     "labels_of",
 ]
@@ -67,9 +68,7 @@ class LabelObject:
     @property
     def largest_piece_fraction(self) -> float:
         """The share of its voxels in its largest piece (1.0 for a label of one piece)."""
-        if self.n_pieces <= 1 or not self.largest_piece_voxels:
-            return 1.0
-        return self.largest_piece_voxels / self.n_voxels
+        return piece_fraction(self.n_pieces, self.largest_piece_voxels, self.n_voxels)
 
 
 def check_labels(labels, shape: Sequence[int] | None = None) -> np.ndarray:
@@ -362,3 +361,10 @@ def labels_of(img: ImageData, time_point: int, path, channel: int | None = None)
         return check_labels(as_stack(img.data, img.axes, time_point=frame, channel=channel))
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
+
+
+def piece_fraction(n_pieces: int, largest_piece_voxels: int, n_voxels: int) -> float:
+    """The share of a label's voxels in its largest piece: 1.0 for one piece (or unknown)."""
+    if n_pieces <= 1 or not largest_piece_voxels or not n_voxels:
+        return 1.0
+    return largest_piece_voxels / n_voxels

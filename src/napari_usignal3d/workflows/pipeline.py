@@ -41,7 +41,7 @@ from napari_usignal3d._version import __version__
 from napari_usignal3d.atomic_files import write_csv, write_json
 from napari_usignal3d.imaging.intensity import IntensityOptions, IntensityResult, measure_channels
 from napari_usignal3d.imaging.io import ImageData, VoxelSize
-from napari_usignal3d.imaging.labels import LabelObject
+from napari_usignal3d.imaging.labels import LabelObject, piece_fraction
 from napari_usignal3d.mesh.container import Mesh
 
 if TYPE_CHECKING:  # the basis module is imported when a basis is computed
@@ -663,9 +663,7 @@ class LabelResult(ImageAnalysis):
     @property
     def largest_piece_fraction(self) -> float:
         """The share of the label's voxels in the piece analysed (1.0: one piece)."""
-        if self.n_pieces <= 1 or not self.n_voxels:
-            return 1.0
-        return (self.largest_piece_voxels or self.n_voxels) / self.n_voxels
+        return piece_fraction(self.n_pieces, self.largest_piece_voxels, self.n_voxels)
 
     def full_mask(self, shape: Sequence[int]) -> np.ndarray:
         """The label's cell mask on the whole image grid ``shape``."""
