@@ -222,11 +222,15 @@ def test_a_tiff_that_declares_more_than_the_limit_is_refused_unread(tmp_path, mo
 
 
 def test_label_images_are_checked_too(tmp_path, monkeypatch):
-    """``analyze_labels`` reads its label image with the same reader."""
+    """``analyze_labels`` never holds a label file whole: a file that declares more than the
+    limit is scanned block by block (each block within the limit), so it gets the message
+    its content deserves, not a memory error."""
     p = _tiff_bomb(tmp_path / "labels.tif", (40, 1000, 1000))
     monkeypatch.setenv("USIGNAL3D_MAX_INPUT_GB", "0.02")
-    with pytest.raises(ValueError, match="USIGNAL3D_MAX_INPUT_GB"):
+    with pytest.raises(ValueError, match="image grid is"):  # the grid is checked before a read
         us.analyze_labels(np.zeros((40, 10, 10), np.uint8), p, voxel_size_um=1.0)
+    with pytest.raises(ValueError, match="holds no object"):
+        us.analyze_labels(np.zeros((40, 1000, 1000), np.uint8), p, voxel_size_um=1.0)
 
 
 _BOMB_SCRIPT = """

@@ -585,9 +585,12 @@ def _field_volumes(image, labels, voxel_size_um, time_point):
 
     img = as_volume(image, voxel_size_um, time_point=time_point)
     if img.voxel_size_um is None:
-        where = img.path or "the image"
+        if not img.path:  # an array: the message every function gives for one
+            from napari_usignal3d.mesh.arrays import check_voxel_size
+
+            check_voxel_size(None)
         raise ValueError(
-            f"{where} holds no voxel size: pass voxel_size_um=(dz, dy, dx) in micrometres"
+            f"{img.path} holds no voxel size: pass voxel_size_um=(dz, dy, dx) in micrometres"
         )
     if isinstance(labels, (str, os.PathLike)) or hasattr(labels, "read_labels"):
         lab = as_volume(labels, labels=True)  # a file or a Volume: checked by the scan
