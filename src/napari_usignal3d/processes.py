@@ -318,30 +318,25 @@ def _worker_main(conn: Connection, first: tuple | None, tie: bool) -> None:  # p
     os._exit(0)  # no interpreter teardown: the parent owns every shared resource
 
 
+#: Every worker this process started and may still have to end at exit.
 _LIVE_WORKERS: weakref.WeakSet = weakref.WeakSet()
-_AT_EXIT = threading.Lock()
-_AT_EXIT_REGISTERED = [False]
-
-
-def _kill_at_exit(worker: Worker) -> None:
-    """Workers ignore SIGTERM (the parent stops them), so multiprocessing's own exit handler,
-    which sends SIGTERM to daemonic children and then joins them, would wait forever for an
-    idle pooled worker: at exit they are killed first (atexit runs handlers last-in, first-out,
-    and multiprocessing registered its own when it was imported)."""
-    with _AT_EXIT:
-        if not _AT_EXIT_REGISTERED[0]:
-            atexit.register(_kill_live_workers)
-            _AT_EXIT_REGISTERED[0] = True
-        _LIVE_WORKERS.add(worker)
 
 
 def _kill_live_workers() -> None:
+    """Workers ignore SIGTERM (the parent stops them), so multiprocessing's own exit handler,
+    which sends SIGTERM to daemonic children and then joins them, would wait forever for an
+    idle pooled worker: at exit they are killed first.  atexit runs its handlers last-in,
+    first-out, and multiprocessing registered its own when ``multiprocessing.connection``
+    (imported above) imported ``multiprocessing.util``."""
     for w in list(_LIVE_WORKERS):
         try:
             if w.proc.pid is not None and w.proc.is_alive():
                 w.proc.kill()
         except (OSError, ValueError, AssertionError):  # pragma: no cover - already reaped
             pass
+
+
+atexit.register(_kill_live_workers)
 
 
 class Worker:
@@ -366,7 +361,7 @@ class Worker:
         tie = tie or method == "forkserver"
         self.proc = ctx.Process(target=_worker_main, args=(child, first, tie), daemon=True)
         self.proc.name = name
-        _kill_at_exit(self)
+        _LIVE_WORKERS.add(self)
         if method == "fork":
             self.proc.start()
         else:
