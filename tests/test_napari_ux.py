@@ -804,5 +804,7 @@ def test_event_loop_stalls_with_sample_data_in_3d(make_napari_viewer, qtbot, mon
         assert own < 0.5, (name, report, frame)
         # one batch of results is one frame, or two when a Labels layer follows the surface
         assert after <= 2, (name, report)
-        if frame < 0.25:  # a machine quick enough to draw the scene in time
+        # a machine quick enough to draw, in time, the frames this result needs (two when a
+        # Labels layer follows the surface: 2 x 0.247 s of frames alone left 0.006 s of slack)
+        if frame * max(after, 1) < 0.25:
             assert worst < 0.5, (name, report, frame)
